@@ -1,0 +1,72 @@
+"""Zenoh key expressions of ISP-HIL: the one place that spells a key.
+
+Every key is ``isp/v1/<subject...>``. The version segment changes when a
+payload layout changes incompatibly, so old recordings stay decodable.
+"""
+
+from __future__ import annotations
+
+PREFIX = "isp"
+VERSION = "v1"
+ROOT = f"{PREFIX}/{VERSION}"
+
+#: Every key of a run, for recorders and replay.
+ALL = f"{ROOT}/**"
+
+
+def can_frames(channel: str) -> str:
+    """Raw CAN frames of one emulated CAN channel (payload: bus_schemas.can_frame)."""
+    return f"{ROOT}/can/{channel}"
+
+
+def mavlink_bytes(link: str) -> str:
+    """Raw MAVLink v2 bytes of one link, as a serial port would carry them."""
+    return f"{ROOT}/mavlink/{link}"
+
+
+def vessel_motion() -> str:
+    """Vessel base motion (pose, twist, acceleration) at the ISP mount."""
+    return f"{ROOT}/vessel/motion"
+
+
+def plant_truth() -> str:
+    """Truth state of the ISP plant: for sensors and metrics, never the controller."""
+    return f"{ROOT}/plant/truth"
+
+
+def drive_torque(node_id: int) -> str:
+    """Torque applied by one drive to its joint (drive -> plant)."""
+    return f"{ROOT}/drive/{node_id}/torque"
+
+
+def controller_telemetry() -> str:
+    """The controller's internal signals (sliding variables, observer, references)."""
+    return f"{ROOT}/controller/telemetry"
+
+
+def health(service: str) -> str:
+    """Periodic health of one service."""
+    return f"{ROOT}/health/{service}"
+
+
+def clock_tick() -> str:
+    """Lockstep clock: the step the plant is about to take."""
+    return f"{ROOT}/clock/tick"
+
+
+def clock_done(service: str) -> str:
+    """Lockstep clock: a service has finished its work for a step."""
+    return f"{ROOT}/clock/done/{service}"
+
+
+def fault_event() -> str:
+    """Injected faults, as they happen."""
+    return f"{ROOT}/fault/event"
+
+
+def subject(key: str) -> str:
+    """The subject of a key, without prefix and version: ``can/can0``."""
+    head = f"{ROOT}/"
+    if not key.startswith(head):
+        raise ValueError(f"not an ISP-HIL v1 key: {key!r}")
+    return key[len(head) :]
