@@ -103,3 +103,33 @@ def rot_y(a: float) -> np.ndarray:
 def rot_z(a: float) -> np.ndarray:
     c, s = math.cos(a), math.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors: np.cross costs ~15 us a call, this ~1 us."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def solve3(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b for a 3 x 3 A, by Cramer's rule: np.linalg.solve costs ~4 us a
+    call on 3 x 3, which adds up at four dynamics evaluations per step."""
+    (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
+    x, y, z = b.tolist()
+    co0, co1, co2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * co0 + b_ * co1 + c * co2
+    if det == 0.0:
+        raise np.linalg.LinAlgError("singular 3 x 3 matrix")
+    return np.array(
+        [
+            (x * co0 + b_ * (z * f - y * i) + c * (y * h - z * e)) / det,
+            (a * (y * i - z * f) + x * co1 + c * (z * d - y * g)) / det,
+            (a * (z * e - y * h) + b_ * (y * g - z * d) + x * co2) / det,
+        ]
+    )
+
+
+def symmetric_from_upper(M: np.ndarray) -> np.ndarray:
+    """The symmetric matrix whose upper triangle is M's (Pinocchio's crba fills only that)."""
+    return np.triu(M) + np.triu(M, 1).T

@@ -43,8 +43,15 @@ class InsConfig:
     def validate(self) -> None:
         if not np.isfinite(self.rate_hz) or self.rate_hz <= 0:
             raise ValueError(f"ins.rate_hz must be > 0, got {self.rate_hz}")
-        for name in ("attitude_noise_deg", "gyro_noise_dps", "gyro_bias_dph", "accel_noise",
-                     "position_noise", "velocity_noise", "gyro_resolution"):
+        for name in (
+            "attitude_noise_deg",
+            "gyro_noise_dps",
+            "gyro_bias_dph",
+            "accel_noise",
+            "position_noise",
+            "velocity_noise",
+            "gyro_resolution",
+        ):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"ins.{name} must be a finite value >= 0, got {value}")

@@ -1,0 +1,149 @@
+"""The ``isp-hil`` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from services.controller.config import KINDS
+
+METRIC_ROWS = [
+    ("rpy_err_max_deg", "RPY error max, t>=10 s (deg)", "{:.4f}"),
+    ("rpy_err_rms_deg", "RPY error RMS, t>=10 s (deg)", "{:.4f}"),
+    ("sosm_time_s", "second-order sliding after (s)", "{:.3f}"),
+    ("sliding_accuracy", "sliding accuracy, t>=5 s", "{:.2e}"),
+    ("sliding_accuracy_measured", "  as the controller measures it", "{:.2e}"),
+    ("hosmo_conv_time_s", "HOSMO converged after (s)", "{:.3f}"),
+    ("torque_rms_nm", "torque RMS (N m)", "{:.3f}"),
+    ("saturated_fraction", "saturated fraction", "{:.4f}"),
+    ("real_time_factor", "real-time factor", "{:.1f}"),
+]
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, list):
+        return " ".join(fmt.format(v) for v in value)
+    return fmt.format(value)
+
+
+def format_table(results: dict[str, dict]) -> str:
+    names = list(results)
+    rows = [
+        [label] + [_cell(results[n].get(key), fmt) for n in names]
+        for key, label, fmt in METRIC_ROWS
+    ]
+    header = ["metric"] + names
+    widths = [max(len(r[i]) for r in rows + [header]) for i in range(len(header))]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return "\n".join(lines)
+
+
+def _scenario_from_args(args):
+    from isp_hil.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    c = scenario.controller
+    for attr, value in (("duration_s", args.duration), ("seed", args.seed)):
+        if value is not None:
+            setattr(scenario, attr, value)
+    for attr, value in (
+        ("kind", args.controller),
+        ("parametric_error_pct", args.param_error),
+        ("misalignment_deg", args.misalignment),
+        ("rate_hz", args.rate),
+    ):
+        if value is not None:
+            setattr(c, attr, value)
+    scenario.validate()
+    return scenario
+
+
+def cmd_sim(args) -> int:
+    from isp_hil.scenario import ScenarioError
+    from isp_hil.sim import run
+
+    try:
+        scenario = _scenario_from_args(args)
+    except ScenarioError as exc:
+        print(f"isp-hil sim: {exc}", file=sys.stderr)
+        return 2
+    kinds = list(KINDS) if args.compare else [scenario.controller.kind]
+    results = {}
+    for kind in kinds:
+        scenario.controller.kind = kind
+        print(
+            f"running {kind}: {scenario.duration_s:g} s, seed {scenario.seed}, "
+            f"{scenario.controller.rate_hz:g} Hz",
+            file=sys.stderr,
+            flush=True,
+        )
+        result = run(scenario, progress=not args.quiet)
+        results[kind] = result.metrics
+        if args.out:
+            _save(result, Path(args.out) / kind if args.compare else Path(args.out))
+    if args.json:
+        print(json.dumps(results if args.compare else results[kinds[0]]))
+    else:
+        print(format_table(results))
+    return 0
+
+
+def _save(result, out: Path) -> None:
+    from isp_hil.plots import save_plots
+    from isp_hil.scenario import to_dict
+
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "timeseries.npz", **result.series)
+    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n")
+    (out / "scenario.json").write_text(json.dumps(to_dict(result.scenario), indent=2) + "\n")
+    paths = save_plots(result.series, result.scenario.controller.kind, out)
+    print(
+        f"saved {out}: timeseries.npz, metrics.json, " + ", ".join(p.name for p in paths),
+        file=sys.stderr,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="isp-hil", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("sim", help="run a scenario embedded in one process")
+    sim.add_argument("--controller", choices=KINDS, help="default: the scenario's (stc)")
+    sim.add_argument("--duration", type=float, help="simulated seconds (default 60)")
+    sim.add_argument("--seed", type=int, help="random seed (default 1)")
+    sim.add_argument(
+        "--param-error",
+        type=float,
+        metavar="PCT",
+        help="parametric error of the nominal model, %% (default -50)",
+    )
+    sim.add_argument(
+        "--misalignment",
+        type=float,
+        metavar="DEG",
+        help="joint-axis misalignment of the nominal Jacobian (default 5)",
+    )
+    sim.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 1000)")
+    sim.add_argument("--scenario", metavar="FILE", help="scenario TOML for everything else")
+    sim.add_argument("--compare", action="store_true", help="run all four controllers")
+    sim.add_argument("--out", metavar="DIR", help="save time series and PNG plots here")
+    sim.add_argument("--json", action="store_true", help="print the metrics as JSON only")
+    sim.add_argument("--quiet", action="store_true", help="no progress lines")
+    sim.set_defaults(func=cmd_sim)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

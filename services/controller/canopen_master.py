@@ -1,0 +1,500 @@
+"""CANopen master of the drive bus: the controller's side of CiA 402.
+
+``CanopenMaster`` sees the drives as a real controller would: through a
+``canopen.RemoteNode`` per node id, built from the same EDS the drives load
+(bus_schemas/cia402_drive.eds), so the PDO layouts agree by construction. It
+
+- configures the drives by SDO (optional: heartbeat times, modes of operation),
+- starts them by NMT and drives each CiA 402 state machine towards the state
+  asked for (``enable``/``disable``/``quick_stop``/``fault_reset``) through the
+  controlword in RPDO1, watching the statusword of TPDO1,
+- produces SYNC and its own heartbeat (node 0x7F) when told to, never from a
+  thread of its own,
+- encodes RPDO1 (controlword + target torque from N m) and decodes TPDO1/TPDO2
+  into statusword, position rad, velocity rad/s and torque N m,
+- consumes EMCY and heartbeats, and keeps one ``NodeState`` per drive with the
+  time of its last TPDOs.
+
+One control cycle at time t, in lockstep or real time alike::
+
+    master.sync(t)              # SYNC (+ master heartbeat when due)
+    ... feed received frames: master.handle(msg, t) ...  # TPDOs of this SYNC
+    master.set_torques(tau)     # from the controller
+    master.send_rpdos(t)        # RPDO1 per started node; drives apply it at the next SYNC
+
+Frames are fed explicitly with ``handle(msg, t)`` (default) or by a python-can
+Notifier (``notifier=True``). SDO transfers block until the answer arrives, so
+``configure`` needs frames to be processed meanwhile: without a Notifier it runs
+a temporary one for its duration (``receiving()`` does the same for ad-hoc SDO
+access); call them before a lockstep loop starts reading the bus, never during.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import threading
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from functools import partial
+
+import can
+import canopen
+
+from bus_schemas import canopen as wire
+from bus_schemas.canopen import Cia402State as S
+
+log = logging.getLogger(__name__)
+
+_EPS = 1e-9
+
+ENABLED = "enabled"
+DISABLED = "disabled"
+QUICK_STOP = "quick_stop"
+
+
+@dataclass(frozen=True)
+class Emergency:
+    t: float
+    code: int
+    register: int
+    data: bytes  # 5 manufacturer bytes (bus_schemas.canopen.emcy_manufacturer_data)
+
+    @property
+    def name(self) -> str:
+        return wire.EMCY_NAMES.get(self.code, f"0x{self.code:04X}")
+
+
+@dataclass
+class NodeState:
+    """What the master knows about one drive (a copy is handed out)."""
+
+    node_id: int
+    # NMT, from heartbeats
+    nmt_state: int | None = None  # heartbeat byte without the toggle bit (wire.NMT_*)
+    bootups: int = 0
+    last_heartbeat_t: float | None = None
+    started: bool = False  # NMT start sent since the last boot-up
+    # CiA 402, from TPDO1/TPDO2
+    statusword: int | None = None
+    state: S | None = None
+    position_counts: int = 0
+    velocity_counts_s: int = 0
+    torque_actual: int = 0  # per mille
+    position_rad: float = 0.0
+    velocity_rad_s: float = 0.0
+    torque_actual_nm: float = 0.0
+    last_tpdo1_t: float | None = None
+    last_tpdo2_t: float | None = None
+    # EMCY
+    emcy_count: int = 0
+    last_emcy: Emergency | None = None
+    # what the master asks for and last sent
+    target: str = DISABLED
+    fault_reset: bool = False
+    torque_command_nm: float = 0.0
+    controlword: int = 0
+    target_torque: int = 0  # per mille
+
+    @property
+    def enabled(self) -> bool:
+        return self.state == S.OPERATION_ENABLED
+
+    def fresh(self, t: float, max_age_s: float) -> bool:
+        """Both TPDOs received within max_age_s before t."""
+        return all(
+            s is not None and t - s <= max_age_s + _EPS
+            for s in (self.last_tpdo1_t, self.last_tpdo2_t)
+        )
+
+
+def next_controlword(state: S | None, target: str, fault_reset: bool, previous: int) -> int:
+    """The controlword that moves a drive one step from ``state`` towards ``target``.
+
+    Stepwise (shutdown, switch on, enable operation), as CiA 402 describes it.
+    A fault is left only when ``fault_reset`` is asked for: bit 7 is sent on a
+    rising edge (0x00 first if the previous controlword had it set).
+    """
+    if state == S.FAULT:
+        if fault_reset and not previous & wire.CW_FAULT_RESET:
+            return wire.CMD_FAULT_RESET
+        return wire.CMD_DISABLE_VOLTAGE
+    if state is None or state in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE):
+        return wire.CMD_DISABLE_VOLTAGE
+    if target == QUICK_STOP:
+        return wire.CMD_QUICK_STOP
+    if target == DISABLED:
+        return wire.CMD_SHUTDOWN
+    return {
+        S.SWITCH_ON_DISABLED: wire.CMD_SHUTDOWN,
+        S.READY_TO_SWITCH_ON: wire.CMD_SWITCH_ON,
+        S.SWITCHED_ON: wire.CMD_ENABLE_OPERATION,
+        S.OPERATION_ENABLED: wire.CMD_ENABLE_OPERATION,
+        S.QUICK_STOP_ACTIVE: wire.CMD_ENABLE_OPERATION,  # 16 if the drive allows it
+    }[state]
+
+
+class _Network(canopen.Network):
+    """A canopen Network that never starts a Notifier of its own and counts sends."""
+
+    def __init__(self, bus: can.BusABC, counters: wire.FrameCounters):
+        super().__init__(bus)
+        self._counters = counters
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        super().send_message(can_id, data, remote)
+        self._counters.sent += 1
+
+
+class _Listener(can.Listener):
+    def __init__(self, master: CanopenMaster):
+        self._master = master
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._master.handle(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        log.error("master: bus receive error: %s", exc)
+
+
+class CanopenMaster:
+    """CANopen master for CiA 402 torque drives on one bus."""
+
+    EMERGENCY_LOG = 256
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_ids: Iterable[int] = wire.DRIVE_NODE_IDS,
+        *,
+        eds: str | object = wire.EDS_PATH,
+        node_id: int = wire.MASTER_NODE_ID,
+        heartbeat_period_s: float = wire.PRODUCER_HEARTBEAT_MS / 1000.0,
+        notifier: bool = False,
+        clock: Callable[[], float] | None = None,
+    ):
+        self.node_id = node_id
+        self.node_ids = tuple(sorted(node_ids))
+        self.heartbeat_period_s = heartbeat_period_s  # 0 = no master heartbeat
+        self.counters = wire.FrameCounters()
+        self.emergencies: deque[tuple[int, Emergency]] = deque(maxlen=self.EMERGENCY_LOG)
+        self._lock = threading.RLock()
+        self._clock = clock
+        self._now = 0.0
+        self._next_hb_t: float | None = None
+
+        self.network = _Network(bus, self.counters)
+        self.remotes: dict[int, canopen.RemoteNode] = {}
+        self._nodes: dict[int, NodeState] = {}
+        self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
+        self._tpdo_slot: dict[int, tuple[int, str]] = {}
+        for n in self.node_ids:
+            remote = canopen.RemoteNode(n, str(eds))
+            self.network.add_node(remote)
+            remote.tpdo.read(from_od=True)
+            remote.rpdo.read(from_od=True)
+            self.remotes[n] = remote
+            self._nodes[n] = NodeState(n)
+            for number, pdo_map in remote.tpdo.map.items():
+                if pdo_map.enabled and pdo_map.cob_id:
+                    pdo_map.add_callback(partial(self._on_tpdo, n))
+                    slot = "last_tpdo1_t" if number == 1 else "last_tpdo2_t"
+                    self._tpdo_slot[pdo_map.cob_id] = (n, slot)
+                    self._rx[pdo_map.cob_id] = ((math.ceil(pdo_map.length / 8),), self._notify)
+            self._rx[wire.emcy_id(n)] = ((wire.EMCY_DLC,), self._on_emcy)
+            self._rx[wire.sdo_tx_id(n)] = ((wire.SDO_DLC,), self._notify)
+            self._rx[wire.heartbeat_id(n)] = ((wire.HEARTBEAT_DLC,), self._on_heartbeat)
+        od = self.remotes[self.node_ids[0]].object_dictionary
+        self.rated_torque_nm = od[wire.OD_RATED_TORQUE].default / 1000.0
+        resolution = od[wire.OD_ENCODER_RESOLUTION]
+        self.counts_per_rev = resolution[1].default // max(1, resolution[2].default)
+
+        self._notifier = can.Notifier(bus, [_Listener(self)]) if notifier else None
+
+    # --- frames in -----------------------------------------------------------------------------
+
+    def handle(self, msg: can.Message, t: float | None = None) -> bool:
+        """Process one received frame; True if it was consumed. Never raises on bad input."""
+        with self._lock:
+            t = self._time(t)
+            c = self.counters
+            c.received += 1
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+                c.ignored += 1
+                return False
+            if msg.is_extended_id:  # CANopen CC here is 11-bit only
+                c.unknown_id += 1
+                return False
+            cob_id = msg.arbitration_id
+            data = bytes(msg.data)
+            rx = self._rx.get(cob_id)
+            if rx is None:
+                if wire.describe_cob_id(cob_id) is None:
+                    c.unknown_id += 1
+                else:
+                    c.foreign += 1
+                return False
+            dlcs, handler = rx
+            if len(data) not in dlcs:
+                c.bad_dlc += 1
+                log.debug("master: rejected 0x%03X with %d bytes", cob_id, len(data))
+                return False
+            try:
+                handler(cob_id, data, t)
+            except Exception:  # a handler bug must not stop the bus
+                log.exception("master: error handling 0x%03X", cob_id)
+                c.errors += 1
+                return False
+            c.handled += 1
+            return True
+
+    def _time(self, t: float | None) -> float:
+        if t is not None:
+            self._now = t
+            return t
+        if self._clock is not None:
+            return self._clock()
+        return self._now
+
+    def _notify(self, cob_id: int, data: bytes, t: float) -> None:
+        self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO client, PDO maps
+
+    def _on_tpdo(self, node_id: int, pdo_map: canopen.pdo.PdoMap) -> None:
+        st = self._nodes[node_id]
+        for var in pdo_map.map:
+            if var.index == wire.OD_STATUSWORD:
+                st.statusword = var.raw
+                st.state = wire.state_from_statusword(st.statusword)
+                if st.state != S.FAULT:
+                    st.fault_reset = False
+            elif var.index == wire.OD_POSITION_ACTUAL:
+                st.position_counts = var.raw
+                st.position_rad = wire.counts_to_rad(st.position_counts, self.counts_per_rev)
+            elif var.index == wire.OD_VELOCITY_ACTUAL:
+                st.velocity_counts_s = var.raw
+                st.velocity_rad_s = wire.counts_s_to_rad_s(
+                    st.velocity_counts_s, self.counts_per_rev
+                )
+            elif var.index == wire.OD_TORQUE_ACTUAL:
+                st.torque_actual = var.raw
+                st.torque_actual_nm = wire.permille_to_torque_nm(
+                    st.torque_actual, self.rated_torque_nm
+                )
+        _, slot = self._tpdo_slot[pdo_map.cob_id]
+        setattr(st, slot, pdo_map.timestamp)
+
+    def _on_heartbeat(self, cob_id: int, data: bytes, t: float) -> None:
+        st = self._nodes[cob_id - wire.HEARTBEAT_BASE]
+        state = data[0] & 0x7F
+        st.last_heartbeat_t = t
+        if state == wire.NMT_BOOTUP:
+            st.bootups += 1
+            st.started = False  # a rebooted node waits for NMT start again
+            st.nmt_state = wire.NMT_PRE_OPERATIONAL
+        else:
+            st.nmt_state = state
+        self._notify(cob_id, data, t)
+
+    def _on_emcy(self, cob_id: int, data: bytes, t: float) -> None:
+        node_id = cob_id - wire.EMCY_BASE
+        code, register, extra = struct.unpack("<HB5s", data)
+        emcy = Emergency(t, code, register, extra)
+        st = self._nodes[node_id]
+        st.emcy_count += 1
+        st.last_emcy = emcy
+        self.emergencies.append((node_id, emcy))
+        self._notify(cob_id, data, t)  # canopen's EmcyConsumer keeps log and active list
+
+    # --- frames out ----------------------------------------------------------------------------
+
+    def tick(self, t: float) -> None:
+        """Advance time: the master's heartbeat (0x700 + node id) when due."""
+        with self._lock:
+            self._now = t
+            if self.heartbeat_period_s <= 0:
+                return
+            if self._next_hb_t is None or t + _EPS >= self._next_hb_t:
+                self.network.send_message(
+                    wire.heartbeat_id(self.node_id), bytes((wire.NMT_OPERATIONAL,))
+                )
+                nxt = (self._next_hb_t or t) + self.heartbeat_period_s
+                self._next_hb_t = nxt if nxt > t else t + self.heartbeat_period_s
+
+    def sync(self, t: float) -> None:
+        """Send SYNC (drives sample and send TPDOs, apply the last RPDO); heartbeat when due."""
+        with self._lock:
+            self.tick(t)
+            self.network.sync.transmit()
+
+    def send_rpdos(self, t: float | None = None) -> None:
+        """RPDO1 to every started node: next controlword and the target torque."""
+        with self._lock:
+            self._time(t)
+            for n in self.node_ids:
+                st = self._nodes[n]
+                if not st.started:
+                    continue
+                cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
+                torque = 0
+                if st.target == ENABLED and st.state == S.OPERATION_ENABLED:
+                    torque = wire.torque_nm_to_permille(st.torque_command_nm, self.rated_torque_nm)
+                pdo = self.remotes[n].rpdo[1]
+                pdo[wire.OD_CONTROLWORD].raw = cw
+                pdo[wire.OD_TARGET_TORQUE].raw = torque
+                pdo.transmit()
+                st.controlword = cw
+                st.target_torque = torque
+
+    def send_nmt(self, command: int, node_id: int = 0) -> None:
+        """An NMT command (wire.NMT_START, ...) to one node, or to all with node_id 0."""
+        with self._lock:
+            self.network.send_message(wire.NMT_ID, bytes((command, node_id)))
+            targets = self.node_ids if node_id == 0 else (node_id,)
+            for n in targets:
+                if n in self._nodes:
+                    self._nodes[n].started = command == wire.NMT_START
+
+    def start_nodes(self, node_ids: Iterable[int] | None = None) -> None:
+        """NMT start (to OPERATIONAL): PDOs flow from the next SYNC on."""
+        for n in self._select(node_ids):
+            self.send_nmt(wire.NMT_START, n)
+
+    # --- commands ------------------------------------------------------------------------------
+
+    def enable(self, node_ids: Iterable[int] | None = None) -> None:
+        """Drive the state machines towards Operation enabled."""
+        self._set_target(node_ids, ENABLED)
+
+    def disable(self, node_ids: Iterable[int] | None = None) -> None:
+        """Shutdown: towards Ready to switch on, torque off."""
+        self._set_target(node_ids, DISABLED)
+
+    def quick_stop(self, node_ids: Iterable[int] | None = None) -> None:
+        self._set_target(node_ids, QUICK_STOP)
+
+    def fault_reset(self, node_ids: Iterable[int] | None = None) -> None:
+        """Acknowledge a fault (rising edge of bit 7); the target stays as it was."""
+        with self._lock:
+            for n in self._select(node_ids):
+                self._nodes[n].fault_reset = True
+
+    def set_torque(self, node_id: int, torque_nm: float) -> None:
+        """Torque command in N m, sent with the next RPDO (rounded, INTEGER16 saturating)."""
+        if math.isnan(torque_nm):
+            raise ValueError(f"torque command for node {node_id} is NaN")
+        with self._lock:
+            self._nodes[node_id].torque_command_nm = float(torque_nm)
+
+    def set_torques(self, torques: Mapping[int, float] | Sequence[float]) -> None:
+        """Torques by node id, or a sequence in the order of ``node_ids``."""
+        items = (
+            torques.items()
+            if isinstance(torques, Mapping)
+            else zip(self.node_ids, torques, strict=True)
+        )
+        for n, tau in items:
+            self.set_torque(n, tau)
+
+    def _set_target(self, node_ids: Iterable[int] | None, target: str) -> None:
+        with self._lock:
+            for n in self._select(node_ids):
+                self._nodes[n].target = target
+
+    def _select(self, node_ids: Iterable[int] | None) -> tuple[int, ...]:
+        if node_ids is None:
+            return self.node_ids
+        selected = tuple(node_ids)
+        unknown = [n for n in selected if n not in self._nodes]
+        if unknown:
+            raise KeyError(f"unknown node ids {unknown}; this master has {self.node_ids}")
+        return selected
+
+    # --- state ---------------------------------------------------------------------------------
+
+    def state(self, node_id: int) -> NodeState:
+        with self._lock:
+            return replace(self._nodes[node_id])
+
+    def states(self) -> dict[int, NodeState]:
+        with self._lock:
+            return {n: replace(s) for n, s in self._nodes.items()}
+
+    def all_in(self, state: S, node_ids: Iterable[int] | None = None) -> bool:
+        with self._lock:
+            return all(self._nodes[n].state == state for n in self._select(node_ids))
+
+    def stale(self, t: float, max_age_s: float) -> list[int]:
+        """Nodes whose TPDOs are older than max_age_s (or never came)."""
+        with self._lock:
+            return [n for n, s in self._nodes.items() if not s.fresh(t, max_age_s)]
+
+    def heartbeat_lost(self, t: float, timeout_s: float) -> list[int]:
+        """Nodes whose last heartbeat is older than timeout_s (or never came)."""
+        with self._lock:
+            return [
+                n
+                for n, s in self._nodes.items()
+                if s.last_heartbeat_t is None or t - s.last_heartbeat_t > timeout_s + _EPS
+            ]
+
+    # --- SDO configuration (blocking) ---------------------------------------------------------
+
+    def configure(
+        self,
+        node_ids: Iterable[int] | None = None,
+        *,
+        producer_heartbeat_ms: int = wire.PRODUCER_HEARTBEAT_MS,
+        consumer_heartbeat_ms: int | None = wire.CONSUMER_HEARTBEAT_MS,
+        mode: int = wire.MODE_CST,
+        rpdo_timeout_ms: int | None = None,
+    ) -> None:
+        """Configure drives by SDO (in PRE-OPERATIONAL): check the device type, set the
+        heartbeat producer time, the consumer of this master's heartbeat (None: leave
+        as is, 0: off), the modes of operation and optionally the RPDO deadline (ms).
+
+        Blocks on SDO answers; raises canopen.SdoAbortedError / SdoCommunicationError
+        or ValueError for a node that is not a CiA 402 servo drive.
+        """
+        with self.receiving():
+            for n in self._select(node_ids):
+                sdo = self.remotes[n].sdo
+                device_type = sdo[0x1000].raw
+                if device_type != wire.DEVICE_TYPE:
+                    raise ValueError(
+                        f"node {n}: device type 0x{device_type:08X}, "
+                        f"expected 0x{wire.DEVICE_TYPE:08X} (CiA 402 servo)"
+                    )
+                sdo[wire.OD_PRODUCER_HEARTBEAT].raw = producer_heartbeat_ms
+                if consumer_heartbeat_ms is not None:
+                    entry = (
+                        wire.consumer_heartbeat_entry(self.node_id, consumer_heartbeat_ms)
+                        if consumer_heartbeat_ms
+                        else 0
+                    )
+                    sdo[wire.OD_CONSUMER_HEARTBEAT][1].raw = entry
+                sdo[wire.OD_MODES_OF_OPERATION].raw = mode
+                if rpdo_timeout_ms is not None:
+                    sdo[wire.OD_RPDO1_COMM][5].raw = rpdo_timeout_ms
+
+    @contextmanager
+    def receiving(self) -> Iterator[None]:
+        """For blocking SDO use (``master.remotes[n].sdo[...]``): frames are processed
+        meanwhile, by this master's Notifier or by a temporary one. Not during a
+        lockstep loop that reads the bus itself."""
+        if self._notifier is not None:
+            yield
+            return
+        temporary = can.Notifier(self.network.bus, [_Listener(self)], timeout=0.05)
+        try:
+            yield
+        finally:
+            temporary.stop()
+
+    def close(self) -> None:
+        """Stop the Notifier if this master started one. The bus stays the caller's."""
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._notifier = None

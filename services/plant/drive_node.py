@@ -1,0 +1,574 @@
+"""One CiA 402 drive as a CANopen node on a python-can bus (no Zenoh here).
+
+``DriveNode`` wires a ``CiA402Drive`` model to a ``canopen.LocalNode`` built from
+bus_schemas/cia402_drive.eds on a ``canopen.Network`` attached to the bus handed
+in. canopen provides the SDO server, the PDO maps and the EMCY producer; this
+glue adds what LocalNode does not do by itself: NMT (boot-up, start, stop,
+pre-operational, reset node, reset communication), the heartbeat producer
+(0x1017) and consumer (0x1016), the TPDOs on SYNC, RPDO decoding into the model,
+and the EMCYs the model reports.
+
+Time is handed in, never read: ``tick(t)`` produces heartbeats and runs the
+drive's monitors; ``handle(msg, t)`` processes one received frame. Two ways to
+feed frames:
+
+- lockstep (default, ``notifier=False``): the service reads the bus itself and
+  calls ``handle(msg, t)`` for every frame in arrival order, then ``tick(t)``;
+  nothing runs in the background, so a run is a deterministic function of the
+  frames and times handed in.
+- real time (``notifier=True``): a python-can Notifier thread calls
+  ``handle(msg)``; frames are stamped with ``clock()`` if a clock is given,
+  else with the time of the last ``tick``. The service still calls ``tick(t)``.
+
+All state is guarded by one lock, so ``handle``, ``tick``, ``set_feedback`` and
+the readers may be called from different threads. The torque callback runs
+outside the lock.
+
+Deliberate simplifications: the EMCY COB-ID is fixed at 0x80 + node id (0x1014
+writes are stored, not applied); TPDO transmission types 1..240 (every n-th
+SYNC) and 0 (on SYNC when changed) are served, 254/255 (event-driven) are not
+sent; RTR requests are ignored; PDO configuration written by SDO takes effect at
+the next frame or tick (CiA 301 asks masters to change it in PRE-OPERATIONAL).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from bus_schemas import canopen as wire
+from bus_schemas.canopen import Cia402State
+from services.plant.cia402 import CiA402Drive, DriveInputs, DriveOutputs
+
+log = logging.getLogger(__name__)
+
+#: Called with (t, applied torque in N m) on every SYNC and whenever the applied
+#: torque changes between SYNCs (a fault, a tick of a braking stop).
+TorqueCallback = Callable[[float, float], None]
+
+_EPS = 1e-9
+_SUPPORTED_MODES = (0, wire.MODE_CST)
+
+# SDO abort codes (CiA 301).
+_ABORT_VALUE_RANGE = 0x06090030
+_ABORT_VALUE_TOO_LOW = 0x06090032
+
+
+class _Network(canopen.Network):
+    """A canopen Network that never starts a Notifier of its own and counts sends."""
+
+    def __init__(self, bus: can.BusABC, counters: wire.FrameCounters):
+        super().__init__(bus)
+        self._counters = counters
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        super().send_message(can_id, data, remote)
+        self._counters.sent += 1
+
+
+class _Listener(can.Listener):
+    def __init__(self, node: DriveNode):
+        self._node = node
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._node.handle(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        log.error("drive %d: bus receive error: %s", self._node.node_id, exc)
+
+
+@dataclass
+class _Command:
+    """The RPDO-mapped (or SDO-written) command values."""
+
+    controlword: int = 0
+    target_torque: int = 0
+
+
+@dataclass(frozen=True)
+class _Rx:
+    """A COB-ID this node consumes: allowed data lengths and its handler."""
+
+    dlcs: tuple[int, ...]
+    handler: Callable[[int, bytes, float], str]
+
+
+class DriveNode:
+    """A CiA 402 drive on a CAN bus: CANopen node around a CiA402Drive model."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        node_id: int,
+        drive: CiA402Drive,
+        *,
+        eds: str | object = wire.EDS_PATH,
+        notifier: bool = False,
+        on_torque: TorqueCallback | None = None,
+        clock: Callable[[], float] | None = None,
+    ):
+        self.node_id = node_id
+        self.drive = drive
+        self.counters = wire.FrameCounters()
+        self._lock = threading.RLock()
+        self._on_torque = on_torque
+        self._clock = clock
+        self._events: list[tuple[float, float]] = []
+
+        self.network = _Network(bus, self.counters)
+        self.node = canopen.LocalNode(node_id, str(eds))
+        self.network.add_node(self.node)
+        # This glue owns NMT and the heartbeat: canopen's NmtSlave would start a
+        # wall-clock periodic task on writes to 0x1017 and on its own state changes.
+        self.network.unsubscribe(0, self.node.nmt.on_command)
+        self.node._write_callbacks.remove(self.node.nmt.on_write)
+        self.node.add_read_callback(self._on_od_read)
+        self.node.add_write_callback(self._on_od_write)
+
+        self._now = 0.0
+        self._nmt: int | None = None  # None until start(): not booted
+        self._position = 0
+        self._velocity = 0
+        self._received = _Command()
+        self._applied = _Command()
+        self._last_rpdo_t: float | None = None
+        self._last_hb_t: float | None = None
+        self._hb_period_s = 0.0
+        self._next_hb_t = 0.0
+        self._sync_count = 0
+        self._tpdo_last: dict[int, bytes] = {}
+        self._last_delivered: float | None = None
+        self._rx: dict[int, _Rx] = {}
+        self._mode = wire.MODE_CST
+        self._monitored_id = 0
+        self._rpdo_sync = True
+        self._pdo_dirty = False
+        self._load_od_settings()
+        self._load_pdo_config()
+
+        self._notifier = can.Notifier(bus, [_Listener(self)]) if notifier else None
+
+    # --- public API ----------------------------------------------------------------------------
+
+    def start(self, t: float) -> None:
+        """Power on: the drive boots, sends its boot-up frame and enters PRE-OPERATIONAL."""
+        with self._lock:
+            self._now = t
+            self._boot(t)
+            self._step(t, sync=False)
+            events = self._take_events()
+        self._deliver(events)
+
+    def handle(self, msg: can.Message, t: float | None = None) -> bool:
+        """Process one received frame; True if it was consumed. Never raises on bad input."""
+        with self._lock:
+            t = self._time(t)
+            ok = self._handle(msg, t)
+            events = self._take_events()
+        self._deliver(events)
+        return ok
+
+    def tick(self, t: float) -> None:
+        """Advance simulated time: heartbeat when due, the drive's monitors and stops."""
+        with self._lock:
+            self._now = t
+            if self._nmt is not None:
+                self._refresh_pdo_config()
+                if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
+                    self.network.send_message(wire.heartbeat_id(self.node_id), bytes((self._nmt,)))
+                    self._next_hb_t += self._hb_period_s
+                    if self._next_hb_t <= t:
+                        self._next_hb_t = t + self._hb_period_s
+                self._step(t, sync=False)
+            events = self._take_events()
+        self._deliver(events)
+
+    def set_feedback(self, position_counts: int, velocity_counts_s: int) -> None:
+        """Encoder feedback from the plant/encoder model (0x6064, 0x606C units)."""
+        with self._lock:
+            self._position = wire.saturate(int(position_counts), wire.INT32_MIN, wire.INT32_MAX)
+            self._velocity = wire.saturate(int(velocity_counts_s), wire.INT32_MIN, wire.INT32_MAX)
+
+    def raise_fault(self, code: int, info: int = 0, t: float | None = None) -> None:
+        """Inject a drive fault now (EMCY sent, torque off per the fault reaction)."""
+        with self._lock:
+            t = self._time(t)
+            self.drive.raise_fault(code, info)
+            if self._nmt is not None:
+                self._step(t, sync=False)
+            events = self._take_events()
+        self._deliver(events)
+
+    @property
+    def nmt_state(self) -> int | None:
+        """NMT state as the heartbeat byte (wire.NMT_*), None before start()."""
+        with self._lock:
+            return self._nmt
+
+    @property
+    def outputs(self) -> DriveOutputs:
+        """The drive model's outputs of its last step."""
+        with self._lock:
+            return self.drive.outputs
+
+    @property
+    def torque_nm(self) -> float:
+        with self._lock:
+            return self.drive.outputs.torque_nm
+
+    def counters_snapshot(self) -> wire.FrameCounters:
+        with self._lock:
+            return replace(self.counters)
+
+    def close(self) -> None:
+        """Stop the Notifier if this node started one. The bus stays the caller's."""
+        if self._notifier is not None:
+            self._notifier.stop()
+            self._notifier = None
+
+    # --- frame handling ------------------------------------------------------------------------
+
+    def _time(self, t: float | None) -> float:
+        if t is not None:
+            self._now = t
+            return t
+        if self._clock is not None:
+            return self._clock()
+        return self._now
+
+    def _handle(self, msg: can.Message, t: float) -> bool:
+        c = self.counters
+        c.received += 1
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            c.ignored += 1
+            return False
+        if msg.is_extended_id:  # CANopen CC here is 11-bit only
+            c.unknown_id += 1
+            return False
+        cob_id = msg.arbitration_id
+        data = bytes(msg.data)
+        self._refresh_pdo_config()
+        rx = self._rx.get(cob_id)
+        if rx is None:
+            if wire.describe_cob_id(cob_id) is None:
+                c.unknown_id += 1
+            else:
+                c.foreign += 1
+            return False
+        if len(data) not in rx.dlcs:
+            c.bad_dlc += 1
+            log.debug("drive %d: rejected 0x%03X with %d bytes", self.node_id, cob_id, len(data))
+            return False
+        if self._nmt is None:
+            c.ignored += 1
+            return False
+        try:
+            outcome = rx.handler(cob_id, data, t)
+        except Exception:  # a handler bug must not stop the bus
+            log.exception("drive %d: error handling 0x%03X", self.node_id, cob_id)
+            c.errors += 1
+            return False
+        if outcome == "handled":
+            c.handled += 1
+            return True
+        if outcome == "foreign":
+            c.foreign += 1
+        else:
+            c.ignored += 1
+        return False
+
+    def _on_nmt(self, cob_id: int, data: bytes, t: float) -> str:
+        command, target = data[0], data[1]
+        if target not in (0, self.node_id):
+            return "foreign"
+        if command == wire.NMT_START:
+            if self._nmt != wire.NMT_OPERATIONAL:
+                self._refresh_pdo_config(force=True)
+                self._last_rpdo_t = None  # deadline monitoring restarts with the next RPDO
+                self._sync_count = 0
+                self._tpdo_last.clear()
+                self._nmt = wire.NMT_OPERATIONAL
+        elif command == wire.NMT_STOP:
+            self._abort_connection_if_powered(t)
+            self._nmt = wire.NMT_STOPPED
+        elif command == wire.NMT_ENTER_PRE_OPERATIONAL:
+            self._nmt = wire.NMT_PRE_OPERATIONAL
+        elif command == wire.NMT_RESET_NODE:
+            self._reset(t, application=True)
+        elif command == wire.NMT_RESET_COMMUNICATION:
+            self._abort_connection_if_powered(t)
+            self._reset(t, application=False)
+        else:
+            return "ignored"
+        return "handled"
+
+    def _on_sync(self, cob_id: int, data: bytes, t: float) -> str:
+        if self._nmt == wire.NMT_STOPPED:
+            return "ignored"
+        if self._rpdo_sync:
+            self._applied = replace(self._received)  # synchronous RPDO: actuate on SYNC
+        out = self._step(t, sync=True)
+        if self._nmt == wire.NMT_OPERATIONAL:
+            self._sync_count += 1
+            self._transmit_tpdos(out)
+        return "handled"
+
+    def _on_sdo(self, cob_id: int, data: bytes, t: float) -> str:
+        if self._nmt == wire.NMT_STOPPED:
+            return "ignored"
+        self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO server answers
+        return "handled"
+
+    def _on_rpdo_frame(self, cob_id: int, data: bytes, t: float) -> str:
+        if self._nmt != wire.NMT_OPERATIONAL:
+            return "ignored"
+        self.network.notify(cob_id, bytearray(data), t)  # -> PdoMap.on_message -> _on_rpdo
+        return "handled"
+
+    def _on_rpdo(self, pdo_map: canopen.pdo.PdoMap) -> None:
+        for var in pdo_map.map:
+            if var.index == wire.OD_CONTROLWORD:
+                self._received.controlword = var.raw
+            elif var.index == wire.OD_TARGET_TORQUE:
+                self._received.target_torque = var.raw
+            elif var.index == wire.OD_MODES_OF_OPERATION and var.raw in _SUPPORTED_MODES:
+                self._mode = var.raw
+            elif var.index == wire.OD_MAX_TORQUE:
+                self.drive.params.max_torque_permille = var.raw
+        self._last_rpdo_t = pdo_map.timestamp
+        if not self._rpdo_sync:  # event-driven RPDO: actuate at once
+            self._applied = replace(self._received)
+            self._step(pdo_map.timestamp, sync=False)
+
+    def _on_heartbeat(self, cob_id: int, data: bytes, t: float) -> str:
+        self._last_hb_t = t  # heartbeat consumption, active from the first heartbeat
+        return "handled"
+
+    # --- drive model ---------------------------------------------------------------------------
+
+    def _step(self, t: float, sync: bool) -> DriveOutputs:
+        out = self.drive.step(
+            t,
+            DriveInputs(
+                controlword=self._applied.controlword,
+                target_torque=self._applied.target_torque,
+                modes_of_operation=self._mode,
+                velocity=self._velocity,
+                last_rpdo_t=self._last_rpdo_t,
+                last_heartbeat_t=self._last_hb_t,
+            ),
+        )
+        if out.emcy and self._nmt in (wire.NMT_PRE_OPERATIONAL, wire.NMT_OPERATIONAL):
+            for e in out.emcy:  # no EMCY in STOPPED (CiA 301)
+                self.node.emcy.send(e.code, e.register, e.data)
+        if sync or out.torque_nm != self._last_delivered:
+            self._events.append((t, out.torque_nm))
+            self._last_delivered = out.torque_nm
+        return out
+
+    def _abort_connection_if_powered(self, t: float) -> None:
+        if self.drive.state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE):
+            self.drive.abort_connection(wire.EMCY_COMMUNICATION)
+            self._step(t, sync=False)
+
+    def _transmit_tpdos(self, out: DriveOutputs) -> None:
+        values = {
+            wire.OD_STATUSWORD: out.statusword,
+            wire.OD_POSITION_ACTUAL: self._position,
+            wire.OD_VELOCITY_ACTUAL: self._velocity,
+            wire.OD_TORQUE_ACTUAL: out.torque,
+            wire.OD_TORQUE_DEMAND: out.torque,
+            wire.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
+            wire.OD_ERROR_CODE: out.error_code,
+            wire.OD_ERROR_REGISTER: out.error_register,
+        }
+        for number, pdo_map in self.node.tpdo.map.items():
+            tt = pdo_map.trans_type
+            if not pdo_map.enabled or not pdo_map.cob_id or tt is None or tt > 240:
+                continue
+            if tt >= 1 and self._sync_count % tt:
+                continue
+            for var in pdo_map.map:
+                if var.index in values:
+                    var.raw = values[var.index]
+            data = bytes(pdo_map.data)
+            if tt == 0 and self._tpdo_last.get(number) == data:
+                continue  # acyclic synchronous: only when changed
+            self._tpdo_last[number] = data
+            pdo_map.transmit()
+
+    # --- NMT state and configuration -----------------------------------------------------------
+
+    def _boot(self, t: float) -> None:
+        self.network.send_message(wire.heartbeat_id(self.node_id), bytes((wire.NMT_BOOTUP,)))
+        self._nmt = wire.NMT_PRE_OPERATIONAL
+        self._next_hb_t = t + self._hb_period_s
+
+    def _reset(self, t: float, application: bool) -> None:
+        if application:
+            self.node.data_store.clear()  # every object back to its EDS default
+            self.drive.reset()
+            self._received = _Command()
+            self._applied = _Command()
+        else:
+            for index in [i for i in self.node.data_store if 0x1000 <= i <= 0x1FFF]:
+                del self.node.data_store[index]
+        self._last_rpdo_t = None
+        self._last_hb_t = None
+        self._sync_count = 0
+        self._tpdo_last.clear()
+        self._load_od_settings()
+        self._refresh_pdo_config(force=True)
+        self._boot(t)
+        self._step(t, sync=False)
+
+    def _od_value(self, index: int, subindex: int = 0):
+        obj = self.node.object_dictionary[index]
+        if not isinstance(obj, canopen.objectdictionary.ODVariable):
+            obj = obj[subindex]
+        return obj.decode_raw(self.node.get_data(index, subindex))
+
+    def _load_od_settings(self) -> None:
+        """Object dictionary -> drive parameters, heartbeat and mode (the OD is authoritative)."""
+        p = self.drive.params
+        p.rated_torque_mnm = self._od_value(wire.OD_RATED_TORQUE)
+        p.max_torque_permille = self._od_value(wire.OD_MAX_TORQUE)
+        p.quick_stop_option = self._od_value(wire.OD_QUICK_STOP_OPTION)
+        p.fault_reaction_option = self._od_value(wire.OD_FAULT_REACTION_OPTION)
+        p.abort_connection_option = self._od_value(wire.OD_ABORT_CONNECTION)
+        increments = self._od_value(wire.OD_ENCODER_RESOLUTION, 1)
+        revolutions = self._od_value(wire.OD_ENCODER_RESOLUTION, 2)
+        p.counts_per_rev = max(1, increments // max(1, revolutions))
+        p.rpdo_timeout_s = self._od_value(wire.OD_RPDO1_COMM, 5) / 1000.0
+        self._set_consumer(self._od_value(wire.OD_CONSUMER_HEARTBEAT, 1))
+        self._hb_period_s = self._od_value(wire.OD_PRODUCER_HEARTBEAT) / 1000.0
+        mode = self._od_value(wire.OD_MODES_OF_OPERATION)
+        self._mode = mode if mode in _SUPPORTED_MODES else wire.MODE_CST
+        p.validate()
+
+    def _set_consumer(self, entry: int) -> None:
+        node_id, time_ms = wire.split_consumer_heartbeat_entry(entry)
+        valid = 1 <= node_id <= 127 and time_ms > 0
+        self._monitored_id = node_id if valid else 0
+        self.drive.params.heartbeat_consumer_s = time_ms / 1000.0 if valid else 0.0
+        self._last_hb_t = None
+
+    def _refresh_pdo_config(self, force: bool = False) -> None:
+        if force or self._pdo_dirty:
+            self._load_pdo_config()
+
+    def _load_pdo_config(self) -> None:
+        """(Re)read the PDO maps from the local object dictionary and rebuild the rx table."""
+        self._pdo_dirty = False
+        self.node.rpdo.read()
+        self.node.tpdo.read()
+        sync_id = self._od_value(0x1005) & 0x7FF
+        rx = {
+            wire.NMT_ID: _Rx((wire.NMT_DLC,), self._on_nmt),
+            sync_id: _Rx((0, 1), self._on_sync),
+            wire.sdo_rx_id(self.node_id): _Rx((wire.SDO_DLC,), self._on_sdo),
+        }
+        self._rpdo_sync = True
+        for pdo_map in self.node.rpdo.map.values():
+            if pdo_map.enabled and pdo_map.cob_id:
+                rx[pdo_map.cob_id] = _Rx((math.ceil(pdo_map.length / 8),), self._on_rpdo_frame)
+                if self._on_rpdo not in pdo_map.callbacks:
+                    pdo_map.add_callback(self._on_rpdo)
+                if pdo_map.trans_type is not None and pdo_map.trans_type >= 254:
+                    self._rpdo_sync = False
+        if self._monitored_id:
+            rx[wire.heartbeat_id(self._monitored_id)] = _Rx(
+                (wire.HEARTBEAT_DLC,), self._on_heartbeat
+            )
+        self._rx = rx
+
+    # --- object dictionary callbacks (run inside canopen's SDO server, under the lock) -------
+
+    def _on_od_read(self, index: int, subindex: int, od) -> int | None:
+        out = self.drive.outputs
+        if subindex == 0:
+            live = {
+                wire.OD_STATUSWORD: out.statusword,
+                wire.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
+                wire.OD_POSITION_ACTUAL: self._position,
+                wire.OD_VELOCITY_ACTUAL: self._velocity,
+                wire.OD_TORQUE_ACTUAL: out.torque,
+                wire.OD_TORQUE_DEMAND: out.torque,
+                wire.OD_ERROR_CODE: out.error_code,
+                wire.OD_ERROR_REGISTER: out.error_register,
+                wire.OD_CONTROLWORD: self._applied.controlword,
+                wire.OD_TARGET_TORQUE: self._applied.target_torque,
+            }
+            if index in live:
+                return live[index]
+        if index == wire.OD_PREDEFINED_ERROR_FIELD:
+            history = self.drive.error_history
+            if subindex == 0:
+                return len(history)
+            return history[subindex - 1] if subindex <= len(history) else 0
+        return None
+
+    def _on_od_write(self, index: int, subindex: int, od, data: bytes) -> None:
+        value = od.decode_raw(data)
+        p = self.drive.params
+        if index == wire.OD_PRODUCER_HEARTBEAT:
+            self._hb_period_s = value / 1000.0
+            self._next_hb_t = self._now + self._hb_period_s
+        elif index == wire.OD_CONSUMER_HEARTBEAT and subindex == 1:
+            self._set_consumer(value)
+            self._pdo_dirty = True  # the rx table follows the monitored node
+        elif index == wire.OD_PREDEFINED_ERROR_FIELD:
+            if subindex != 0 or value != 0:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            self.drive.error_history.clear()
+        elif index == wire.OD_CONTROLWORD:
+            self._received.controlword = self._applied.controlword = value
+            self._step(self._now, sync=False)  # an SDO write acts at once
+        elif index == wire.OD_TARGET_TORQUE:
+            self._received.target_torque = self._applied.target_torque = value
+        elif index == wire.OD_MODES_OF_OPERATION:
+            if value not in _SUPPORTED_MODES:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            self._mode = value
+        elif index == wire.OD_MAX_TORQUE:
+            p.max_torque_permille = value
+        elif index == wire.OD_RATED_TORQUE:
+            if value <= 0:
+                raise SdoAbortedError(_ABORT_VALUE_TOO_LOW)
+            p.rated_torque_mnm = value
+        elif index in (
+            wire.OD_QUICK_STOP_OPTION,
+            wire.OD_FAULT_REACTION_OPTION,
+            wire.OD_ABORT_CONNECTION,
+        ):
+            name, top = {
+                wire.OD_QUICK_STOP_OPTION: ("quick_stop_option", 8),
+                wire.OD_FAULT_REACTION_OPTION: ("fault_reaction_option", 4),
+                wire.OD_ABORT_CONNECTION: ("abort_connection_option", 3),
+            }[index]
+            if not 0 <= value <= top:
+                raise SdoAbortedError(_ABORT_VALUE_RANGE)
+            setattr(p, name, value)
+        elif index == wire.OD_RPDO1_COMM and subindex == 5:
+            p.rpdo_timeout_s = value / 1000.0
+        if 0x1400 <= index <= 0x1BFF or index == 0x1005:
+            self._pdo_dirty = True
+
+    # --- callbacks -----------------------------------------------------------------------------
+
+    def _take_events(self) -> list[tuple[float, float]]:
+        events, self._events = self._events, []
+        return events
+
+    def _deliver(self, events: list[tuple[float, float]]) -> None:
+        if self._on_torque is None:
+            return
+        for t, torque_nm in events:
+            self._on_torque(t, torque_nm)

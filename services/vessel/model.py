@@ -1,0 +1,178 @@
+"""Vessel motion in a JONSWAP sea: plain code, a seeded function of time.
+
+Waves travel along the vessel's longitudinal axis (head seas, zero speed).
+Heave and pitch come from the closed-form RAOs of Jensen, Mansour and Olsen
+(2004); roll from a damped second-order RAO driven by a small off-axis
+component of the same sea. Every DOF is a sum of harmonics, so pose, twist
+and acceleration are exact derivatives of one another.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from isp_hil.quaternion import cross
+from services.vessel.motion import BaseMotion
+
+G = 9.81
+
+
+@dataclass
+class SeaConfig:
+    hs_m: float = 3.0
+    tp_s: float = 10.0
+    gamma: float = 3.3
+    sigma_a: float = 0.07
+    sigma_b: float = 0.09
+    harmonics: int = 200
+    w_min: float = 0.2  # rad/s
+    w_max: float = 2.5
+
+
+@dataclass
+class HullConfig:
+    length_m: float = 80.0
+    beam_m: float = 14.0
+    draft_m: float = 5.0
+    block_coefficient: float = 0.65
+    roll_period_s: float = 9.0
+    roll_damping: float = 0.1
+    roll_excitation: float = (
+        0.257  # off-axis share of the wave slope driving roll (~3.5 deg significant)
+    )
+
+
+@dataclass
+class VesselConfig:
+    sea: SeaConfig = field(default_factory=SeaConfig)
+    hull: HullConfig = field(default_factory=HullConfig)
+    mount_m: list[float] = field(
+        default_factory=lambda: [0.0, 0.0, 10.0]
+    )  # ISP base in vessel frame
+    enabled: bool = True
+
+    def validate(self) -> None:
+        s, h = self.sea, self.hull
+        positive = {
+            "sea.hs_m": s.hs_m,
+            "sea.tp_s": s.tp_s,
+            "sea.gamma": s.gamma,
+            "sea.sigma_a": s.sigma_a,
+            "sea.sigma_b": s.sigma_b,
+            "sea.w_min": s.w_min,
+            "hull.length_m": h.length_m,
+            "hull.beam_m": h.beam_m,
+            "hull.draft_m": h.draft_m,
+            "hull.block_coefficient": h.block_coefficient,
+            "hull.roll_period_s": h.roll_period_s,
+            "hull.roll_damping": h.roll_damping,
+        }
+        for name, value in positive.items():
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"vessel.{name} must be a finite value > 0, got {value}")
+        if not (s.harmonics >= 1 and s.w_max > s.w_min):
+            raise ValueError("vessel.sea needs harmonics >= 1 and w_max > w_min")
+        if len(self.mount_m) != 3 or not np.all(np.isfinite(self.mount_m)):
+            raise ValueError(f"vessel.mount_m must be 3 finite numbers, got {self.mount_m}")
+
+
+def jonswap(w: np.ndarray, hs: float, tp: float, gamma: float, sa: float, sb: float) -> np.ndarray:
+    """JONSWAP spectral density S(w), m^2 s/rad, scaled so that 4 sqrt(m0) = hs."""
+    wp = 2 * np.pi / tp
+    sigma = np.where(w <= wp, sa, sb)
+    shape = (
+        w**-5.0
+        * np.exp(-1.25 * (wp / w) ** 4)
+        * gamma ** np.exp(-((w - wp) ** 2) / (2 * sigma**2 * wp**2))
+    )
+    grid = np.linspace(0.05, 6.0, 20000)
+    sig_g = np.where(grid <= wp, sa, sb)
+    ref = (
+        grid**-5.0
+        * np.exp(-1.25 * (wp / grid) ** 4)
+        * gamma ** np.exp(-((grid - wp) ** 2) / (2 * sig_g**2 * wp**2))
+    )
+    m0 = np.trapezoid(ref, grid)
+    return shape * (hs / 4.0) ** 2 / m0
+
+
+def heave_pitch_rao(w: np.ndarray, hull: HullConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Jensen, Mansour and Olsen (2004), head seas, zero speed: heave per metre of
+    wave amplitude and pitch in rad per metre of wave amplitude."""
+    L, T = hull.length_m, hull.draft_m
+    B = hull.block_coefficient * hull.beam_m
+    k = w**2 / G
+    kappa = np.exp(-k * T)
+    A = 2 * np.sin(0.5 * k * B) * np.exp(-k * T)
+    f = np.sqrt((1 - k * T) ** 2 + (A**2 / (k * B)) ** 2)
+    x = 0.5 * k * L
+    F = kappa * f * np.sin(x) / x
+    Gp = kappa * f * 24.0 / ((k * L) ** 2 * L) * (np.sin(x) - x * np.cos(x))
+    eta = 1.0 / np.sqrt((1 - 2 * k * T) ** 2 + (A**2 / (k * B)) ** 2)
+    return eta * F, eta * Gp
+
+
+class VesselModel:
+    """6-DOF vessel motion; ``evaluate(t)`` gives the ISP base motion at time t."""
+
+    def __init__(self, config: VesselConfig, rng: np.random.Generator):
+        config.validate()
+        self.config = config
+        s, h = config.sea, config.hull
+        edges = np.linspace(s.w_min, s.w_max, s.harmonics + 1)
+        self.w = rng.uniform(edges[:-1], edges[1:])
+        self.phase = rng.uniform(0, 2 * np.pi, s.harmonics)
+        self.amplitude = np.sqrt(
+            2 * jonswap(self.w, s.hs_m, s.tp_s, s.gamma, s.sigma_a, s.sigma_b) * np.diff(edges)
+        )
+        if not config.enabled:
+            self.amplitude[:] = 0.0
+        heave, pitch = heave_pitch_rao(self.w, h)
+        k = self.w**2 / G
+        wn = 2 * np.pi / h.roll_period_s
+        r = self.w / wn
+        roll_h = 1.0 / (1 - r**2 + 2j * h.roll_damping * r)
+        roll = h.roll_excitation * k * roll_h
+        # Complex amplitude per DOF: x(t) = Re(c exp(i (w t + phase))).
+        # Heave in phase with the wave, pitch a quarter period behind it (head seas).
+        self._c = np.stack([roll, -1j * pitch, heave + 0j]) * self.amplitude
+        self.mount = np.asarray(config.mount_m, dtype=float)
+
+    def significant_amplitudes(self) -> np.ndarray:
+        """2 sqrt(m0) of roll (rad), pitch (rad) and heave (m) of this realisation."""
+        return 2 * np.sqrt(0.5 * np.sum(np.abs(self._c) ** 2, axis=1))
+
+    def dof(self, t: np.ndarray | float) -> np.ndarray:
+        """[value, rate, acceleration] x [roll, pitch, heave] at times t: shape (3, 3, n)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        e = np.exp(1j * (np.outer(t, self.w) + self.phase))  # (n, harmonics)
+        x = (e @ self._c.T).T  # (3, n)
+        dx = (e @ (1j * self.w * self._c).T).T
+        ddx = (e @ (-(self.w**2) * self._c).T).T
+        return np.stack([x.real, dx.real, ddx.real])
+
+    def evaluate(self, t: float) -> BaseMotion:
+        return motion_from_dof(t, self.dof(t)[:, :, 0], self.mount)
+
+    def evaluate_many(self, times: np.ndarray) -> list[BaseMotion]:
+        """Many times at once: the harmonic sums vectorised, for chunked publishing."""
+        d = self.dof(times).transpose(2, 0, 1).tolist()
+        return [motion_from_dof(float(t), d[i], self.mount) for i, t in enumerate(times)]
+
+
+def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
+    """Base motion at the ISP mount from [value, rate, accel] x [roll, pitch, heave]."""
+    (phi, th, z), (dphi, dth, dz), (ddphi, ddth, ddz) = d
+    cp, sp, ct, st = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+    # R = Ry(pitch) Rx(roll), yaw zero in head seas.
+    R = np.array([[ct, st * sp, st * cp], [0.0, cp, -sp], [-st, ct * sp, ct * cp]])
+    w = np.array([dphi, cp * dth, -sp * dth])
+    dw = np.array([ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth])
+    wr = cross(w, mount)
+    p = np.array([0.0, 0.0, z]) + R @ mount
+    v = np.array([0.0, 0.0, dz]) + R @ wr
+    a = np.array([0.0, 0.0, ddz]) + R @ (cross(dw, mount) + cross(w, wr))
+    return BaseMotion(t, R, p, v, a, w, dw)
