@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import struct
 import threading
 from collections import deque
@@ -170,7 +171,7 @@ class CanopenMaster:
         bus: can.BusABC,
         node_ids: Iterable[int] = wire.DRIVE_NODE_IDS,
         *,
-        eds: str | object = wire.EDS_PATH,
+        eds: str | os.PathLike[str] = wire.EDS_PATH,
         node_id: int = wire.MASTER_NODE_ID,
         heartbeat_period_s: float = wire.PRODUCER_HEARTBEAT_MS / 1000.0,
         notifier: bool = False,
@@ -268,8 +269,8 @@ class CanopenMaster:
             if var.index == wire.OD_STATUSWORD:
                 st.statusword = var.raw
                 st.state = wire.state_from_statusword(st.statusword)
-                if st.state != S.FAULT:
-                    st.fault_reset = False
+                if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+                    st.fault_reset = False  # done (or never needed)
             elif var.index == wire.OD_POSITION_ACTUAL:
                 st.position_counts = var.raw
                 st.position_rad = wire.counts_to_rad(st.position_counts, self.counts_per_rev)

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -109,7 +110,7 @@ class DriveNode:
         node_id: int,
         drive: CiA402Drive,
         *,
-        eds: str | object = wire.EDS_PATH,
+        eds: str | os.PathLike[str] = wire.EDS_PATH,
         notifier: bool = False,
         on_torque: TorqueCallback | None = None,
         clock: Callable[[], float] | None = None,
