@@ -152,7 +152,7 @@ SUPPORTED_DRIVE_MODES = 1 << 9  # 0x6502 bit 9: cst
 RATED_TORQUE_MNM = 6100  # 0x6076, mN m
 RATED_TORQUE_NM = RATED_TORQUE_MNM / 1000.0
 MAX_TORQUE_PERMILLE = 2000  # 0x6072: 2000 per mille = 12.2 N m
-COUNTS_PER_REV = 2**18  # 0x608F: increments per revolution (direct drive: of the joint)
+COUNTS_PER_REV = 2**22  # 0x608F: increments per revolution (direct drive: of the joint)
 SYNC_PERIOD_US = 1000  # 0x1006
 PRODUCER_HEARTBEAT_MS = 100  # 0x1017
 CONSUMER_HEARTBEAT_MS = 250  # 0x1016 sub1: time of the master's heartbeat monitoring

@@ -146,7 +146,7 @@ def test_dbc_scaling_matches_the_conversions(dbc):
     assert rpdo.get_signal_by_name("TargetTorque").scale == pytest.approx(wire.TORQUE_FACTOR_NM)
     assert math.isclose(wire.TORQUE_FACTOR_NM, 0.0061)
     assert tpdo1.get_signal_by_name("PositionActual").scale == pytest.approx(
-        2 * math.pi / 262144, rel=1e-15
+        2 * math.pi / 4194304, rel=1e-15
     )
     assert tpdo2.get_signal_by_name("VelocityActual").scale == pytest.approx(
         wire.VELOCITY_FACTOR_RAD_S, rel=1e-15
@@ -234,9 +234,9 @@ def test_torque_conversion_agrees_with_numpy_rint():
 
 
 def test_position_and_velocity_conversions():
-    assert wire.rad_to_counts(2 * math.pi) == 262144
-    assert wire.rad_to_counts(-math.pi / 2) == -65536
-    assert wire.counts_to_rad(131072) == pytest.approx(math.pi)
+    assert wire.rad_to_counts(2 * math.pi) == 4194304
+    assert wire.rad_to_counts(-math.pi / 2) == -(2**20)
+    assert wire.counts_to_rad(2**21) == pytest.approx(math.pi)
     for counts in (-123456, -1, 0, 1, 7, 262143):
         assert wire.rad_to_counts(wire.counts_to_rad(counts)) == counts
         assert wire.rad_s_to_counts_s(wire.counts_s_to_rad_s(counts)) == counts

@@ -64,6 +64,14 @@ class ControllerConfig:
             )
         if not (np.isfinite(self.rate_hz) and 10 <= self.rate_hz <= 20000):
             raise ValueError(f"controller.rate_hz must be within 10..20000, got {self.rate_hz}")
+        if not (np.isfinite(self.parametric_error_pct) and self.parametric_error_pct > -100):
+            raise ValueError(
+                f"controller.parametric_error_pct must be > -100, got {self.parametric_error_pct}"
+            )
+        if not (np.isfinite(self.misalignment_deg) and abs(self.misalignment_deg) < 45):
+            raise ValueError(
+                f"controller.misalignment_deg must be within +/-45, got {self.misalignment_deg}"
+            )
         if not (np.isfinite(self.torque_limit_nm) and self.torque_limit_nm > 0):
             raise ValueError(f"controller.torque_limit_nm must be > 0, got {self.torque_limit_nm}")
         if not (np.isfinite(self.attitude_filter_tau_s) and self.attitude_filter_tau_s >= 0):

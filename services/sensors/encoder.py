@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-COUNTS_PER_REV = 2**18
+from bus_schemas.canopen import COUNTS_PER_REV
 
 
 @dataclass

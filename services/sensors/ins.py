@@ -32,7 +32,9 @@ class InsSample:
 class InsConfig:
     rate_hz: float = 200.0
     attitude_noise_deg: float = 0.01  # 1 sigma per axis
-    gyro_noise_dps: float = 0.01  # 1 sigma
+    # 1 sigma per sample at 200 Hz: a FOG-grade marine INS (ARW ~0.004 deg/sqrt(h));
+    # the 0.01 of a MEMS unit raises the sliding accuracy from ~4e-4 to ~1e-3.
+    gyro_noise_dps: float = 0.001
     gyro_bias_dph: float = 0.1  # magnitude of the constant bias per axis
     accel_noise: float = 0.01  # m/s^2, 1 sigma
     position_noise: float = 0.002  # m, 1 sigma

@@ -1,0 +1,336 @@
+"""A CAN channel carried over Zenoh, as the python-can interface ``zenoh``.
+
+::
+
+    bus = can.Bus(interface="zenoh", channel="can0")   # ISP_HIL_ZENOH or tcp/127.0.0.1:7447
+    bus.send(can.Message(arbitration_id=0x601, is_extended_id=False, data=b"\\x40\\x00\\x10\\x00"))
+    msg = bus.recv(1.0)
+
+    python -m can.logger -i zenoh -c can0 -f out.asc
+    python -m can.viewer -i zenoh -c can0
+    python -m can.player -i zenoh -c can0 file.asc
+
+Every bus on a channel publishes its frames on ``bus_schemas.keys.can_frames(channel)``
+(layout: ``bus_schemas.can_frame``) and receives the frames of every other bus on
+that channel, in the order each sender sent them. Like python-can's ``virtual``
+bus and SocketCAN, a bus does not receive its own frames unless
+``receive_own_messages=True``: each bus stamps its frames with a random
+non-zero sender id, so this works even for buses that share one Zenoh session.
+
+Keyword arguments (besides python-can's ``channel``, ``can_filters``,
+``receive_own_messages``):
+
+- ``session``: an open Zenoh session to share (left open at shutdown);
+  otherwise the bus opens its own with ``zenoh_session.open_session``.
+- ``connect``: endpoint list or comma-separated string (default
+  ``ISP_HIL_ZENOH``, else ``tcp/127.0.0.1:7447``); ``mode``: ``client``
+  (default ``ISP_HIL_ZENOH_MODE``), ``peer`` or ``router``; ``listen``.
+- ``preserve_timestamps``: send ``msg.timestamp`` instead of the time of
+  ``send`` (for bridges and replays); received frames carry the sender's timestamp.
+- ``fd``: CAN FD channel; a classic bus refuses to send FD frames and drops
+  received ones (counted in ``rejected_frames``).
+- ``rx_queue_size``: frames held for ``recv`` before new ones are dropped and
+  counted in ``overrun_frames`` (0: unbounded).
+
+Other arguments python-can's tools pass (``bitrate``, ``data_bitrate``,
+``timing``, ``single_handle``...) mean nothing here and are ignored.
+Payloads on the key that are not valid frames are counted in
+``rejected_frames`` and logged (rate-limited), never raised to the user.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import secrets
+import threading
+import time
+import weakref
+from typing import Any
+
+import can
+import zenoh
+from can import BusState, CanProtocol
+
+from bus_schemas import can_frame, keys
+from isp_hil.transport.zenoh_session import (
+    EndpointsLike,
+    ZenohSessionError,
+    default_connect,
+    default_mode,
+    open_session,
+    parse_endpoints,
+)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHANNEL = "can0"
+DEFAULT_RX_QUEUE_SIZE = 65536
+#: Arguments python-can's tools and config files may pass that have no meaning on Zenoh.
+IGNORED_KWARGS = ("bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial")
+_FORBIDDEN_IN_CHANNEL = set("/*$?#") | {" ", "\t", "\n"}
+_CLOSED = object()
+
+
+class _RateLimitedLog:
+    """Logs at most one message per ``interval`` seconds, counting the others."""
+
+    def __init__(self, logger: logging.Logger, interval: float = 5.0) -> None:
+        self._logger = logger
+        self._interval = interval
+        self._last = -float("inf")
+        self._suppressed = 0
+        self._lock = threading.Lock()
+
+    def warning(self, fmt: str, *args: object) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last < self._interval:
+                self._suppressed += 1
+                return
+            suppressed, self._suppressed, self._last = self._suppressed, 0, now
+        if suppressed:
+            fmt += " (%d more since the last report)"
+            args = (*args, suppressed)
+        self._logger.warning(fmt, *args)
+
+
+def channel_name(channel: Any) -> str:
+    """The channel as a Zenoh key chunk (python-can may hand over an int)."""
+    if channel is None:
+        return DEFAULT_CHANNEL
+    if isinstance(channel, bool) or not isinstance(channel, (str, int)):
+        raise ValueError(f"Zenoh CAN channel must be a name such as 'can0', got {channel!r}")
+    name = str(channel).strip()
+    if not name or _FORBIDDEN_IN_CHANNEL & set(name):
+        raise ValueError(
+            f"bad Zenoh CAN channel {channel!r}: a non-empty name without '/', '*', '$', '?', "
+            "'#' or spaces"
+        )
+    return name
+
+
+class ZenohCanBus(can.BusABC):
+    """python-can bus on a CAN channel carried over Zenoh (interface name ``zenoh``)."""
+
+    def __init__(
+        self,
+        channel: Any = None,
+        can_filters: can.typechecking.CanFilters | None = None,
+        receive_own_messages: bool = False,
+        *,
+        session: zenoh.Session | None = None,
+        connect: EndpointsLike = None,
+        mode: str | None = None,
+        listen: EndpointsLike = None,
+        preserve_timestamps: bool = False,
+        fd: bool = False,
+        rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
+        **kwargs: Any,
+    ) -> None:
+        self._channel = channel_name(channel)
+        self._key = keys.can_frames(self._channel)
+        self.receive_own_messages = bool(receive_own_messages)
+        self._preserve_timestamps = bool(preserve_timestamps)
+        self._fd = bool(fd)
+        self._can_protocol = CanProtocol.CAN_FD if self._fd else CanProtocol.CAN_20
+        self._rx_limit = max(0, int(rx_queue_size))
+        self._sender = secrets.randbits(64) | 1  # never 0 (anonymous)
+        self._queue: queue.Queue[Any] = queue.Queue()
+        self._counter_lock = threading.Lock()
+        self._bad_log = _RateLimitedLog(log)
+        self._overrun_log = _RateLimitedLog(log)
+        self._state = BusState.ACTIVE
+        self._closed = False
+        self._probe: zenoh.Publisher | None = None
+        self.sent_frames = 0
+        self.received_frames = 0
+        self.rejected_frames = 0
+        self.overrun_frames = 0
+
+        ignored = sorted(k for k, v in kwargs.items() if v is not None and k in IGNORED_KWARGS)
+        unknown = sorted(k for k in kwargs if k not in IGNORED_KWARGS)
+        if ignored:
+            log.debug("zenoh CAN bus ignores %s", ", ".join(ignored))
+        if unknown:
+            log.info("zenoh CAN bus: unknown arguments ignored: %s", ", ".join(unknown))
+
+        if session is not None:
+            if connect is not None or mode is not None or listen is not None:
+                raise ValueError("give either session or connect/mode/listen, not both")
+            self._session = session
+            self._own_session = False
+            where = "shared session"
+        else:
+            mode = mode if mode is not None else default_mode()
+            endpoints = parse_endpoints(connect) if connect is not None else default_connect()
+            try:
+                self._session = open_session(mode, endpoints, listen)
+            except ZenohSessionError as exc:
+                raise can.CanInitializationError(
+                    f"zenoh CAN channel {self._channel!r}: {exc}"
+                ) from exc
+            self._own_session = True
+            where = f"{mode} -> {','.join(endpoints)}" if endpoints else mode
+        self.channel_info = f"Zenoh CAN channel {self._channel} ({self._key}, {where})"
+
+        ref = weakref.ref(self)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            bus = ref()
+            if bus is not None:
+                bus._on_sample(sample)
+
+        try:
+            self._publisher = self._session.declare_publisher(
+                self._key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._subscriber = self._session.declare_subscriber(self._key, on_sample)
+        except zenoh.ZError as exc:
+            if self._own_session:
+                self._session.close()
+            raise can.CanInitializationError(
+                f"zenoh CAN channel {self._channel!r}: cannot declare on {self._key}: {exc}"
+            ) from exc
+        super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
+
+    # --- python-can interface ---
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put ``msg`` on the channel; ``ValueError`` for a frame no controller would send."""
+        self._check_open()
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError(
+                f"CAN FD frame on the classic channel {self._channel!r} (open it with fd=True)"
+            )
+        timestamp = msg.timestamp if self._preserve_timestamps else time.time()
+        payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
+        try:
+            self._publisher.put(payload)
+        except zenoh.ZError as exc:
+            raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
+        self.sent_frames += 1
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self._check_open()
+        try:
+            msg = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None, False
+        if msg is _CLOSED:
+            self._queue.put(_CLOSED)  # wake any other reader too
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        self.received_frames += 1
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        if self._closed:
+            return
+        self._closed = True
+        for entity in (self._subscriber, self._publisher, self._probe):
+            if entity is not None:
+                # the shared session may be closed already
+                with contextlib.suppress(zenoh.ZError):
+                    entity.undeclare()
+        self._queue.put(_CLOSED)
+        if self._own_session:
+            self._session.close()
+
+    @property
+    def state(self) -> BusState:
+        return self._state
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        # no controller to switch: remembered only, so `can.logger --passive` works
+        self._state = new_state
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        # A Zenoh CAN channel exists as soon as someone uses it; finding the ones
+        # in use would mean opening a session, so only the default is offered.
+        return [{"interface": "zenoh", "channel": DEFAULT_CHANNEL}]
+
+    # --- extras ---
+
+    @property
+    def key(self) -> str:
+        """The Zenoh key of this channel."""
+        return self._key
+
+    @property
+    def sender_id(self) -> int:
+        """The sender id this bus stamps on its frames."""
+        return self._sender
+
+    def wait_for_receivers(self, timeout: float = 5.0) -> bool:
+        """Wait until a subscriber in another Zenoh session matches this channel's key.
+
+        True when one does (a bus, a logger, a recorder on ``isp/v1/**``...),
+        False after ``timeout`` s. Buses sharing this bus's session do not count.
+        """
+        self._check_open()
+        if self._probe is None:
+            self._probe = self._session.declare_publisher(
+                self._key, allowed_destination=zenoh.Locality.REMOTE
+            )
+        deadline = time.monotonic() + timeout
+        while not self._probe.matching_status.matching:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
+        return True
+
+    # --- internals ---
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback: decode and enqueue, never raise."""
+        try:
+            if sample.kind != zenoh.SampleKind.PUT or self._closed:
+                return
+            payload = sample.payload.to_bytes()
+            if not self.receive_own_messages and can_frame.peek_sender(payload) == self._sender:
+                return
+            try:
+                msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
+            except can_frame.CanFrameError as exc:
+                self._reject(str(exc), payload)
+                return
+            if msg.is_fd and not self._fd:
+                self._reject("CAN FD frame on a classic channel (open it with fd=True)", payload)
+                return
+            if sender == self._sender:
+                msg.is_rx = False
+            if self._rx_limit and self._queue.qsize() >= self._rx_limit:
+                with self._counter_lock:
+                    self.overrun_frames += 1
+                self._overrun_log.warning(
+                    "zenoh CAN channel %s: receive queue full (%d frames), frame dropped",
+                    self._channel,
+                    self._rx_limit,
+                )
+                return
+            self._queue.put(msg)
+        except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
+            log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
+
+    def _reject(self, reason: str, payload: bytes) -> None:
+        with self._counter_lock:
+            self.rejected_frames += 1
+            count = self.rejected_frames
+        self._bad_log.warning(
+            "zenoh CAN channel %s: rejected payload (%d so far): %s [%s%s]",
+            self._channel,
+            count,
+            reason,
+            payload[:32].hex(),
+            "..." if len(payload) > 32 else "",
+        )
