@@ -24,8 +24,17 @@ MASS = [18.9, 21.0, 26.5]
 INERTIA = [np.diag([2.42, 0.58, 1.93]), np.diag([1.12, 0.92, 0.88]), np.diag([0.54, 0.93, 0.86])]
 
 
-def level_base(a=np.zeros(3), w=np.zeros(3), dw=np.zeros(3), R=np.eye(3)):
-    return BaseMotion(0.0, R, np.zeros(3), np.zeros(3), a, w, dw)
+def level_base(a=None, w=None, dw=None):
+    zero = np.zeros(3)
+    return BaseMotion(
+        0.0,
+        np.eye(3),
+        zero,
+        zero,
+        zero if a is None else a,
+        zero if w is None else w,
+        zero if dw is None else dw,
+    )
 
 
 def body_poses(q):
@@ -43,7 +52,7 @@ def kinetic_energy(q, dq, eps=1e-6):
     """Sum of the bodies' kinetic energies, velocities by central differences."""
     energy = 0.0
     plus, minus = body_poses(q + eps * dq), body_poses(q - eps * dq)
-    for i, ((Rp, op), (Rm, om), (R, _)) in enumerate(zip(plus, minus, body_poses(q))):
+    for i, ((Rp, op), (Rm, om), (R, _)) in enumerate(zip(plus, minus, body_poses(q), strict=True)):
         v_com = ((op + Rp @ COM[i]) - (om + Rm @ COM[i])) / (2 * eps)
         w = quat.vee(R.T @ (Rp - Rm) / (2 * eps))  # body-frame angular velocity
         energy += 0.5 * MASS[i] * v_com @ v_com + 0.5 * w @ INERTIA[i] @ w
