@@ -12,6 +12,8 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from services.controller.config import ControllerConfig
 from services.plant.model import FrictionConfig
 from services.sensors.encoder import EncoderConfig
@@ -123,6 +125,14 @@ def _convert(hint, value, path):
             raise ScenarioError(f"{path} must be a string, got {value!r}")
         return value
     raise ScenarioError(f"{path}: unsupported type {hint}")  # pragma: no cover
+
+
+def rng_streams(seed: int) -> dict[str, np.random.Generator]:
+    """Independent, named random streams, the same in every process of a run: one
+    model's draws never shift another's, and embedded and distributed runs agree."""
+    names = ("vessel", "ins", "encoder1", "encoder2", "encoder3")
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {n: np.random.default_rng(s) for n, s in zip(names, children, strict=True)}
 
 
 def scenario_from_dict(data: dict) -> Scenario:

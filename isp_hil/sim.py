@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from isp_hil import quaternion as quat
-from isp_hil.scenario import Scenario
+from isp_hil.scenario import Scenario, rng_streams
 from services.controller.controllers import make_controller
 from services.controller.nominal import camera_in_base, camera_kinematics, joints_for_orientation
 from services.controller.reference import reference_at
@@ -27,13 +27,6 @@ from services.vessel.model import VesselModel
 from services.vessel.motion import BaseMotion
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
-
-
-def rng_streams(seed: int) -> dict[str, np.random.Generator]:
-    """Independent, named random streams: one model's draws never shift another's."""
-    names = ("vessel", "ins", "encoder")
-    children = np.random.SeedSequence(seed).spawn(len(names))
-    return {n: np.random.default_rng(s) for n, s in zip(names, children, strict=True)}
 
 
 def quantize_torque(tau: np.ndarray, rated_nm: float, limit_nm: float) -> np.ndarray:
@@ -52,6 +45,12 @@ def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
         q = joints_for_orientation(base.R.T @ ref.R)
     offset = math.radians(scenario.initial.pointing_offset_deg) / math.sqrt(2.0)
     return q + np.array([offset, offset, 0.0])
+
+
+def read_encoders(encoders: list[EncoderModel], q: np.ndarray, dq: np.ndarray):
+    """(q, dq) as the controller converts the drives' counts."""
+    readings = [e.to_joint(e.read(q[i : i + 1], dq[i : i + 1])) for i, e in enumerate(encoders)]
+    return (np.array([r[0][0] for r in readings]), np.array([r[1][0] for r in readings]))
 
 
 class VesselFeed:
@@ -119,7 +118,8 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
     rngs = rng_streams(scenario.seed)
     vessel = VesselFeed(VesselModel(scenario.vessel, rngs["vessel"]), h)
     ins = InsModel(scenario.ins, rngs["ins"])
-    encoder = EncoderModel(scenario.encoder, rngs["encoder"])
+    # One encoder per drive, each with its own stream, as the drive services have.
+    encoders = [EncoderModel(scenario.encoder, rngs[f"encoder{n}"], joints=1) for n in (1, 2, 3)]
     base0 = vessel.at(0, 0)
     plant = Plant(
         initial_joints(scenario, base0),
@@ -159,7 +159,7 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
         sample = ins.sample(base)
         if sample is not None:
             latest_ins = sample
-        q_m, dq_m = encoder.to_joint(encoder.read(state.q, state.dq))
+        q_m, dq_m = read_encoders(encoders, state.q, state.dq)
         out = controller.step(t, q_m, None if observer else dq_m, latest_ins)
         tau_cmd = quantize_torque(out.tau, rated, scenario.plant.torque_limit_nm)
         pending.append(tau_cmd)

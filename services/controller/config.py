@@ -47,9 +47,10 @@ class ControllerConfig:
     parametric_error_pct: float = -50.0
     misalignment_deg: float = 5.0
     torque_limit_nm: float = 12.2
-    #: SYNC periods between a torque command and its application (CiA 402 drives
-    #: apply a synchronous RPDO at the next SYNC).
-    actuation_delay_steps: int = 1
+    #: Control periods between a torque command and its application: 0 for drives
+    #: that actuate the RPDO on reception (transmission type 255, the default here),
+    #: 1 for drives that actuate a synchronous RPDO at the next SYNC.
+    actuation_delay_steps: int = 0
     #: Complementary filter on the INS attitude (0: use the INS attitude as it is).
     attitude_filter_tau_s: float = 1.0
     stc: StcGains = field(default_factory=StcGains)
