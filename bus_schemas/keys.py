@@ -70,3 +70,23 @@ def subject(key: str) -> str:
     if not key.startswith(head):
         raise ValueError(f"not an ISP-HIL v1 key: {key!r}")
     return key[len(head) :]
+
+
+def drive_torque_all() -> str:
+    return f"{ROOT}/drive/*/torque"
+
+
+def health_all() -> str:
+    return f"{ROOT}/health/*"
+
+
+def clock_done_all() -> str:
+    return f"{ROOT}/clock/done/*"
+
+
+def node_of_drive_key(key: str) -> int:
+    """The node id in a drive key: ``isp/v1/drive/2/torque`` -> 2."""
+    parts = subject(key).split("/")
+    if len(parts) != 3 or parts[0] != "drive" or not parts[1].isdigit():
+        raise ValueError(f"not a drive key: {key!r}")
+    return int(parts[1])

@@ -111,6 +111,46 @@ def _save(result, out: Path) -> None:
     )
 
 
+SERVICE_MAINS = {
+    "vessel": "services.vessel.service",
+    "plant": "services.plant.service",
+    "drive": "services.plant.drive_service",
+    "ins": "services.sensors.ins_service",
+    "controller": "services.controller.service",
+}
+
+
+def cmd_summary(args) -> int:
+    from isp_hil.summary import summarize
+
+    try:
+        metrics = summarize(args.run_dir)
+    except FileNotFoundError as exc:
+        print(f"isp-hil summary: incomplete run folder {args.run_dir}: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(format_table({metrics["controller"]: metrics}))
+        extra = {
+            k: metrics.get(k)
+            for k in (
+                "control_on_at_s",
+                "cycles",
+                "deadline_misses",
+                "deadline_miss_rate",
+                "cycle_p50_us",
+                "cycle_p99_us",
+                "sync_to_torque_p50_us",
+                "sync_to_torque_p99_us",
+            )
+            if k in metrics
+        }
+        for key, value in extra.items():
+            print(f"{key:32s} {value}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="isp-hil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -137,10 +177,32 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON only")
     sim.add_argument("--quiet", action="store_true", help="no progress lines")
     sim.set_defaults(func=cmd_sim)
+
+    service = sub.add_parser("service", help="run one service of a distributed run", add_help=False)
+    service.add_argument("name", choices=sorted(SERVICE_MAINS))
+    service.add_argument("rest", nargs=argparse.REMAINDER)
+    service.set_defaults(func=cmd_service)
+    router = sub.add_parser("router", help="a Zenoh router (no zenohd needed)", add_help=False)
+    router.add_argument("rest", nargs=argparse.REMAINDER)
+    router.set_defaults(func=cmd_router)
+    summary = sub.add_parser("summary", help="the metrics of a distributed run folder")
+    summary.add_argument("run_dir")
+    summary.add_argument("--json", action="store_true")
+    summary.set_defaults(func=cmd_summary)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Services and the router parse their own arguments.
+    if argv[:1] == ["router"]:
+        from isp_hil.transport.zenoh_session import router_main
+
+        return router_main(argv[1:])
+    if argv[:1] == ["service"] and len(argv) > 1 and argv[1] in SERVICE_MAINS:
+        import importlib
+
+        return importlib.import_module(SERVICE_MAINS[argv[1]]).main(argv[2:])
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -16,6 +16,11 @@ that channel, in the order each sender sent them. Like python-can's ``virtual``
 bus and SocketCAN, a bus does not receive its own frames unless
 ``receive_own_messages=True``: each bus stamps its frames with a random
 non-zero sender id, so this works even for buses that share one Zenoh session.
+A bus on its own session publishes to other sessions only and hands its own
+frames back itself; a bus on a shared session publishes to every subscriber
+(other buses and recorders in that session too) and drops its own by sender
+id. Frames of one sender arrive in order; there is no global order between
+senders (a bus's own frames come back before earlier frames of others).
 
 Keyword arguments (besides python-can's ``channel``, ``can_filters``,
 ``receive_own_messages``):
@@ -56,6 +61,7 @@ from can import BusState, CanProtocol
 from bus_schemas import can_frame, keys
 from isp_hil.transport.zenoh_session import (
     EndpointsLike,
+    ZenohConfigError,
     ZenohSessionError,
     default_connect,
     default_mode,
@@ -137,7 +143,7 @@ class ZenohCanBus(can.BusABC):
         self._can_protocol = CanProtocol.CAN_FD if self._fd else CanProtocol.CAN_20
         self._rx_limit = max(0, int(rx_queue_size))
         self._sender = secrets.randbits(64) | 1  # never 0 (anonymous)
-        self._queue: queue.Queue[Any] = queue.Queue()
+        self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._counter_lock = threading.Lock()
         self._bad_log = _RateLimitedLog(log)
         self._overrun_log = _RateLimitedLog(log)
@@ -164,9 +170,14 @@ class ZenohCanBus(can.BusABC):
             where = "shared session"
         else:
             mode = mode if mode is not None else default_mode()
-            endpoints = parse_endpoints(connect) if connect is not None else default_connect()
+            if connect is not None:
+                endpoints = parse_endpoints(connect)
+            else:  # a router connects nowhere unless told to
+                endpoints = [] if mode == "router" else default_connect()
             try:
                 self._session = open_session(mode, endpoints, listen)
+            except ZenohConfigError:
+                raise  # a bad argument: ValueError
             except ZenohSessionError as exc:
                 raise can.CanInitializationError(
                     f"zenoh CAN channel {self._channel!r}: {exc}"
@@ -182,11 +193,16 @@ class ZenohCanBus(can.BusABC):
             if bus is not None:
                 bus._on_sample(sample)
 
+        # On its own session nobody else listens locally: publish to remote sessions
+        # only (saves a local delivery per frame, ~20 us) and loop own frames back in
+        # send(). On a shared session, co-located subscribers must see the frames.
+        destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
         try:
             self._publisher = self._session.declare_publisher(
                 self._key,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=destination,
             )
             self._subscriber = self._session.declare_subscriber(self._key, on_sample)
         except zenoh.ZError as exc:
@@ -213,6 +229,8 @@ class ZenohCanBus(can.BusABC):
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
         self.sent_frames += 1
+        if self._own_session and self.receive_own_messages:
+            self._deliver(payload)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
@@ -294,33 +312,35 @@ class ZenohCanBus(can.BusABC):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: decode and enqueue, never raise."""
         try:
-            if sample.kind != zenoh.SampleKind.PUT or self._closed:
-                return
-            payload = sample.payload.to_bytes()
-            if not self.receive_own_messages and can_frame.peek_sender(payload) == self._sender:
-                return
-            try:
-                msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
-            except can_frame.CanFrameError as exc:
-                self._reject(str(exc), payload)
-                return
-            if msg.is_fd and not self._fd:
-                self._reject("CAN FD frame on a classic channel (open it with fd=True)", payload)
-                return
-            if sender == self._sender:
-                msg.is_rx = False
-            if self._rx_limit and self._queue.qsize() >= self._rx_limit:
-                with self._counter_lock:
-                    self.overrun_frames += 1
-                self._overrun_log.warning(
-                    "zenoh CAN channel %s: receive queue full (%d frames), frame dropped",
-                    self._channel,
-                    self._rx_limit,
-                )
-                return
-            self._queue.put(msg)
+            if sample.kind == zenoh.SampleKind.PUT and not self._closed:
+                self._deliver(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
             log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
+
+    def _deliver(self, payload: bytes) -> None:
+        """Decode a payload and put it in the receive queue (or count why not)."""
+        if not self.receive_own_messages and can_frame.peek_sender(payload) == self._sender:
+            return
+        try:
+            msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
+        except can_frame.CanFrameError as exc:
+            self._reject(str(exc), payload)
+            return
+        if msg.is_fd and not self._fd:
+            self._reject("CAN FD frame on a classic channel (open it with fd=True)", payload)
+            return
+        if sender == self._sender:
+            msg.is_rx = False
+        if self._rx_limit and self._queue.qsize() >= self._rx_limit:
+            with self._counter_lock:
+                self.overrun_frames += 1
+            self._overrun_log.warning(
+                "zenoh CAN channel %s: receive queue full (%d frames), frame dropped",
+                self._channel,
+                self._rx_limit,
+            )
+            return
+        self._queue.put(msg)
 
     def _reject(self, reason: str, payload: bytes) -> None:
         with self._counter_lock:

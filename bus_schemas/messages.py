@@ -1,0 +1,342 @@
+"""Payload layouts of the messages between ISP-HIL services (all but CAN frames and
+MAVLink bytes, which have layouts of their own in can_frame and mavlink_ins).
+
+Every payload starts with a one-byte layout version; numbers are little-endian.
+Each message has ``encode``/``decode`` and a JSON form with a JSON schema, which
+the MCAP recorder registers. A payload that does not decode raises
+``MessageError`` naming the message.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+LAYOUT_VERSION = 1
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+def _check_version(name: str, payload: bytes) -> memoryview:
+    view = memoryview(payload)
+    if len(view) < 1 or view[0] != LAYOUT_VERSION:
+        got = view[0] if len(view) else "none"
+        raise MessageError(f"{name}: unknown layout version {got}")
+    return view
+
+
+def _unpack(name: str, fmt: struct.Struct, payload: bytes) -> tuple:
+    view = _check_version(name, payload)
+    if len(view) != fmt.size:
+        raise MessageError(f"{name}: {len(view)} bytes, expected {fmt.size}")
+    values = fmt.unpack(view)
+    if not all(math.isfinite(v) for v in values if isinstance(v, float)):
+        raise MessageError(f"{name}: non-finite value")
+    return values[1:]
+
+
+def _vec(n: int, desc: str) -> dict:
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+        "description": desc,
+    }
+
+
+def _schema(title: str, props: dict) -> dict:
+    return {"title": title, "type": "object", "properties": props, "required": list(props)}
+
+
+# --- lockstep clock --------------------------------------------------------------
+
+_TICK = struct.Struct("<BQd")
+
+
+@dataclass(frozen=True)
+class ClockTick:
+    """The plant is at step k, time t: every service may do its work for step k."""
+
+    step: int
+    t: float
+
+    def encode(self) -> bytes:
+        return _TICK.pack(LAYOUT_VERSION, self.step, self.t)
+
+    @staticmethod
+    def decode(payload: bytes) -> ClockTick:
+        return ClockTick(*_unpack("ClockTick", _TICK, payload))
+
+    def to_json(self) -> dict:
+        return {"step": self.step, "t": self.t}
+
+    SCHEMA = _schema("ClockTick", {"step": {"type": "integer"}, "t": {"type": "number"}})
+
+
+_DONE = struct.Struct("<BQI")
+
+
+@dataclass(frozen=True)
+class StepDone:
+    """A service has sent everything it sends in step k: ``count`` frames or bytes."""
+
+    step: int
+    count: int
+
+    def encode(self) -> bytes:
+        return _DONE.pack(LAYOUT_VERSION, self.step, self.count)
+
+    @staticmethod
+    def decode(payload: bytes) -> StepDone:
+        return StepDone(*_unpack("StepDone", _DONE, payload))
+
+    def to_json(self) -> dict:
+        return {"step": self.step, "count": self.count}
+
+    SCHEMA = _schema("StepDone", {"step": {"type": "integer"}, "count": {"type": "integer"}})
+
+
+# --- vessel ----------------------------------------------------------------------
+
+_MOTION_FIELDS = 1 + 9 + 3 * 5  # t, R, p, v, a, w, dw
+_CHUNK_HEAD = struct.Struct("<BQI")
+
+
+@dataclass(frozen=True)
+class VesselChunk:
+    """Base motion at half-step instants first_index, first_index + 1, ...:
+    t = index * h / 2. Rows: t, R (row-major), p, v, a, w, dw."""
+
+    first_index: int
+    rows: np.ndarray  # (n, 25) float64
+
+    def encode(self) -> bytes:
+        rows = np.ascontiguousarray(self.rows, dtype="<f8")
+        return _CHUNK_HEAD.pack(LAYOUT_VERSION, self.first_index, rows.shape[0]) + rows.tobytes()
+
+    @staticmethod
+    def decode(payload: bytes) -> VesselChunk:
+        view = _check_version("VesselChunk", payload)
+        if len(view) < _CHUNK_HEAD.size:
+            raise MessageError("VesselChunk: short payload")
+        _, first, n = _CHUNK_HEAD.unpack(view[: _CHUNK_HEAD.size])
+        body = view[_CHUNK_HEAD.size :]
+        if len(body) != n * _MOTION_FIELDS * 8:
+            raise MessageError(f"VesselChunk: {len(body)} bytes of rows, expected {n} rows")
+        rows = np.frombuffer(body, dtype="<f8").reshape(n, _MOTION_FIELDS)
+        if not np.all(np.isfinite(rows)):
+            raise MessageError("VesselChunk: non-finite value")
+        return VesselChunk(first, rows)
+
+    def to_json(self) -> dict:
+        return {
+            "first_index": self.first_index,
+            "n": int(self.rows.shape[0]),
+            "t0": float(self.rows[0, 0]) if len(self.rows) else None,
+        }
+
+    SCHEMA = _schema(
+        "VesselChunk",
+        {"first_index": {"type": "integer"}, "n": {"type": "integer"}, "t0": {"type": "number"}},
+    )
+
+
+def motion_row(m) -> list[float]:
+    return [m.t, *m.R.ravel(), *m.p, *m.v, *m.a, *m.w, *m.dw]
+
+
+def motion_from_row(row: np.ndarray):
+    from services.vessel.motion import BaseMotion
+
+    r = np.asarray(row, dtype=float)
+    return BaseMotion(
+        float(r[0]), r[1:10].reshape(3, 3), r[10:13], r[13:16], r[16:19], r[19:22], r[22:25]
+    )
+
+
+# --- plant -----------------------------------------------------------------------
+
+_TRUTH = struct.Struct("<BQd" + "d" * 12)
+
+
+@dataclass(frozen=True)
+class PlantTruthMsg:
+    """The plant's truth at step k: for the drive and sensor emulators, never the controller."""
+
+    step: int
+    t: float
+    q: np.ndarray
+    dq: np.ndarray
+    tau: np.ndarray  # torque applied during the previous step
+    rpy_err: np.ndarray  # true camera orientation error (roll, pitch, yaw), rad
+
+    def encode(self) -> bytes:
+        return _TRUTH.pack(
+            LAYOUT_VERSION, self.step, self.t, *self.q, *self.dq, *self.tau, *self.rpy_err
+        )
+
+    @staticmethod
+    def decode(payload: bytes) -> PlantTruthMsg:
+        v = _unpack("PlantTruth", _TRUTH, payload)
+        a = np.array(v[2:])
+        return PlantTruthMsg(v[0], v[1], a[0:3], a[3:6], a[6:9], a[9:12])
+
+    def to_json(self) -> dict:
+        return {
+            "step": self.step,
+            "t": self.t,
+            "q_rad": list(self.q),
+            "dq_rad_s": list(self.dq),
+            "tau_nm": list(self.tau),
+            "rpy_err_deg": list(np.rad2deg(self.rpy_err)),
+        }
+
+    SCHEMA = _schema(
+        "PlantTruth",
+        {
+            "step": {"type": "integer"},
+            "t": {"type": "number"},
+            "q_rad": _vec(3, "joint angles"),
+            "dq_rad_s": _vec(3, "joint rates"),
+            "tau_nm": _vec(3, "applied torque"),
+            "rpy_err_deg": _vec(3, "true RPY error"),
+        },
+    )
+
+
+_TORQUE = struct.Struct("<BQdd")
+
+
+@dataclass(frozen=True)
+class DriveTorque:
+    """The torque a drive applies to its joint during step k (after saturation)."""
+
+    step: int
+    t: float
+    tau_nm: float
+
+    def encode(self) -> bytes:
+        return _TORQUE.pack(LAYOUT_VERSION, self.step, self.t, self.tau_nm)
+
+    @staticmethod
+    def decode(payload: bytes) -> DriveTorque:
+        return DriveTorque(*_unpack("DriveTorque", _TORQUE, payload))
+
+    def to_json(self) -> dict:
+        return {"step": self.step, "t": self.t, "tau_nm": self.tau_nm}
+
+    SCHEMA = _schema(
+        "DriveTorque",
+        {"step": {"type": "integer"}, "t": {"type": "number"}, "tau_nm": {"type": "number"}},
+    )
+
+
+# --- controller ------------------------------------------------------------------
+
+_TELEMETRY = struct.Struct("<BQdB" + "d" * 22)
+
+
+@dataclass(frozen=True)
+class ControllerTelemetry:
+    """What the controller computed at step k (NaN where its controller has no such signal)."""
+
+    step: int
+    t: float
+    active: bool  # control law running (drives enabled, data fresh)
+    tau_cmd: np.ndarray
+    s_x: np.ndarray
+    s_y: np.ndarray
+    dq_hat: np.ndarray
+    w_int: np.ndarray
+    rpy_err_meas: np.ndarray
+    e: np.ndarray  # quaternion error, 4
+
+    def encode(self) -> bytes:
+        vals = np.concatenate(
+            (self.tau_cmd, self.s_x, self.s_y, self.dq_hat, self.w_int, self.rpy_err_meas, self.e)
+        )
+        return _TELEMETRY.pack(LAYOUT_VERSION, self.step, self.t, int(self.active), *vals)
+
+    @staticmethod
+    def decode(payload: bytes) -> ControllerTelemetry:
+        view = _check_version("ControllerTelemetry", payload)
+        if len(view) != _TELEMETRY.size:
+            raise MessageError(f"ControllerTelemetry: {len(view)} bytes")
+        v = _TELEMETRY.unpack(view)
+        a = np.array(v[4:])
+        return ControllerTelemetry(
+            v[1], v[2], bool(v[3]), a[0:3], a[3:6], a[6:9], a[9:12], a[12:15], a[15:18], a[18:22]
+        )
+
+    def to_json(self) -> dict:
+        def clean(x):
+            return [None if not np.isfinite(v) else float(v) for v in x]
+
+        return {
+            "step": self.step,
+            "t": self.t,
+            "active": self.active,
+            "tau_cmd_nm": clean(self.tau_cmd),
+            "s_x": clean(self.s_x),
+            "s_y": clean(self.s_y),
+            "dq_hat_rad_s": clean(self.dq_hat),
+            "rpy_err_meas_deg": clean(np.rad2deg(self.rpy_err_meas)),
+        }
+
+    SCHEMA = _schema(
+        "ControllerTelemetry",
+        {
+            "step": {"type": "integer"},
+            "t": {"type": "number"},
+            "active": {"type": "boolean"},
+            "tau_cmd_nm": _vec(3, "commanded torque"),
+            "s_x": _vec(3, "inner sliding variable"),
+            "s_y": _vec(3, "outer sliding variable"),
+            "dq_hat_rad_s": _vec(3, "observer rate"),
+            "rpy_err_meas_deg": _vec(3, "RPY error as the controller sees it"),
+        },
+    )
+
+
+# --- health ----------------------------------------------------------------------
+
+HEALTH_SCHEMA = _schema(
+    "Health",
+    {
+        "service": {"type": "string"},
+        "state": {"type": "string"},
+        "step": {"type": "integer"},
+        "t": {"type": "number"},
+        "counters": {"type": "object"},
+    },
+)
+
+
+def encode_health(service: str, state: str, step: int, t: float, counters: dict) -> bytes:
+    return json.dumps(
+        {
+            "v": LAYOUT_VERSION,
+            "service": service,
+            "state": state,
+            "step": step,
+            "t": t,
+            "counters": counters,
+        }
+    ).encode()
+
+
+def decode_health(payload: bytes) -> dict:
+    try:
+        obj = json.loads(bytes(payload))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError(f"Health: not JSON ({exc})") from exc
+    if not isinstance(obj, dict) or obj.get("v") != LAYOUT_VERSION:
+        raise MessageError("Health: unknown layout")
+    return obj

@@ -1,0 +1,297 @@
+"""``ops/start_all.sh``: start a Zenoh router and every service, run a scenario,
+print the metrics, stop everything.
+
+One host by default (Zenoh on loopback). Across hosts, a hosts file says which
+host runs which service and how to reach it::
+
+    # host NAME ZENOH_ENDPOINT [COMMAND PREFIX...]
+    host ship  tcp/10.0.0.1:7447  ssh ship.local
+    host lab   tcp/10.0.0.2:7447
+    # service NAME[,NAME...] HOST
+    service vessel,plant,drive1,drive2,drive3,ins ship
+    service controller lab
+
+Each host gets a router listening on its endpoint and connected to the other
+hosts' routers; its services are clients of their host's router. The prefix
+(``ssh HOST``, ``ip netns exec NS``, or nothing for this machine) runs a command
+on the host; the run folder must be at the same path there (a shared folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from isp_hil.runconfig import CLOCKS, SERVICES
+from services.controller.config import KINDS
+
+
+@dataclass
+class Host:
+    name: str
+    endpoint: str
+    prefix: list[str] = field(default_factory=list)
+    services: list[str] = field(default_factory=list)
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def parse_hosts(text: str) -> list[Host]:
+    hosts: dict[str, Host] = {}
+    placed: dict[str, str] = {}
+    for lineno, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        words = shlex.split(line)
+        if words[0] == "host" and len(words) >= 3:
+            hosts[words[1]] = Host(words[1], words[2], words[3:])
+        elif words[0] == "service" and len(words) == 3:
+            if words[2] not in hosts:
+                raise LaunchError(f"hosts file line {lineno}: unknown host {words[2]!r}")
+            for name in words[1].split(","):
+                if name not in SERVICES:
+                    raise LaunchError(
+                        f"hosts file line {lineno}: unknown service {name!r} "
+                        f"(services: {', '.join(SERVICES)})"
+                    )
+                if name in placed:
+                    raise LaunchError(
+                        f"hosts file line {lineno}: {name} is already on {placed[name]}"
+                    )
+                placed[name] = words[2]
+                hosts[words[2]].services.append(name)
+        else:
+            raise LaunchError(f"hosts file line {lineno}: cannot read {raw.strip()!r}")
+    missing = [s for s in SERVICES if s not in placed]
+    if missing:
+        raise LaunchError(f"hosts file places no host for: {', '.join(missing)}")
+    return list(hosts.values())
+
+
+class Launcher:
+    def __init__(self, run_dir: Path, quiet_stream=sys.stderr):
+        self.run_dir = run_dir
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+        self.err = quiet_stream
+
+    def say(self, text: str) -> None:
+        print(f"[start_all] {text}", file=self.err, flush=True)
+
+    def start(self, name: str, cmd: list[str], prefix: list[str]) -> subprocess.Popen:
+        log = open(self.run_dir / f"{name}.log", "ab")  # noqa: SIM115 (owned by the child)
+        proc = subprocess.Popen(
+            prefix + cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        log.close()
+        self.procs.append((name, proc))
+        with open(self.run_dir / "pids", "a") as f:
+            f.write(f"{proc.pid} {name}\n")
+        return proc
+
+    def stop_all(self, grace_s: float = 5.0) -> None:
+        alive = [(n, p) for n, p in self.procs if p.poll() is None]
+        for _, p in alive:
+            _signal_group(p, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for name, p in alive:
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.say(f"{name} did not stop on SIGTERM: killing pid {p.pid}")
+                _signal_group(p, signal.SIGKILL)
+                p.wait(5)
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)  # the child leads its own session: its group is ours
+
+
+def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    probe = [
+        sys.executable,
+        "-c",
+        f"import socket; socket.create_connection(({host!r}, {int(port)}), 1).close()",
+    ]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if subprocess.run(prefix + probe, capture_output=True).returncode == 0:
+            return
+        time.sleep(0.2)
+    raise LaunchError(f"the Zenoh router at {endpoint} did not come up in {timeout:g} s")
+
+
+def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> None:
+    scenario = str(Path(args.scenario).resolve()) if args.scenario else ""
+    path.write_text(
+        "[run]\n"
+        f'clock = "{args.clock}"\nduration_s = {args.duration}\nseed = {args.seed}\n'
+        f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
+        f"run_dir = {json.dumps(str(run_dir))}\n"
+        "[zenoh]\n"
+        f"connect = {json.dumps(connect)}\n"
+        'mode = "client"\n'
+    )
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(
+        prog="ops/start_all.sh",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--duration", type=float, default=20.0, metavar="S")
+    p.add_argument("--clock", choices=CLOCKS, default="lockstep")
+    p.add_argument("--controller", choices=KINDS, default="stc")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--scenario", metavar="FILE")
+    p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
+    p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
+    p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
+    args = p.parse_args(argv)
+    if not args.duration > 0:
+        p.error("--duration must be > 0")
+    root = Path(__file__).resolve().parents[1]
+    run_dir = Path(args.run_dir or root / "runs" / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    latest = root / "runs" / "latest"
+    if run_dir.parent == latest.parent:
+        latest.unlink(missing_ok=True)
+        latest.symlink_to(run_dir.name)
+    (run_dir / "pids").write_text("")
+    launcher = Launcher(run_dir)
+    try:
+        if args.hosts:
+            hosts = parse_hosts(Path(args.hosts).read_text())
+        else:
+            hosts = [Host("local", f"tcp/127.0.0.1:{free_port()}", [], list(SERVICES))]
+        return run(launcher, hosts, args, run_dir)
+    except (LaunchError, OSError) as exc:
+        launcher.say(f"error: {exc}")
+        return 1
+    except KeyboardInterrupt:
+        launcher.say("interrupted")
+        return 130
+    finally:
+        launcher.stop_all()
+
+
+def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
+    isp = [sys.executable, "-m", "isp_hil.cli"]
+    say = launcher.say
+    say(f"run folder {run_dir}")
+    for host in hosts:
+        others = [h.endpoint for h in hosts if h is not host]
+        cmd = isp + ["router", "--listen", host.endpoint]
+        for ep in others:
+            cmd += ["--connect", ep]
+        launcher.start(f"router-{host.name}", cmd, host.prefix)
+    for host in hosts:
+        wait_for_port(host.endpoint, host.prefix, 20.0)
+    for host in hosts:
+        config = run_dir / f"run-{host.name}.toml"
+        write_run_config(config, args, run_dir, [host.endpoint])
+        for name in host.services:
+            cmd = isp + [
+                "service",
+                name.rstrip("123") if name.startswith("drive") else name,
+                "--config",
+                str(config),
+            ]
+            if name.startswith("drive"):
+                cmd += ["--node-id", name[-1]]
+            launcher.start(name, cmd, host.prefix)
+    say(
+        f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
+        f"{args.controller}, seed {args.seed}"
+    )
+    procs = dict(launcher.procs)
+    deadline = time.monotonic() + max(120.0, 30.0 * args.duration)
+    t0 = time.monotonic()
+    next_report = t0 + 5.0
+    while procs["plant"].poll() is None or procs["controller"].poll() is None:
+        failed = [
+            n
+            for n, pr in launcher.procs
+            if not n.startswith("router") and pr.poll() not in (None, 0)
+        ]
+        if failed:
+            raise LaunchError(
+                f"service(s) failed: {', '.join(failed)}; see their logs in {run_dir}"
+            )
+        if time.monotonic() > deadline:
+            raise LaunchError("the run did not finish in time")
+        if time.monotonic() > next_report:
+            say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
+            next_report += 5.0
+        time.sleep(0.2)
+    codes = {n: procs[n].returncode for n in ("plant", "controller")}
+    if any(codes.values()):
+        raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
+    launcher.stop_all()
+    from isp_hil.cli import format_table
+    from isp_hil.summary import summarize
+
+    metrics = summarize(run_dir)
+    metrics["clock"] = args.clock
+    metrics["hosts"] = len(hosts)
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        print(format_table({metrics["controller"]: metrics}))
+        for key in (
+            "control_on_at_s",
+            "deadline_misses",
+            "deadline_miss_rate",
+            "sync_to_torque_p50_us",
+            "sync_to_torque_p99_us",
+        ):
+            if key in metrics:
+                print(f"{key:32s} {metrics[key]}")
+    say(f"done: logs and series in {run_dir}")
+    return 0
+
+
+def progress(run_dir: Path) -> str:
+    """The plant's latest progress line."""
+    try:
+        lines = (run_dir / "plant.log").read_text().splitlines()
+    except OSError:
+        return "starting"
+    for line in reversed(lines):
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if entry.get("msg") == "progress":
+            return f"t = {entry['t']:.1f} s ({entry['real_time_factor']:.2f}x real time)"
+    return "starting"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""The run configuration every service reads: which scenario, which clock, which
+buses. Pointing the controller at real hardware is a change here only:
+``[can] interface = "socketcan", channel = "can0"`` and
+``[mavlink] url = "/dev/ttyUSB0,115200"`` (or ``udpin:0.0.0.0:14550``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario, tomllib
+
+CLOCKS = ("lockstep", "realtime")
+SERVICES = ("vessel", "plant", "drive1", "drive2", "drive3", "ins", "controller")
+
+
+@dataclass
+class RunSettings:
+    clock: str = "lockstep"
+    duration_s: float = 20.0
+    seed: int = 1
+    controller: str = "stc"
+    scenario: str = ""  # scenario TOML; empty: the paper's scenario
+    run_dir: str = "runs/latest"
+    #: Real time: the controller sends its RPDOs at the latest this long after SYNC.
+    cycle_deadline_ms: float = 0.9
+    #: Give up when a lockstep step waits longer than this (a service died).
+    step_timeout_s: float = 10.0
+
+
+@dataclass
+class ZenohSettings:
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    mode: str = "client"
+
+
+@dataclass
+class CanSettings:
+    interface: str = "zenoh"  # any python-can interface: zenoh, socketcan, virtual, ...
+    channel: str = "can0"
+
+
+@dataclass
+class MavlinkSettings:
+    #: The controller's INS link: zenoh:<link>, udpin:HOST:PORT, udpout:HOST:PORT,
+    #: /dev/ttyUSB0,115200 or serial:DEV:BAUD.
+    url: str = "zenoh:ins"
+    #: The INS emulator's end of the link (udpout:... when the controller has udpin:...).
+    ins_url: str = "zenoh:ins"
+
+
+@dataclass
+class RunConfig:
+    run: RunSettings = field(default_factory=RunSettings)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    can: CanSettings = field(default_factory=CanSettings)
+    mavlink: MavlinkSettings = field(default_factory=MavlinkSettings)
+
+    def validate(self) -> None:
+        r = self.run
+        if r.clock not in CLOCKS:
+            raise ScenarioError(f"run.clock must be one of {', '.join(CLOCKS)}, got {r.clock!r}")
+        if not r.duration_s > 0:
+            raise ScenarioError(f"run.duration_s must be > 0, got {r.duration_s}")
+        if not 0.05 <= r.cycle_deadline_ms <= 100:
+            raise ScenarioError(
+                f"run.cycle_deadline_ms must be within 0.05..100, got {r.cycle_deadline_ms}"
+            )
+        if not r.step_timeout_s > 0:
+            raise ScenarioError("run.step_timeout_s must be > 0")
+
+    def scenario(self) -> Scenario:
+        """The scenario with this run's duration, seed and controller."""
+        scenario = load_scenario(self.run.scenario or None)
+        scenario.duration_s = self.run.duration_s
+        scenario.seed = self.run.seed
+        scenario.controller.kind = self.run.controller
+        scenario.validate()
+        return scenario
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.run.run_dir)
+
+
+def load_run_config(path: str | Path) -> RunConfig:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ScenarioError(f"cannot read run config {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"run config {path} is not valid TOML: {exc}") from exc
+    config = _build(RunConfig, data, "")
+    config.validate()
+    config.scenario()  # fail now, not in the middle of a run
+    return config

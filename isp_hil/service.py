@@ -1,0 +1,201 @@
+"""What every ISP-HIL service shares: command line, structured logging, signals,
+the Zenoh session, health, and one event queue fed by every input.
+
+A service's ``main()`` is config -> session -> wire the model -> loop; subscriber
+callbacks only enqueue, the loop does the work (as keelson's connectors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+from bus_schemas import keys, messages
+from isp_hil.runconfig import RunConfig, load_run_config
+from isp_hil.scenario import ScenarioError
+from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
+
+HEALTH_PERIOD_S = 1.0
+STARTUP_GRACE_S = 90.0
+
+
+class JsonLogFormatter(logging.Formatter):
+    def __init__(self, service: str):
+        super().__init__()
+        self.service = service
+
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {
+            "ts": round(record.created, 6),
+            "service": self.service,
+            "level": record.levelname,
+            "msg": record.getMessage(),
+        }
+        entry.update(getattr(record, "fields", {}))
+        if record.exc_info:
+            entry["exc"] = self.formatException(record.exc_info)
+        return json.dumps(entry, default=str)
+
+
+def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonLogFormatter(service))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    return logging.getLogger(service)
+
+
+class ServiceError(RuntimeError):
+    """A service cannot go on: the message says why."""
+
+
+class Service:
+    """One process of a run: its session, its event queue, its health."""
+
+    def __init__(self, name: str, config: RunConfig, session, log: logging.Logger | None = None):
+        self.name = name
+        self.config = config
+        self.session = session
+        self.log = log or logging.getLogger(name)
+        self.events: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop = threading.Event()
+        self.counters: dict[str, int] = {}
+        self.state = "starting"
+        self.step = 0
+        self.t = 0.0
+        self._subscribers = []
+        self._publishers: dict[str, object] = {}
+        self._last_health = 0.0
+
+    def info(self, msg: str, **fields) -> None:
+        self.log.info(msg, extra={"fields": fields})
+
+    def warn(self, msg: str, **fields) -> None:
+        self.log.warning(msg, extra={"fields": fields})
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters[name] = self.counters.get(name, 0) + n
+
+    def subscribe(self, key: str, kind: str) -> None:
+        """Enqueue (kind, key, payload bytes) for every sample on key."""
+        events = self.events
+
+        def on_sample(sample) -> None:
+            events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._publishers.get(key)
+        if pub is None:
+            import zenoh
+
+            # Blocking congestion control: lockstep must never drop a message.
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._publishers[key] = pub
+        pub.put(payload)
+
+    def health(self, state: str | None = None, force: bool = False) -> None:
+        if state is not None and state != self.state:
+            self.state = state
+            force = True
+        now = time.monotonic()
+        if force or now - self._last_health >= HEALTH_PERIOD_S:
+            self._last_health = now
+            self.publish(
+                keys.health(self.name),
+                messages.encode_health(self.name, self.state, self.step, self.t, self.counters),
+            )
+
+    def next_event(self, timeout: float | None):
+        """The next event, or None after timeout; publishes health meanwhile, so a
+        service blocked waiting still shows it is alive."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = HEALTH_PERIOD_S if deadline is None else min(
+                HEALTH_PERIOD_S, deadline - time.monotonic())
+            try:
+                return self.events.get(timeout=max(0.0, wait))
+            except queue.Empty:
+                self.health()
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None
+
+    def step_timeout(self) -> float:
+        """How long a lockstep service waits for the next event: longer before the
+        first step, while the other services start."""
+        extra = STARTUP_GRACE_S if self.step == 0 else 0.0
+        return self.config.run.step_timeout_s + extra
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            sub.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+
+
+def service_main(
+    name: str,
+    run: Callable[[Service], int],
+    argv=None,
+    extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
+    description: str = "",
+) -> int:
+    """Parse the command line, load the run config, open Zenoh, run, shut down cleanly.
+
+    Exit codes: 0 done, 1 failed while running, 2 bad config, 3 bus unreachable.
+    """
+    parser = argparse.ArgumentParser(prog=f"isp-hil service {name}", description=description)
+    parser.add_argument("--config", required=True, metavar="FILE", help="run config (TOML)")
+    parser.add_argument("--log-level", default="INFO")
+    if extra_args:
+        extra_args(parser)
+    args = parser.parse_args(argv)
+    full_name = name if getattr(args, "node_id", None) is None else f"{name}{args.node_id}"
+    log = setup_logging(full_name, args.log_level)
+    try:
+        config = load_run_config(args.config)
+    except ScenarioError as exc:
+        log.error(f"bad config: {exc}")
+        return 2
+    try:
+        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=5.0)
+    except ZenohSessionError as exc:
+        log.error(f"bus unreachable: {exc}")
+        return 3
+    service = Service(full_name, config, session, log)
+    service.args = args
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(
+            sig, lambda s, _f: (service.stop.set(), service.events.put(("stop", "", b"")))
+        )
+    code = 1
+    try:
+        code = run(service)
+    except ServiceError as exc:
+        log.error(str(exc))
+        service.health("failed", force=True)
+        code = 1
+    except Exception:
+        log.exception("unexpected error")
+        code = 1
+    finally:
+        if service.stop.is_set():
+            service.info("stopped by signal")
+        service.health("stopped" if code == 0 else "failed", force=True)
+        service.close()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return code

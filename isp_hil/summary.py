@@ -1,0 +1,76 @@
+"""The metrics of a distributed run, from the files its services leave in the run folder.
+
+The plant saves its truth (plant_series.npz), the controller what it computed
+(controller_series.npz); joined by step they give the same series, and so the
+same metrics, as an embedded run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from isp_hil.metrics import compute_metrics
+
+# Columns of the controller's records (services.controller.service.record).
+_CTRL = {
+    "k": 0,
+    "t": 1,
+    "active": 2,
+    "tau_cmd": slice(3, 6),
+    "s_x": slice(6, 9),
+    "s_y": slice(9, 12),
+    "dq_hat": slice(12, 15),
+    "w_int": slice(15, 18),
+    "rpy_err_meas": slice(18, 21),
+}
+
+
+def load_run(run_dir: Path) -> tuple[dict, dict]:
+    plant = np.load(run_dir / "plant_series.npz")
+    records = np.load(run_dir / "controller_series.npz")["records"]
+    n = int(plant["steps"])
+    series = {name: plant[name][:n] for name in ("t", "q", "dq", "tau", "rpy_err")}
+    nan3 = np.full((n, 3), np.nan)
+    ctrl = {
+        name: nan3.copy() for name in ("tau_cmd", "s_x", "s_y", "dq_hat", "w_int", "rpy_err_meas")
+    }
+    steps = records[:, 0].astype(int) if len(records) else np.zeros(0, int)
+    keep = (steps >= 0) & (steps < n)
+    for name in ctrl:
+        ctrl[name][steps[keep]] = records[keep][:, _CTRL[name]]
+    series["tau_cmd"] = np.nan_to_num(ctrl["tau_cmd"])
+    series["rpy_err_meas"] = ctrl["rpy_err_meas"]
+    series["s_x_meas"] = ctrl["s_x"]
+    series["s_y_meas"] = ctrl["s_y"]
+    series["s_x"] = series["dq"] - ctrl["w_int"]
+    active = np.isfinite(ctrl["s_x"][:, 0])
+    series["s_y"] = np.where(active[:, None], plant["s_y"][:n], np.nan)
+    series["dq_err"] = series["dq"] - ctrl["dq_hat"]
+    report = json.loads((run_dir / "controller_report.json").read_text())
+    return series, {"wall_s": float(plant["wall_s"]), "controller": report}
+
+
+def summarize(run_dir: str | Path, torque_limit: float = 12.2) -> dict:
+    run_dir = Path(run_dir)
+    series, info = load_run(run_dir)
+    kind = info["controller"]["kind"]
+    metrics = compute_metrics(series, kind, torque_limit, info["wall_s"])
+    metrics["control_on_at_s"] = info["controller"]["active_since_s"]
+    metrics["deadline_misses"] = info["controller"]["deadline_misses"]
+    metrics["cycles"] = info["controller"]["cycles"]
+    for key in ("cycle_p50_us", "cycle_p99_us"):
+        metrics[key] = info["controller"][key]
+    lat = []
+    for path in sorted(run_dir.glob("drive*_report.json")):
+        lat.append(json.loads(path.read_text()))
+    p99 = [d["sync_to_torque_p99_us"] for d in lat if d.get("samples")]
+    p50 = [d["sync_to_torque_p50_us"] for d in lat if d.get("samples")]
+    if p99:
+        metrics["sync_to_torque_p50_us"] = float(np.median(p50))
+        metrics["sync_to_torque_p99_us"] = float(max(p99))
+    if metrics["cycles"]:
+        metrics["deadline_miss_rate"] = metrics["deadline_misses"] / metrics["cycles"]
+    return metrics

@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Create (or refresh) the project's virtual environment in .venv: sourced by the
+# other ops scripts so that each works on a fresh machine. Idempotent and quiet
+# when nothing changed.
+set -euo pipefail
+ISP_HIL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export ISP_HIL_ROOT
+VENV="$ISP_HIL_ROOT/.venv"
+stamp="$VENV/.isp-hil-installed"
+if [[ ! -x "$VENV/bin/python" ]]; then
+    echo "bootstrap: creating $VENV" >&2
+    python3 -m venv "$VENV"
+fi
+if [[ ! -f "$stamp" || "$ISP_HIL_ROOT/pyproject.toml" -nt "$stamp" ]]; then
+    echo "bootstrap: installing isp-hil and its dependencies into $VENV" >&2
+    "$VENV/bin/python" -m pip install --quiet --upgrade pip >&2
+    "$VENV/bin/python" -m pip install --quiet -e "$ISP_HIL_ROOT[dev]" >&2
+    touch "$stamp"
+fi
+export PATH="$VENV/bin:$PATH"

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The test command: every test on this host, then the vcan tests in a VM whose
+# kernel has SocketCAN (ops/vcan_vm.sh). Sets itself up on a fresh machine.
+set -euo pipefail
+# shellcheck source=ops/bootstrap.sh
+source "$(dirname "${BASH_SOURCE[0]}")/bootstrap.sh"
+cd "$ISP_HIL_ROOT"
+ruff check .
+python -m pytest "$@"
+if [[ "${ISP_HIL_SKIP_VM:-0}" != 1 ]]; then
+    bash ops/vcan_vm.sh
+fi

@@ -1,0 +1,339 @@
+"""The controller as its own process: the CANopen master of the drives and the
+STC/HOSMO (or baseline) control law, on real bus protocols only.
+
+It sees what a real controller sees: CAN frames (TPDOs with encoder counts) and
+MAVLink bytes from the INS, never the plant's truth. It boots the drives (NMT
+start, CiA 402 state machine to Operation enabled), produces SYNC, and sends
+the torque in RPDO1. The buses are configuration: ``[can] interface/channel``
+and ``[mavlink] url`` (see isp_hil.runconfig).
+
+Lockstep, cycle k (on the plant's clock tick k): SYNC, wait until every drive
+and the INS have said they are done with cycle k, control, RPDOs, say done.
+Real time: a 1 kHz wall-clock cycle; TPDOs that miss the cycle deadline count
+as a deadline miss and the last data are used.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+
+from bus_schemas import canopen as wire
+from bus_schemas import keys, messages
+from bus_schemas.canopen import Cia402State
+from bus_schemas.mavlink_ins import InsDecoder
+from isp_hil import quaternion as quat
+from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.transport.mavlink_link import LinkError, open_link
+from services.controller.canopen_master import CanopenMaster
+from services.controller.controllers import make_controller
+from services.plant.drive_service import open_can_bus, start_can_reader
+
+NODES = wire.DRIVE_NODE_IDS
+NAN3 = np.full(3, np.nan)
+
+
+def drive_of(cob_id: int) -> int | None:
+    """The drive that sent a frame (TPDOs, EMCY, SDO response, heartbeat), else None."""
+    for base in (0x180, 0x280, 0x080, 0x580, 0x700):
+        n = cob_id - base
+        if n in NODES:
+            return n
+    return None
+
+
+def start_mavlink_reader(service: Service, link) -> threading.Thread:
+    def read() -> None:
+        while not service.stop.is_set():
+            try:
+                data = link.read(timeout=0.2)
+            except (OSError, ValueError) as exc:
+                service.count("mavlink_errors")
+                service.warn("MAVLink read error", error=str(exc))
+                time.sleep(0.1)
+                continue
+            if data:
+                service.events.put(("mavlink", "", data))
+
+    thread = threading.Thread(target=read, name="mavlink-reader", daemon=True)
+    thread.start()
+    return thread
+
+
+class ControllerService:
+    def __init__(self, service: Service):
+        self.service = service
+        cfg = service.config
+        self.scenario = cfg.scenario()
+        self.h = 1.0 / self.scenario.controller.rate_hz
+        self.n_steps = int(round(self.scenario.duration_s / self.h))
+        self.bus = open_can_bus(service)
+        self.master = CanopenMaster(self.bus, NODES, notifier=False)
+        try:
+            self.link = open_link(cfg.mavlink.url, session=service.session)
+        except (ValueError, LinkError) as exc:
+            raise ServiceError(f"cannot open the INS link {cfg.mavlink.url}: {exc}") from exc
+        self.decoder = InsDecoder()
+        self.controller = make_controller(self.scenario.controller)
+        self.observer = self.scenario.controller.kind == "stc-hosmo"
+        self.ins = None
+        self.active_since = None
+        self.records: list[list[float]] = []
+        self.cycle_us: list[float] = []
+        self.deadline_misses = 0
+
+    def on_frame(self, msg, t: float) -> None:
+        self.master.handle(msg, t)
+
+    def on_mavlink(self, data: bytes) -> int:
+        for sample in self.decoder.feed(data):
+            self.ins = sample
+        return len(data)
+
+    def control(self, k: int, t: float) -> None:
+        """One control step: torques for the drives from the latest measurements."""
+        ready = self.master.all_in(Cia402State.OPERATION_ENABLED) and self.ins is not None
+        tau = np.zeros(3)
+        out = None
+        if ready:
+            if self.active_since is None:
+                self.active_since = t
+                self.service.info("drives enabled: control on", t=t)
+            states = [self.master.state(n) for n in NODES]
+            q = np.array([s.position_rad for s in states])
+            dq = np.array([s.velocity_rad_s for s in states])
+            out = self.controller.step(t, q, None if self.observer else dq, self.ins)
+            tau = out.tau
+        self.master.set_torques([float(x) for x in tau])
+        self.record(k, t, ready, tau, out)
+
+    def record(self, k, t, active, tau, out) -> None:
+        def v(x, n=3):
+            return np.full(n, np.nan) if x is None else x
+
+        e = v(out.e if out else None, 4)
+        rpy = quat.to_rpy(e) if out is not None and out.e is not None else NAN3
+        msg = messages.ControllerTelemetry(
+            k,
+            t,
+            active,
+            tau,
+            v(out.s_x if out else None),
+            v(out.s_y if out else None),
+            v(out.dq_hat if out else None),
+            v(out.w_int if out else None),
+            rpy,
+            e,
+        )
+        self.service.publish(keys.controller_telemetry(), msg.encode())
+        self.records.append(
+            [k, t, float(active), *tau, *msg.s_x, *msg.s_y, *msg.dq_hat, *msg.w_int, *rpy]
+        )
+
+    def supervise(self) -> None:
+        """Boot the drives: NMT start any drive heard from (boot-up or heartbeat) that
+        is not started, and ask every drive for Operation enabled. A drive that
+        reboots (a boot-up frame) is started again."""
+        for n in NODES:
+            st = self.master.state(n)
+            if not st.started and (st.bootups > 0 or st.nmt_state is not None):
+                self.master.start_nodes([n])
+        self.master.enable()
+
+    # -- lockstep -----------------------------------------------------------------
+    def run_lockstep(self) -> None:
+        s = self.service
+        ticks: set[int] = set()
+        dones: dict[str, dict[int, int]] = {n: {} for n in ("drive1", "drive2", "drive3", "ins")}
+        frames = {n: 0 for n in NODES}  # frames received from each drive this cycle
+        mav_bytes = 0
+        k = 0
+        s.health("ready")
+        while k < self.n_steps and not s.stop.is_set():
+            # Wait for the tick of cycle k.
+            while k not in ticks:
+                kind, key, payload = self._event(k)
+                if kind == "tick":
+                    ticks.add(messages.ClockTick.decode(payload).step)
+                else:
+                    mav_bytes, frames = self._absorb(
+                        kind, key, payload, k, dones, frames, mav_bytes
+                    )
+            t = k * self.h
+            sent0 = self.master.counters.sent
+            self.supervise()
+            self.master.sync(t)
+            # Wait until the drives and the INS are done with cycle k.
+            while not self._cycle_complete(k, dones, frames, mav_bytes):
+                kind, key, payload = self._event(k)
+                if kind == "tick":
+                    ticks.add(messages.ClockTick.decode(payload).step)
+                else:
+                    mav_bytes, frames = self._absorb(
+                        kind, key, payload, k, dones, frames, mav_bytes
+                    )
+            self.control(k, t)
+            self.master.send_rpdos(t)
+            s.publish(
+                keys.clock_done("controller"),
+                messages.StepDone(k, self.master.counters.sent - sent0).encode(),
+            )
+            for d in dones.values():
+                d.pop(k, None)
+            frames = {n: 0 for n in NODES}
+            mav_bytes = 0
+            ticks.discard(k)
+            k += 1
+            s.step, s.t = k, k * self.h
+            s.health()
+
+    def _event(self, k: int):
+        event = self.service.next_event(self.service.step_timeout())
+        if event is None:
+            raise ServiceError(f"lockstep stalled in cycle {k}")
+        if event[0] == "stop":
+            raise ServiceError("stopped")
+        return event
+
+    def _absorb(self, kind, key, payload, k, dones, frames, mav_bytes):
+        if kind == "can":
+            node = drive_of(payload.arbitration_id)
+            if node is not None:
+                frames[node] += 1
+            self.on_frame(payload, k * self.h)
+        elif kind == "mavlink":
+            mav_bytes += self.on_mavlink(payload)
+        elif kind == "done":
+            who = key.rsplit("/", 1)[-1]
+            if who in dones:
+                d = messages.StepDone.decode(payload)
+                dones[who][d.step] = d.count
+        return mav_bytes, frames
+
+    def _cycle_complete(self, k, dones, frames, mav_bytes) -> bool:
+        for n in NODES:
+            if dones[f"drive{n}"].get(k) != frames[n]:
+                return False
+        return dones["ins"].get(k) == mav_bytes
+
+    # -- real time ----------------------------------------------------------------
+    def run_realtime(self) -> None:
+        s = self.service
+        deadline_s = s.config.run.cycle_deadline_ms / 1000.0
+        offset = None  # plant time - wall time, from the plant's clock ticks
+        s.health("ready")
+        # Wait for the plant's clock before starting to cycle.
+        while offset is None and not s.stop.is_set():
+            event = s.next_event(1.0)
+            if event is None:
+                s.health()
+                continue
+            if event[0] == "tick":
+                tick = messages.ClockTick.decode(event[2])
+                offset = tick.t - time.monotonic()
+        next_cycle = time.monotonic()
+        while not s.stop.is_set():
+            now = time.monotonic()
+            while now < next_cycle:
+                event = s.next_event(next_cycle - now)
+                if event is not None:
+                    offset = self._absorb_rt(event, offset)
+                now = time.monotonic()
+            t = now + offset
+            if t >= self.scenario.duration_s:
+                break
+            k = int(round(t / self.h))
+            cycle_start = time.monotonic()
+            self.supervise()
+            self.master.sync(t)
+            got = set()
+            while len(got) < 2 * len(NODES):
+                remaining = cycle_start + deadline_s - time.monotonic()
+                if remaining <= 0:
+                    self.deadline_misses += 1
+                    break
+                event = s.next_event(remaining)
+                if event is None:
+                    continue
+                if event[0] == "can" and drive_of(event[2].arbitration_id) is not None:
+                    cob = event[2].arbitration_id
+                    if 0x180 < cob <= 0x2FF:
+                        got.add(cob)
+                offset = self._absorb_rt(event, offset)
+            self.control(k, t)
+            self.master.send_rpdos(t)
+            self.cycle_us.append((time.monotonic() - cycle_start) * 1e6)
+            s.step, s.t = k, t
+            s.health()
+            next_cycle += self.h
+            if time.monotonic() > next_cycle + self.h:  # fell behind: skip, do not burst
+                next_cycle = time.monotonic()
+
+    def _absorb_rt(self, event, offset):
+        kind, _, payload = event
+        if kind == "can":
+            self.on_frame(payload, self.service.t)
+        elif kind == "mavlink":
+            self.on_mavlink(payload)
+        elif kind == "tick":
+            tick = messages.ClockTick.decode(payload)
+            offset = (
+                min(offset, tick.t - time.monotonic())
+                if offset is not None
+                else (tick.t - time.monotonic())
+            )
+        return offset
+
+    def save(self) -> None:
+        run_dir = self.service.config.run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        data = np.array(self.records) if self.records else np.zeros((0, 24))
+        np.savez_compressed(run_dir / "controller_series.npz", records=data)
+        cyc = np.array(self.cycle_us)
+        report = {
+            "kind": self.scenario.controller.kind,
+            "active_since_s": self.active_since,
+            "cycles": len(self.records),
+            "deadline_misses": self.deadline_misses,
+            "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
+            "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
+            "mavlink": self.decoder.counters(),
+            "can": self.master.counters.as_dict(),
+        }
+        (run_dir / "controller_report.json").write_text(json.dumps(report, indent=2))
+
+    def close(self) -> None:
+        self.master.close()
+        self.bus.shutdown()
+        self.link.close()
+
+
+def run(service: Service) -> int:
+    ctl = ControllerService(service)
+    service.subscribe(keys.clock_tick(), "tick")
+    if service.config.run.clock == "lockstep":
+        service.subscribe(keys.clock_done_all(), "done")
+    start_can_reader(service, ctl.bus)
+    start_mavlink_reader(service, ctl.link)
+    try:
+        if service.config.run.clock == "lockstep":
+            ctl.run_lockstep()
+        else:
+            ctl.run_realtime()
+    finally:
+        service.stop.set()
+        ctl.save()
+        ctl.close()
+    return 0
+
+
+def main(argv=None) -> int:
+    return service_main("controller", run, argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,288 @@
+"""One motor drive as its own process: a CiA 402 node on the CAN bus whose encoder
+reads the plant's truth and whose torque acts on the plant.
+
+Lockstep, cycle k: the drive waits for the plant's truth of step k before it
+answers SYNC k; drives answer in node order (drive n sends after drive n-1 has
+said it is done), which makes the frame order on the bus the same in every run;
+once the controller has said it is done with cycle k, the drive tells the plant
+the torque it applies during step k. Real time: frames are handled as they come
+and the torque is published as soon as an RPDO is actuated.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+
+from bus_schemas import canopen as wire
+from bus_schemas import keys, messages
+from isp_hil.scenario import rng_streams
+from isp_hil.service import Service, ServiceError, service_main
+from services.plant.cia402 import CiA402Drive
+from services.plant.drive_node import DriveNode
+from services.sensors.encoder import EncoderModel
+
+
+def open_can_bus(service: Service) -> can.BusABC:
+    """The CAN bus of the run config: any python-can interface; the Zenoh one shares
+    the service's session."""
+    c = service.config.can
+    kwargs = {"session": service.session} if c.interface == "zenoh" else {}
+    try:
+        return can.Bus(interface=c.interface, channel=c.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
+
+
+def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
+    """A thread that moves received frames into the service's event queue."""
+
+    def read() -> None:
+        while not service.stop.is_set():
+            try:
+                msg = bus.recv(timeout=0.2)
+            except can.CanError as exc:
+                if service.stop.is_set():
+                    return
+                service.count("can_errors")
+                service.warn("CAN receive error", error=str(exc))
+                continue
+            if msg is not None:
+                service.events.put(("can", "", msg))
+
+    thread = threading.Thread(target=read, name="can-reader", daemon=True)
+    thread.start()
+    return thread
+
+
+#: Frames only the master sends (NMT, SYNC, RPDO, SDO request, its heartbeat).
+def from_master(cob_id: int) -> bool:
+    return (
+        cob_id in (0x000, 0x080, wire.heartbeat_id(wire.MASTER_NODE_ID))
+        or 0x200 < cob_id <= 0x27F
+        or 0x600 < cob_id <= 0x67F
+    )
+
+
+class GatedBus:
+    """Holds back what the drive node sends until the drive's turn in the cycle."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.closed = False
+        self.held: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.closed:
+            self.held.append(msg)
+        else:
+            self.bus.send(msg, timeout)
+
+    def release(self) -> int:
+        n = len(self.held)
+        for msg in self.held:
+            self.bus.send(msg)
+        self.held.clear()
+        return n
+
+
+class DriveService:
+    def __init__(self, service: Service, node_id: int):
+        self.service = service
+        self.node_id = node_id
+        cfg = service.config
+        scenario = cfg.scenario()
+        self.h = 1.0 / scenario.controller.rate_hz
+        self.n_steps = int(round(scenario.duration_s / self.h))
+        self.lockstep = cfg.run.clock == "lockstep"
+        self.encoder = EncoderModel(
+            scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
+        )
+        self.bus = open_can_bus(service)
+        self.gate = GatedBus(self.bus)
+        self.gate.closed = self.lockstep
+        self.node = DriveNode(self.gate, node_id, CiA402Drive(), notifier=False)
+        self.truth: dict[int, messages.PlantTruthMsg] = {}
+        self.latencies_us: list[float] = []
+        self._sync_wall = None
+
+    # -- shared -----------------------------------------------------------------
+    def feedback(self, truth: messages.PlantTruthMsg) -> None:
+        i = self.node_id - 1
+        reading = self.encoder.read(truth.q[i : i + 1], truth.dq[i : i + 1])
+        self.node.set_feedback(int(reading.position_counts[0]), int(reading.velocity_cps[0]))
+
+    def decode_truth(self, payload: bytes) -> messages.PlantTruthMsg | None:
+        try:
+            return messages.PlantTruthMsg.decode(payload)
+        except messages.MessageError as exc:
+            self.service.count("rejected_truth")
+            self.service.warn("rejected truth message", error=str(exc))
+            return None
+
+    def publish_torque(self, step: int, t: float) -> None:
+        self.service.publish(
+            keys.drive_torque(self.node_id),
+            messages.DriveTorque(step, t, self.node.torque_nm).encode(),
+        )
+
+    # -- lockstep -----------------------------------------------------------------
+    def run_lockstep(self) -> None:
+        s = self.service
+        done_prev = set()  # steps drive n-1 is done with
+        master_done: dict[int, int] = {}  # step -> frames the master sent in it
+        held: list[can.Message] = []  # frames that wait for the truth of their cycle
+        k, master_frames, synced, turn_taken = 0, 0, False, False
+        self.node.start(0.0)
+        s.health("ready")
+        while k < self.n_steps and not s.stop.is_set():
+            event = s.next_event(s.step_timeout())
+            if event is None:
+                raise ServiceError(
+                    f"lockstep stalled in cycle {k} (truth {k in self.truth}, "
+                    f"SYNC {synced}, master done {k in master_done})"
+                )
+            kind, key, payload = event
+            if kind == "stop":
+                break
+            if kind == "truth":
+                truth = self.decode_truth(payload)
+                if truth is not None:
+                    self.truth[truth.step] = truth
+            elif kind == "done_prev":
+                done_prev.add(messages.StepDone.decode(payload).step)
+            elif kind == "done_master":
+                d = messages.StepDone.decode(payload)
+                master_done[d.step] = d.count
+            elif kind == "can":
+                held.append(payload)
+            # Work through what this cycle can do now, in order.
+            progress = True
+            while progress and k < self.n_steps:
+                progress = False
+                t = k * self.h
+                while held and (k in self.truth or held[0].arbitration_id != 0x080):
+                    msg = held.pop(0)
+                    if from_master(msg.arbitration_id):
+                        master_frames += 1
+                        if msg.arbitration_id == 0x080:
+                            if synced:
+                                raise ServiceError(f"second SYNC in cycle {k}")
+                            self.feedback(self.truth[k])
+                            self.node.tick(t)
+                            synced = True
+                    self.node.handle(msg, t)
+                    progress = True
+                if synced and not turn_taken and (self.node_id == 1 or k in done_prev):
+                    count = self.gate.release()
+                    s.publish(
+                        keys.clock_done(f"drive{self.node_id}"),
+                        messages.StepDone(k, count).encode(),
+                    )
+                    turn_taken = True
+                    progress = True
+                if turn_taken and master_done.get(k) == master_frames:
+                    self.publish_torque(k, t)
+                    self.truth.pop(k, None)
+                    master_done.pop(k)
+                    done_prev.discard(k)
+                    k, master_frames, synced, turn_taken = k + 1, 0, False, False
+                    s.step, s.t = k, k * self.h
+                    s.health()
+                    progress = True
+
+    # -- real time ----------------------------------------------------------------
+    def run_realtime(self) -> None:
+        s = self.service
+        wall0 = time.monotonic()
+        self.node.start(0.0)
+        s.health("ready")
+        last_torque = None
+        while not s.stop.is_set():
+            event = s.next_event(0.5)
+            t = time.monotonic() - wall0
+            if event is None:
+                self.node.tick(t)
+                s.health()
+                continue
+            kind, _, payload = event
+            if kind == "truth":
+                truth = self.decode_truth(payload)
+                if truth is not None:
+                    self.feedback(truth)
+                    s.step, s.t = truth.step, truth.t
+                    if truth.step >= self.n_steps:
+                        break
+            elif kind == "can":
+                msg = payload
+                if msg.arbitration_id == 0x080:
+                    self._sync_wall = msg.timestamp
+                    self.node.tick(t)
+                self.node.handle(msg, t)
+                if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
+                    self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
+                    self._sync_wall = None
+                if self.node.torque_nm != last_torque:
+                    last_torque = self.node.torque_nm
+                    self.publish_torque(s.step, t)
+            s.health()
+
+    def latency_report(self) -> dict:
+        lat = np.array(self.latencies_us)
+        if lat.size == 0:
+            return {"node": self.node_id, "samples": 0}
+        return {
+            "node": self.node_id,
+            "samples": int(lat.size),
+            "sync_to_torque_p50_us": float(np.percentile(lat, 50)),
+            "sync_to_torque_p99_us": float(np.percentile(lat, 99)),
+            "sync_to_torque_max_us": float(lat.max()),
+        }
+
+    def close(self) -> None:
+        self.node.close()
+        self.bus.shutdown()
+
+
+def run(service: Service) -> int:
+    node_id = service.args.node_id
+    if node_id not in wire.DRIVE_NODE_IDS:
+        raise ServiceError(f"--node-id must be one of {wire.DRIVE_NODE_IDS}, got {node_id}")
+    drive = DriveService(service, node_id)
+    service.subscribe(keys.plant_truth(), "truth")
+    if drive.lockstep:
+        if node_id > 1:
+            service.subscribe(keys.clock_done(f"drive{node_id - 1}"), "done_prev")
+        service.subscribe(keys.clock_done("controller"), "done_master")
+    start_can_reader(service, drive.bus)
+    try:
+        drive.run_lockstep() if drive.lockstep else drive.run_realtime()
+    finally:
+        service.stop.set()
+        drive.close()
+        report = drive.latency_report() | {"counters": vars(drive.node.counters_snapshot())}
+        run_dir = service.config.run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / f"drive{node_id}_report.json").write_text(json.dumps(report, default=str))
+    return 0
+
+
+def main(argv=None) -> int:
+    return service_main(
+        "drive",
+        run,
+        argv,
+        description=__doc__,
+        extra_args=lambda p: p.add_argument(
+            "--node-id", type=int, required=True, help="CANopen node id (1..3)"
+        ),
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,77 @@
+"""The INS as its own process: samples the vessel motion with the INS error model
+and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
+
+Lockstep: for each plant step it sends what is due at that step, then says how
+many bytes it sent (the controller waits for them). Real time: it sends as the
+plant's steps come.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from bus_schemas import keys, messages
+from bus_schemas.mavlink_ins import InsEncoder
+from isp_hil.scenario import rng_streams
+from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.transport.mavlink_link import LinkError, open_link
+from services.sensors.ins import InsModel
+from services.vessel.service import VesselFeedClient
+
+
+def run(service: Service) -> int:
+    cfg = service.config
+    scenario = cfg.scenario()
+    rate = scenario.controller.rate_hz
+    n_steps = int(round(scenario.duration_s * rate))
+    model = InsModel(scenario.ins, rng_streams(scenario.seed)["ins"])
+    encoder = InsEncoder()
+    feed = VesselFeedClient(service.session, rate)
+    try:
+        link = open_link(cfg.mavlink.ins_url, session=service.session)
+    except (ValueError, LinkError) as exc:
+        raise ServiceError(f"cannot open the INS link {cfg.mavlink.ins_url}: {exc}") from exc
+    service.subscribe(keys.plant_truth(), "tick")
+    lockstep = cfg.run.clock == "lockstep"
+    service.health("ready")
+    try:
+        while not service.stop.is_set():
+            event = service.next_event(service.step_timeout() if lockstep else 1.0)
+            if event is None:
+                if lockstep:
+                    raise ServiceError(f"lockstep stalled after step {service.step}")
+                service.health()
+                continue
+            kind, _, payload = event
+            if kind != "tick":
+                continue
+            try:
+                tick = messages.PlantTruthMsg.decode(payload)
+            except messages.MessageError as exc:
+                service.count("rejected_ticks")
+                service.warn("rejected plant message", error=str(exc))
+                continue
+            service.step, service.t = tick.step, tick.t
+            if tick.step >= n_steps:
+                break
+            sample = model.sample(feed.at(tick.step, 0))
+            sent = 0
+            if sample is not None:
+                data = encoder.encode(sample)
+                link.write(data)
+                sent = len(data)
+                service.count("samples")
+            if lockstep:
+                service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())
+            service.health()
+    finally:
+        link.close()
+    return 0
+
+
+def main(argv=None) -> int:
+    return service_main("ins", run, argv, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
