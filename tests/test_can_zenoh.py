@@ -1,0 +1,645 @@
+"""The Zenoh CAN channel: wire layout, python-can plugin, tools, bridge, session helper.
+
+Real Zenoh sessions through a router subprocess on a free loopback port; every
+child process is killed by PID at teardown.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import json
+import os
+import pty
+import queue
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import termios
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bus_schemas import can_frame, keys
+from isp_hil.transport import zenoh_session as zs
+from isp_hil.transport.can_bridge import CanBridge
+from isp_hil.transport.can_zenoh import ZenohCanBus
+
+# --- helpers ---------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Child:
+    """A subprocess whose stdout lines are read on a thread; stderr goes to a file."""
+
+    def __init__(
+        self, args: list[str], env: dict[str, str], log_dir: Path, tty: int | None = None
+    ) -> None:
+        self.stderr_path = log_dir / f"child-{time.monotonic_ns()}.err"
+        self._stderr = open(self.stderr_path, "w")  # noqa: SIM115 - closed in stop()
+        self.lines: queue.Queue[str | None] = queue.Queue()
+        self.seen: list[str] = []
+        if tty is None:
+            self.proc = subprocess.Popen(
+                args, stdout=subprocess.PIPE, stderr=self._stderr, text=True, env=env
+            )
+            threading.Thread(target=self._read, daemon=True).start()
+        else:  # a terminal program: stdin and stdout on the pty, stderr to the file
+            self.proc = subprocess.Popen(
+                args, stdin=tty, stdout=tty, stderr=self._stderr, env=env, close_fds=True
+            )
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip("\n"))
+        self.lines.put(None)
+
+    def stderr(self) -> str:
+        if not self._stderr.closed:
+            self._stderr.flush()
+        return self.stderr_path.read_text()
+
+    def expect(self, text: str, timeout: float = 8.0) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                line = self.lines.get(timeout=max(left, 0.001))
+            except queue.Empty:
+                line = ""
+                if left <= 0:
+                    raise AssertionError(
+                        f"no {text!r} from child within {timeout} s; stdout {self.seen}, "
+                        f"stderr:\n{self.stderr()}"
+                    ) from None
+                continue
+            if line is None:
+                raise AssertionError(
+                    f"child exited ({self.proc.wait()}) before {text!r}; stdout {self.seen}, "
+                    f"stderr:\n{self.stderr()}"
+                )
+            self.seen.append(line)
+            if text in line:
+                return line
+
+    def rest(self, timeout: float = 8.0) -> list[str]:
+        """The remaining stdout lines, up to EOF."""
+        out = []
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                line = self.lines.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            self.seen.append(line)
+            out.append(line)
+        return out
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 5.0) -> int:
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.proc.pid, sig)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self._stderr.close()
+        return self.proc.returncode
+
+
+def start_router(env: dict[str, str], log_dir: Path) -> tuple[Child, str]:
+    """A router subprocess on a free loopback port (retried if the port was taken meanwhile)."""
+    for _ in range(5):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        child = Child(
+            [sys.executable, "-m", "isp_hil.transport.zenoh_session", "--listen", endpoint],
+            env,
+            log_dir,
+        )
+        try:
+            child.expect("listening on", timeout=10)
+        except AssertionError:
+            child.stop(signal.SIGKILL)
+            continue
+        return child, endpoint
+    raise RuntimeError("could not start a Zenoh router")
+
+
+def msg(arbitration_id: int, data: bytes = b"", **kw) -> can.Message:
+    return can.Message(arbitration_id=arbitration_id, is_extended_id=False, data=data, **kw)
+
+
+def same_frame(a: can.Message, b: can.Message) -> bool:
+    return a.equals(b, timestamp_delta=None, check_channel=False, check_direction=False)
+
+
+def drain(bus: can.BusABC, quiet: float = 0.3) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(quiet)) is not None:
+        out.append(m)
+    return out
+
+
+def settle(*group: can.BusABC, timeout: float = 5.0) -> None:
+    """Return once every bus of ``group`` hears every other one, with their queues empty.
+
+    A bus's subscription takes a few ms to reach the other sessions through the
+    router; until then frames sent to it are not delivered.
+    """
+
+    def heard(bus: can.BusABC, tag: bytes) -> bool:
+        while (m := bus.recv(0.02)) is not None:
+            if bytes(m.data) == tag:
+                return True
+        return False
+
+    for i, sender in enumerate(group):
+        tag = b"settle" + bytes([i])
+        deaf = [bus for bus in group if bus is not sender]
+        deadline = time.monotonic() + timeout
+        while deaf:
+            assert time.monotonic() < deadline, "buses did not hear each other"
+            sender.send(msg(0x7F0, tag))
+            deaf = [bus for bus in deaf if not heard(bus, tag)]
+    time.sleep(0.05)
+    for bus in group:
+        drain(bus, 0.02)
+
+
+# --- fixtures ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory):
+    """Endpoint of a router subprocess, shared by the module; killed by PID at teardown."""
+    log_dir = tmp_path_factory.mktemp("router")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ISP_HIL_ZENOH")}
+    child, endpoint = start_router(env, log_dir)
+    try:
+        yield endpoint
+    finally:
+        child.stop(signal.SIGKILL)
+
+
+@pytest.fixture
+def zenv(router, monkeypatch):
+    """Environment (here and for children) that points at the router, in client mode."""
+    monkeypatch.setenv(zs.ENV_CONNECT, router)
+    monkeypatch.setenv(zs.ENV_MODE, "client")
+    return dict(os.environ)
+
+
+@pytest.fixture
+def children(tmp_path):
+    """Start children with ``children(args, env)``; all are killed by PID at teardown."""
+    started: list[Child] = []
+
+    def start(args: list[str], env: dict[str, str], tty: int | None = None) -> Child:
+        child = Child(args, env, tmp_path, tty)
+        started.append(child)
+        return child
+
+    yield start
+    for child in started:
+        child.stop(signal.SIGKILL)
+
+
+@pytest.fixture
+def buses():
+    """Open buses with ``buses(**kwargs)``; all are shut down at teardown."""
+    opened: list[can.BusABC] = []
+
+    def open_bus(**kwargs) -> can.BusABC:
+        bus = can.Bus(interface="zenoh", **kwargs)
+        opened.append(bus)
+        return bus
+
+    yield open_bus
+    for bus in opened:
+        bus.shutdown()
+
+
+# --- wire layout (no Zenoh) ----------------------------------------------------------
+
+
+def test_layout_round_trip_is_exact():
+    frames = [msg(0x7FF, bytes(range(n))) for n in range(9)]
+    frames += [
+        can.Message(arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\xff" * 8),
+        can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=4),
+        can.Message(arbitration_id=0x0, is_extended_id=False, data=b""),
+        can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(64)),
+        can.Message(
+            arbitration_id=0x124,
+            is_extended_id=False,
+            is_fd=True,
+            bitrate_switch=True,
+            error_state_indicator=True,
+            data=bytes(range(12)),
+        ),
+    ]
+    for i, m in enumerate(frames):
+        m.timestamp = 1.7e9 + i / 7
+        payload = can_frame.encode(m, sender=0xDEADBEEF)
+        assert len(payload) == can_frame.HEADER_SIZE + (0 if m.is_remote_frame else m.dlc)
+        back, sender = can_frame.decode_with_sender(payload, channel="c")
+        assert sender == 0xDEADBEEF
+        assert back.equals(m, timestamp_delta=0.0, check_channel=False, check_direction=False)
+        assert back.channel == "c" and back.is_rx
+        assert can_frame.from_json(json.loads(json.dumps(can_frame.to_json(payload)))) == payload
+    header = can_frame.HEADER.pack(1, 0, 2, 0x123, 1.5, 7) + b"\x01\x02"
+    assert can_frame.encode(msg(0x123, b"\x01\x02", timestamp=1.5), sender=7) == header
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"", "too short"),
+        (b"garbage", "too short"),
+        (can_frame.HEADER.pack(2, 0, 0, 1, 0.0, 0), "version"),
+        (can_frame.HEADER.pack(1, 0, 9, 1, 0.0, 0) + bytes(9), "dlc"),
+        (can_frame.HEADER.pack(1, 0, 3, 1, 0.0, 0) + bytes(2), "needs"),
+        (can_frame.HEADER.pack(1, 0, 3, 1, 0.0, 0) + bytes(4), "needs"),
+        (can_frame.HEADER.pack(1, 0, 0, 0x800, 0.0, 0), "11-bit"),
+        (can_frame.HEADER.pack(1, 0x80, 0, 1, 0.0, 0), "flags"),
+        (can_frame.HEADER.pack(1, can_frame.FLAG_FD, 9, 1, 0.0, 0) + bytes(9), "FD data length"),
+        (can_frame.HEADER.pack(1, 0, 0, 1, float("nan"), 0), "finite"),
+    ],
+)
+def test_layout_rejects_garbage(payload, reason):
+    with pytest.raises(can_frame.CanFrameError, match=reason) as info:
+        can_frame.decode(payload)
+    assert isinstance(info.value, ValueError)
+
+
+def test_layout_refuses_impossible_messages():
+    with pytest.raises(can_frame.CanFrameError):
+        can_frame.encode(msg(0x800))
+    with pytest.raises(can_frame.CanFrameError):
+        can_frame.encode(can.Message(arbitration_id=1, is_extended_id=False, dlc=3, data=b"\x01"))
+    with pytest.raises(can_frame.CanFrameError):
+        can_frame.encode(msg(1, bytes(9)))
+
+
+# --- session helper -------------------------------------------------------------------
+
+
+def test_configs_disable_scouting_and_list_endpoints(monkeypatch):
+    monkeypatch.delenv(zs.ENV_CONNECT, raising=False)
+    monkeypatch.delenv(zs.ENV_MODE, raising=False)
+    for mode in zs.MODES:
+        conf = zs.zenoh_config(mode, listen=None if mode != "peer" else [])
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(conf.get_json("mode")) == mode
+    client = zs.zenoh_config()
+    assert json.loads(client.get_json("connect/endpoints")) == [zs.DEFAULT_ENDPOINT]
+    assert json.loads(client.get_json("listen/endpoints")) == []
+    peer = zs.zenoh_config("peer")
+    assert json.loads(peer.get_json("listen/endpoints")) == []  # not tcp/[::]:0
+    router = zs.zenoh_config("router")
+    assert json.loads(router.get_json("listen/endpoints")) == [zs.DEFAULT_ENDPOINT]
+    assert json.loads(router.get_json("connect/endpoints")) == []
+    monkeypatch.setenv(zs.ENV_CONNECT, "tcp/127.0.0.1:1234, tcp/127.0.0.1:1235")
+    monkeypatch.setenv(zs.ENV_MODE, "peer")
+    env = zs.zenoh_config()
+    assert json.loads(env.get_json("mode")) == "peer"
+    assert json.loads(env.get_json("connect/endpoints")) == [
+        "tcp/127.0.0.1:1234",
+        "tcp/127.0.0.1:1235",
+    ]
+    for bad in ("127.0.0.1:7447", "tcp/127.0.0.1", "tcp/localhost:x"):
+        with pytest.raises(zs.ZenohConfigError, match="bad Zenoh endpoint"):
+            zs.zenoh_config("client", connect=bad)
+    with pytest.raises(zs.ZenohConfigError, match="mode"):
+        zs.zenoh_config("broker")
+    with pytest.raises(zs.ZenohConfigError, match="does not listen"):
+        zs.zenoh_config("client", listen="tcp/127.0.0.1:0")
+
+
+def test_unreachable_router_is_a_clear_error():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(zs.ZenohUnreachableError) as info:
+        zs.open_session("client", connect=endpoint)
+    assert endpoint in str(info.value) and info.value.endpoints == [endpoint]
+    assert ".rs:" not in str(info.value)
+    with pytest.raises(can.CanInitializationError, match=endpoint) as info:
+        can.Bus(interface="zenoh", channel="x", connect=endpoint)
+    assert isinstance(info.value.__cause__, zs.ZenohUnreachableError)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_router_main_stops_cleanly_on_signal(sig, tmp_path):
+    child, endpoint = start_router(dict(os.environ), tmp_path)
+    try:
+        with zs.open_session("client", connect=endpoint) as session:
+            assert session.info.routers_zid()
+        time.sleep(0.2)
+        assert child.stop(sig) == 0
+        assert any("stopped" in line for line in child.rest())
+    finally:
+        child.stop(signal.SIGKILL)
+
+
+# --- the python-can plugin ----------------------------------------------------------------
+
+ECHO_CHILD = r"""
+import sys, can
+bus = can.Bus(interface="zenoh", channel=sys.argv[1])
+print("ready", bus.channel_info, flush=True)
+for _ in range(int(sys.argv[2])):
+    m = bus.recv(8.0)
+    if m is None:
+        break
+    fields = (m.arbitration_id, int(m.is_extended_id), int(m.is_remote_frame), m.dlc, m.data.hex())
+    print("rx", "|".join(map(str, fields)), flush=True)
+    bus.send(m)
+bus.shutdown()
+print("done", flush=True)
+"""
+
+
+def test_two_processes_exchange_frames_byte_exactly(zenv, children, buses):
+    frames = [
+        msg(i * 0xE3 % 0x800, bytes((i * 37 + k) % 256 for k in range(i % 9))) for i in range(45)
+    ]
+    frames += [msg(0x000), msg(0x7FF, b"\xff" * 8)]
+    frames.append(
+        can.Message(arbitration_id=0x701, is_extended_id=False, is_remote_frame=True, dlc=1)
+    )
+    child = children([sys.executable, "-c", ECHO_CHILD, "xp", str(len(frames))], zenv)
+    bus = buses(channel="xp")
+    child.expect("ready")
+    assert bus.wait_for_receivers(5.0)
+    for f in frames:
+        bus.send(f)
+    echoed = [bus.recv(5.0) for _ in frames]
+    child.expect("done")
+    received = [line[3:].split("|") for line in child.seen if line.startswith("rx ")]
+    assert received == [
+        [str(f.arbitration_id), "0", str(int(f.is_remote_frame)), str(f.dlc), f.data.hex()]
+        for f in frames
+    ]
+    assert all(e is not None for e in echoed)
+    for sent, back in zip(frames, echoed, strict=True):
+        assert same_frame(sent, back), (sent, back)
+        assert back.is_rx and back.channel == "xp"
+    assert bus.recv(0.2) is None  # nothing more, and our own frames never came back
+
+
+def test_channels_are_isolated(zenv, buses):
+    a1, a2 = buses(channel="iso_a"), buses(channel="iso_a")
+    b1, b2 = buses(channel="iso_b"), buses(channel="iso_b")
+    settle(a1, a2)
+    settle(b1, b2)
+    for i in range(5):
+        a1.send(msg(0x100 + i, b"a"))
+    b1.send(msg(0x200, b"b"))
+    assert [m.arbitration_id for m in drain(a2)] == [0x100, 0x101, 0x102, 0x103, 0x104]
+    assert [m.arbitration_id for m in drain(b2, 0.1)] == [0x200]
+    assert drain(a1, 0.1) == [] and drain(b1, 0.1) == []
+    for bad in ("a/b", "can*", "", "x y"):
+        with pytest.raises(ValueError, match="channel"):
+            can.Bus(interface="zenoh", channel=bad)
+
+
+def test_own_frames_only_on_request(zenv, buses):
+    quiet, other = buses(channel="own"), buses(channel="own")
+    loud = buses(channel="own", receive_own_messages=True)
+    settle(quiet, other, loud)
+    quiet.send(msg(0x10, b"q"))
+    loud.send(msg(0x11, b"l"))
+    assert sorted(m.arbitration_id for m in drain(other)) == [0x10, 0x11]  # two senders
+    assert [m.arbitration_id for m in drain(quiet, 0.1)] == [0x11]
+    got = drain(loud, 0.1)  # order between senders is not global: own frames come back first
+    assert sorted((m.arbitration_id, m.is_rx) for m in got) == [(0x10, True), (0x11, False)]
+
+
+def test_buses_sharing_a_session_see_each_other_but_not_themselves(zenv, buses):
+    with zs.open_session() as session:
+        x, y = buses(channel="shared", session=session), buses(channel="shared", session=session)
+        seen: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        session.declare_subscriber(x.key, lambda s: seen.put(s.payload.to_bytes()))
+        x.send(msg(0x1, b"x"))
+        assert [m.data for m in drain(y, 0.2)] == [b"x"]
+        assert drain(x, 0.1) == []
+        recorded = can_frame.decode(seen.get(timeout=1.0))  # a co-located recorder sees it
+        assert recorded.data == b"x"
+        x.shutdown()
+        y.shutdown()
+        assert not session.is_closed()  # a shared session is the caller's to close
+
+
+def test_garbage_payloads_are_counted_not_raised(zenv, buses):
+    bus = buses(channel="junk")
+    good = msg(0x42, b"ok")
+    with zs.open_session() as raw:
+        key = keys.can_frames("junk")
+        for payload in (
+            b"",
+            b"garbage",
+            can_frame.HEADER.pack(9, 0, 0, 1, 0.0, 0),
+            can_frame.HEADER.pack(1, 0, 12, 1, 0.0, 0) + bytes(12),
+            can_frame.HEADER.pack(1, 0, 4, 1, 0.0, 0) + bytes(3),
+            can_frame.encode(good, sender=0),
+        ):
+            raw.put(key, payload)
+        got = bus.recv(3.0)
+    assert got is not None and same_frame(got, good)
+    assert bus.rejected_frames == 5
+    assert bus.recv(0.1) is None
+    bus.send(msg(0x43))  # still usable
+
+
+def test_tool_arguments_are_accepted(zenv, buses):
+    bus = buses(channel=0, bitrate=500000, data_bitrate=None, single_handle=True, timing=None)
+    assert bus.channel_info.startswith("Zenoh CAN channel 0 ")
+    bus.state = can.BusState.PASSIVE
+    assert bus.state is can.BusState.PASSIVE
+    with pytest.raises(can.CanOperationError, match="FD"):
+        bus.send(can.Message(arbitration_id=1, is_extended_id=False, is_fd=True, data=bytes(12)))
+    assert can.detect_available_configs(interfaces=["zenoh"]) == [
+        {"interface": "zenoh", "channel": "can0"}
+    ]
+
+
+# --- python-can's tools --------------------------------------------------------------------
+
+
+def test_can_logger_records_frames_of_another_process(zenv, children, buses, tmp_path):
+    out = tmp_path / "out.asc"
+    logger = children(
+        [
+            sys.executable,
+            "-m",
+            "can.logger",
+            "-i",
+            "zenoh",
+            "-c",
+            "lg",
+            "-b",
+            "500000",
+            "-f",
+            str(out),
+        ],
+        zenv,
+    )
+    assert "ZenohCanBus" in logger.expect("Connected to")
+    logger.expect("Can Logger")
+    bus = buses(channel="lg")
+    assert bus.wait_for_receivers(5.0)
+    sent = [msg(0x180 + i, bytes([i] * (i % 9))) for i in range(20)]
+    for m in sent:
+        bus.send(m)
+    time.sleep(0.8)  # let the logger take them off its queue
+    assert logger.stop(signal.SIGINT) == 0, logger.stderr()  # SIGINT: the file is flushed
+    logged = list(can.ASCReader(str(out)))
+    assert [(m.arbitration_id, bytes(m.data)) for m in logged] == [
+        (m.arbitration_id, bytes(m.data)) for m in sent
+    ]
+
+
+def test_can_player_replays_a_file(zenv, children, buses, tmp_path):
+    path = tmp_path / "in.asc"
+    frames = [msg(0x300 + i, bytes([i, i])) for i in range(10)]
+    with can.ASCWriter(str(path)) as writer:
+        for i, m in enumerate(frames):
+            m.timestamp = 100.0 + i * 0.001
+            writer(m)
+    bus = buses(channel="pl")
+    player = children(
+        [sys.executable, "-m", "can.player", "-i", "zenoh", "-c", "pl", str(path)], zenv
+    )
+    got = [bus.recv(8.0) for _ in frames]
+    assert player.proc.wait(10) == 0, player.stderr()
+    assert all(g is not None for g in got)
+    assert [(g.arbitration_id, bytes(g.data)) for g in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in frames
+    ]
+
+
+def test_can_viewer_shows_frames(zenv, children, buses):
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    env = dict(zenv, TERM="xterm")
+    viewer = children(
+        [sys.executable, "-m", "can.viewer", "-i", "zenoh", "-c", "vw"],
+        env,
+        tty=slave,
+    )
+    os.close(slave)
+    try:
+        bus = buses(channel="vw")
+        assert bus.wait_for_receivers(8.0), viewer.stderr()
+        for i in range(3):
+            bus.send(msg(0x1A0 + i, bytes([i] * 4)))
+        screen = b""
+        deadline = time.monotonic() + 5
+        while b"0x1A2" not in screen and time.monotonic() < deadline:
+            if select.select([master], [], [], 0.1)[0]:
+                with contextlib.suppress(OSError):
+                    screen += os.read(master, 65536)
+        assert b"0x1A2" in screen
+        os.write(master, b"q")
+        assert viewer.proc.wait(5) == 0
+    finally:
+        os.close(master)
+
+
+# --- bridge ----------------------------------------------------------------------------------
+
+
+def test_bridge_virtual_zenoh_both_ways_without_loops(zenv, buses):
+    device = can.Bus(interface="virtual", channel="vbridge")
+    bridge = CanBridge(
+        can.Bus(interface="virtual", channel="vbridge"),
+        ZenohCanBus("br", preserve_timestamps=True),
+    )
+    bridge.start()
+    try:
+        remote = buses(channel="br")
+        assert remote.wait_for_receivers(5.0) and bridge.zenoh_bus.wait_for_receivers(5.0)
+        to_zenoh = [msg(0x180 + i, bytes([i] * 6)) for i in range(10)]
+        from_zenoh = [msg(0x200 + i, bytes([i, 0x0F, 0, 0])) for i in range(10)]
+        for m in to_zenoh:
+            device.send(m)
+        for m in from_zenoh:
+            remote.send(m)
+        on_zenoh = [remote.recv(3.0) for _ in to_zenoh]
+        on_can = [device.recv(3.0) for _ in from_zenoh]
+        assert all(m is not None for m in on_zenoh + on_can)
+        assert all(same_frame(a, b) for a, b in zip(to_zenoh, on_zenoh, strict=True))
+        assert all(same_frame(a, b) for a, b in zip(from_zenoh, on_can, strict=True))
+        time.sleep(0.3)  # an echo would have come back by now
+        assert drain(remote, 0.1) == [] and drain(device, 0.1) == []
+        assert (bridge.to_zenoh, bridge.from_zenoh, bridge.send_errors) == (10, 10, 0)
+        with pytest.raises(ValueError, match="loop"):
+            CanBridge(can.Bus(interface="virtual", channel="v2", receive_own_messages=True), remote)
+    finally:
+        bridge.stop()
+        bridge.can_bus.shutdown()
+        bridge.zenoh_bus.shutdown()
+        device.shutdown()
+
+
+def test_bridge_main_counts_and_exits_on_signal(zenv, children, buses):
+    bridge = children(
+        [
+            sys.executable,
+            "-m",
+            "isp_hil.transport.can_bridge",
+            "--can-interface",
+            "virtual",
+            "--can-channel",
+            "vb",
+            "--zenoh-channel",
+            "bm",
+        ],
+        zenv,
+    )
+    bus = buses(channel="bm")
+    assert bus.wait_for_receivers(8.0), bridge.stderr()
+    for i in range(7):
+        bus.send(msg(0x600 + i, bytes(8)))
+    time.sleep(0.5)
+    assert bridge.stop(signal.SIGTERM) == 0, bridge.stderr()
+    assert "forwarded 0 frames CAN->Zenoh and 7 Zenoh->CAN, 0 send errors" in bridge.stderr()
+
+
+def _kernel_has_socketcan() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (AttributeError, OSError):
+        return False
+    return True
+
+
+@pytest.mark.skipif(_kernel_has_socketcan(), reason="this kernel has SocketCAN")
+def test_bridge_without_socketcan_is_a_clear_error(zenv):
+    result = subprocess.run(
+        [sys.executable, "-m", "isp_hil.transport.can_bridge", "--can-channel", "vcan0"],
+        capture_output=True,
+        text=True,
+        env=zenv,
+        timeout=20,
+    )
+    assert result.returncode == 2
+    assert "SocketCAN not available on this kernel" in result.stderr
+    assert f"[Errno {errno.EAFNOSUPPORT}]" in result.stderr
