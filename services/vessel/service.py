@@ -8,6 +8,7 @@ which needs no start-up ordering and no flow control.
 from __future__ import annotations
 
 import sys
+import time
 
 import numpy as np
 
@@ -35,7 +36,7 @@ class VesselFeedClient:
     """The vessel motion at step boundaries and midpoints, fetched chunk by chunk
     from the vessel service (the same ``at(k, half)`` as the embedded feed)."""
 
-    def __init__(self, session, rate_hz: float, timeout_s: float = 10.0):
+    def __init__(self, session, rate_hz: float, timeout_s: float = 60.0):
         self.session = session
         self.h = 1.0 / rate_hz
         self.per = chunk_half_steps(rate_hz)
@@ -44,13 +45,17 @@ class VesselFeedClient:
         self._first = 0
 
     def _fetch(self, n: int) -> None:
-        for reply in self.session.get(f"{keys.vessel_motion()}?chunk={n}", timeout=self.timeout):
-            if reply.ok is None:
-                raise ServiceError(f"vessel service refused chunk {n}: {reply.err.payload}")
-            chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
-            self._chunk = chunk.rows
-            self._first = chunk.first_index
-            return
+        deadline = time.monotonic() + self.timeout
+        while time.monotonic() < deadline:  # the vessel service may still be starting
+            for reply in self.session.get(f"{keys.vessel_motion()}?chunk={n}", timeout=1.0):
+                if reply.ok is None:
+                    raise ServiceError(f"vessel service refused chunk {n}: "
+                                       f"{reply.err.payload.to_string()}")
+                chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
+                self._chunk = chunk.rows
+                self._first = chunk.first_index
+                return
+            time.sleep(0.1)
         raise ServiceError(f"no vessel service answered for chunk {n} within {self.timeout} s")
 
     def at(self, k: int, half: int):
