@@ -122,8 +122,11 @@ class Service:
         service blocked waiting still shows it is alive."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            wait = HEALTH_PERIOD_S if deadline is None else min(
-                HEALTH_PERIOD_S, deadline - time.monotonic())
+            wait = (
+                HEALTH_PERIOD_S
+                if deadline is None
+                else min(HEALTH_PERIOD_S, deadline - time.monotonic())
+            )
             try:
                 return self.events.get(timeout=max(0.0, wait))
             except queue.Empty:

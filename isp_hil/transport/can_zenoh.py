@@ -36,6 +36,12 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   received ones (counted in ``rejected_frames``).
 - ``rx_queue_size``: frames held for ``recv`` before new ones are dropped and
   counted in ``overrun_frames`` (0: unbounded).
+- ``on_receive``: a callable given each received frame instead of queueing it
+  for ``recv`` (as a python-can Listener would be, minus the Notifier thread),
+  for services that merge CAN frames into an event loop of their own.
+
+``can_filters`` are applied natively, in the Zenoh callback: a frame that no
+filter passes costs a header check and is neither decoded nor queued.
 
 Other arguments python-can's tools pass (``bitrate``, ``data_bitrate``,
 ``timing``, ``single_handle``...) mean nothing here and are ignored.
@@ -52,6 +58,7 @@ import secrets
 import threading
 import time
 import weakref
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -133,8 +140,10 @@ class ZenohCanBus(can.BusABC):
         preserve_timestamps: bool = False,
         fd: bool = False,
         rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
+        on_receive: Callable[[can.Message], None] | None = None,
         **kwargs: Any,
     ) -> None:
+        self._on_receive = on_receive
         self._channel = channel_name(channel)
         self._key = keys.can_frames(self._channel)
         self.receive_own_messages = bool(receive_own_messages)
@@ -234,6 +243,8 @@ class ZenohCanBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
+        if self._on_receive is not None:
+            raise can.CanOperationError("this bus hands its frames to on_receive, not to recv")
         try:
             msg = self._queue.get(timeout=timeout)
         except queue.Empty:
@@ -242,7 +253,7 @@ class ZenohCanBus(can.BusABC):
             self._queue.put(_CLOSED)  # wake any other reader too
             raise can.CanOperationError("Cannot operate on a closed bus")
         self.received_frames += 1
-        return msg, False
+        return msg, True  # filtered in _deliver already
 
     def shutdown(self) -> None:
         super().shutdown()
@@ -331,6 +342,11 @@ class ZenohCanBus(can.BusABC):
             return
         if sender == self._sender:
             msg.is_rx = False
+        if self._filters and not self._matches_filters(msg):
+            return
+        if self._on_receive is not None:
+            self._on_receive(msg)
+            return
         if self._rx_limit and self._queue.qsize() >= self._rx_limit:
             with self._counter_lock:
                 self.overrun_frames += 1

@@ -31,7 +31,7 @@ from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
-from services.plant.drive_service import open_can_bus, start_can_reader
+from services.plant.drive_service import open_can_bus
 
 NODES = wire.DRIVE_NODE_IDS
 NAN3 = np.full(3, np.nan)
@@ -64,6 +64,32 @@ def start_mavlink_reader(service: Service, link) -> threading.Thread:
     return thread
 
 
+class CountingBus:
+    """Counts, per drive, the frames the master sends that the drive consumes, so each
+    drive knows in lockstep when it has all of a cycle's."""
+
+    def __init__(self, bus):
+        self.bus = bus
+        self.sent_to = {n: 0 for n in NODES}
+
+    def send(self, msg, timeout=None) -> None:
+        self.bus.send(msg, timeout)
+        cob = msg.arbitration_id
+        for n in NODES:
+            if cob in (
+                0x000,
+                0x080,
+                wire.heartbeat_id(wire.MASTER_NODE_ID),
+                wire.rpdo_id(n),
+                wire.sdo_rx_id(n),
+            ):
+                self.sent_to[n] += 1
+
+    def take_counts(self) -> dict[int, int]:
+        counts, self.sent_to = self.sent_to, {n: 0 for n in NODES}
+        return counts
+
+
 class ControllerService:
     def __init__(self, service: Service):
         self.service = service
@@ -71,8 +97,23 @@ class ControllerService:
         self.scenario = cfg.scenario()
         self.h = 1.0 / self.scenario.controller.rate_hz
         self.n_steps = int(round(self.scenario.duration_s / self.h))
-        self.bus = open_can_bus(service)
-        self.master = CanopenMaster(self.bus, NODES, notifier=False)
+        # What the master consumes: each drive's EMCY, TPDOs, SDO answers, heartbeat.
+        self.bus = open_can_bus(
+            service,
+            [
+                f(n)
+                for n in NODES
+                for f in (
+                    wire.emcy_id,
+                    wire.tpdo_id,
+                    lambda n: wire.tpdo_id(n, 2),
+                    wire.sdo_tx_id,
+                    wire.heartbeat_id,
+                )
+            ],
+        )
+        self.counting = CountingBus(self.bus)
+        self.master = CanopenMaster(self.counting, NODES, notifier=False)
         try:
             self.link = open_link(cfg.mavlink.url, session=service.session)
         except (ValueError, LinkError) as exc:
@@ -164,7 +205,6 @@ class ControllerService:
                         kind, key, payload, k, dones, frames, mav_bytes
                     )
             t = k * self.h
-            sent0 = self.master.counters.sent
             self.supervise()
             self.master.sync(t)
             # Wait until the drives and the INS are done with cycle k.
@@ -178,10 +218,10 @@ class ControllerService:
                     )
             self.control(k, t)
             self.master.send_rpdos(t)
-            s.publish(
-                keys.clock_done("controller"),
-                messages.StepDone(k, self.master.counters.sent - sent0).encode(),
-            )
+            for n, count in self.counting.take_counts().items():
+                s.publish(
+                    keys.clock_done(f"controller/drive{n}"), messages.StepDone(k, count).encode()
+                )
             for d in dones.values():
                 d.pop(k, None)
             frames = {n: 0 for n in NODES}
@@ -317,7 +357,6 @@ def run(service: Service) -> int:
     service.subscribe(keys.clock_tick(), "tick")
     if service.config.run.clock == "lockstep":
         service.subscribe(keys.clock_done_all(), "done")
-    start_can_reader(service, ctl.bus)
     start_mavlink_reader(service, ctl.link)
     try:
         if service.config.run.clock == "lockstep":

@@ -28,15 +28,25 @@ from services.plant.drive_node import DriveNode
 from services.sensors.encoder import EncoderModel
 
 
-def open_can_bus(service: Service) -> can.BusABC:
-    """The CAN bus of the run config: any python-can interface; the Zenoh one shares
-    the service's session."""
+def open_can_bus(service: Service, ids: list[int]) -> can.BusABC:
+    """The CAN bus of the run config, receiving only the frames with these ids into
+    the service's event queue: any python-can interface; the Zenoh one shares the
+    service's session and filters in its callback, others get a reader thread."""
     c = service.config.can
-    kwargs = {"session": service.session} if c.interface == "zenoh" else {}
+    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+    kwargs = {}
+    if c.interface == "zenoh":
+        kwargs = {
+            "session": service.session,
+            "on_receive": lambda msg: service.events.put(("can", "", msg)),
+        }
     try:
-        return can.Bus(interface=c.interface, channel=c.channel, **kwargs)
+        bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
+    if c.interface != "zenoh":
+        start_can_reader(service, bus)
+    return bus
 
 
 def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
@@ -58,15 +68,6 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
     thread = threading.Thread(target=read, name="can-reader", daemon=True)
     thread.start()
     return thread
-
-
-#: Frames only the master sends (NMT, SYNC, RPDO, SDO request, its heartbeat).
-def from_master(cob_id: int) -> bool:
-    return (
-        cob_id in (0x000, 0x080, wire.heartbeat_id(wire.MASTER_NODE_ID))
-        or 0x200 < cob_id <= 0x27F
-        or 0x600 < cob_id <= 0x67F
-    )
 
 
 class GatedBus:
@@ -103,7 +104,17 @@ class DriveService:
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
         )
-        self.bus = open_can_bus(service)
+        # What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's heartbeat.
+        self.bus = open_can_bus(
+            service,
+            [
+                0x000,
+                0x080,
+                wire.rpdo_id(node_id),
+                wire.sdo_rx_id(node_id),
+                wire.heartbeat_id(wire.MASTER_NODE_ID),
+            ],
+        )
         self.gate = GatedBus(self.bus)
         self.gate.closed = self.lockstep
         self.node = DriveNode(self.gate, node_id, CiA402Drive(), notifier=False)
@@ -135,7 +146,7 @@ class DriveService:
     def run_lockstep(self) -> None:
         s = self.service
         done_prev = set()  # steps drive n-1 is done with
-        master_done: dict[int, int] = {}  # step -> frames the master sent in it
+        master_done: dict[int, int] = {}  # step -> frames the master sent us in it
         held: list[can.Message] = []  # frames that wait for the truth of their cycle
         k, master_frames, synced, turn_taken = 0, 0, False, False
         self.node.start(0.0)
@@ -168,14 +179,13 @@ class DriveService:
                 t = k * self.h
                 while held and (k in self.truth or held[0].arbitration_id != 0x080):
                     msg = held.pop(0)
-                    if from_master(msg.arbitration_id):
-                        master_frames += 1
-                        if msg.arbitration_id == 0x080:
-                            if synced:
-                                raise ServiceError(f"second SYNC in cycle {k}")
-                            self.feedback(self.truth[k])
-                            self.node.tick(t)
-                            synced = True
+                    master_frames += 1  # the bus passes only what the master sends us
+                    if msg.arbitration_id == 0x080:
+                        if synced:
+                            raise ServiceError(f"second SYNC in cycle {k}")
+                        self.feedback(self.truth[k])
+                        self.node.tick(t)
+                        synced = True
                     self.node.handle(msg, t)
                     progress = True
                 if synced and not turn_taken and (self.node_id == 1 or k in done_prev):
@@ -258,8 +268,7 @@ def run(service: Service) -> int:
     if drive.lockstep:
         if node_id > 1:
             service.subscribe(keys.clock_done(f"drive{node_id - 1}"), "done_prev")
-        service.subscribe(keys.clock_done("controller"), "done_master")
-    start_can_reader(service, drive.bus)
+        service.subscribe(keys.clock_done(f"controller/drive{node_id}"), "done_master")
     try:
         drive.run_lockstep() if drive.lockstep else drive.run_realtime()
     finally:

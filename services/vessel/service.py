@@ -49,8 +49,9 @@ class VesselFeedClient:
         while time.monotonic() < deadline:  # the vessel service may still be starting
             for reply in self.session.get(f"{keys.vessel_motion()}?chunk={n}", timeout=1.0):
                 if reply.ok is None:
-                    raise ServiceError(f"vessel service refused chunk {n}: "
-                                       f"{reply.err.payload.to_string()}")
+                    raise ServiceError(
+                        f"vessel service refused chunk {n}: {reply.err.payload.to_string()}"
+                    )
                 chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
                 self._chunk = chunk.rows
                 self._first = chunk.first_index
