@@ -152,9 +152,13 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         f'clock = "{args.clock}"\nduration_s = {args.duration}\nseed = {args.seed}\n'
         f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
         f"run_dir = {json.dumps(str(run_dir))}\n"
+        f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
         "[zenoh]\n"
         f"connect = {json.dumps(connect)}\n"
         'mode = "client"\n'
+        "[can]\n"
+        f"interface = {json.dumps(args.can_interface)}\n"
+        f"channel = {json.dumps(args.can_channel)}\n"
     )
 
 
@@ -172,9 +176,20 @@ def main(argv=None) -> int:
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
+    p.add_argument(
+        "--rpdo-timeout-ms",
+        type=int,
+        metavar="MS",
+        help="the drives' RPDO watchdog (default: the EDS's 3 ms in lockstep, "
+        "50 ms in real time on a host that is not real-time)",
+    )
     args = p.parse_args(argv)
     if not args.duration > 0:
         p.error("--duration must be > 0")
+    if args.no_router and (args.hosts or not args.zenoh):
+        p.error("--no-router needs --zenoh and no --hosts")
+    if args.rpdo_timeout_ms is None:
+        args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0
     root = Path(__file__).resolve().parents[1]
     run_dir = Path(args.run_dir or root / "runs" / time.strftime("%Y%m%d-%H%M%S")).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -188,7 +203,8 @@ def main(argv=None) -> int:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text())
         else:
-            hosts = [Host("local", f"tcp/127.0.0.1:{free_port()}", [], list(SERVICES))]
+            endpoint = args.zenoh or f"tcp/127.0.0.1:{free_port()}"
+            hosts = [Host("local", endpoint, [], list(SERVICES))]
         return run(launcher, hosts, args, run_dir)
     except (LaunchError, OSError) as exc:
         launcher.say(f"error: {exc}")
@@ -204,7 +220,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
     say(f"run folder {run_dir}")
-    for host in hosts:
+    for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]
         for ep in others:

@@ -25,6 +25,8 @@ class RunSettings:
     run_dir: str = "runs/latest"
     #: Real time: the controller sends its RPDOs at the latest this long after SYNC.
     cycle_deadline_ms: float = 0.9
+    #: The emulated drives' RPDO watchdog (0x1400 sub5), ms; 0 keeps the EDS's 3 ms.
+    rpdo_timeout_ms: int = 0
     #: Give up when a lockstep step waits longer than this (a service died).
     step_timeout_s: float = 10.0
 
@@ -66,6 +68,10 @@ class RunConfig:
         if not 0.05 <= r.cycle_deadline_ms <= 100:
             raise ScenarioError(
                 f"run.cycle_deadline_ms must be within 0.05..100, got {r.cycle_deadline_ms}"
+            )
+        if not 0 <= r.rpdo_timeout_ms <= 65535:
+            raise ScenarioError(
+                f"run.rpdo_timeout_ms must be within 0..65535, got {r.rpdo_timeout_ms}"
             )
         if not r.step_timeout_s > 0:
             raise ScenarioError("run.step_timeout_s must be > 0")

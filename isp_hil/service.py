@@ -24,6 +24,7 @@ from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 90.0
+SWITCH_INTERVAL_S = 2e-4
 
 
 class JsonLogFormatter(logging.Formatter):
@@ -120,6 +121,7 @@ class Service:
     def next_event(self, timeout: float | None):
         """The next event, or None after timeout; publishes health meanwhile, so a
         service blocked waiting still shows it is alive."""
+        self.health()  # rate-limited: at most once a HEALTH_PERIOD_S
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             wait = (
@@ -164,6 +166,9 @@ def service_main(
     if extra_args:
         extra_args(parser)
     args = parser.parse_args(argv)
+    # Zenoh delivers on its own threads: hand the GIL over quickly, so a frame never
+    # waits the default 5 ms for a busy main thread.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     full_name = name if getattr(args, "node_id", None) is None else f"{name}{args.node_id}"
     log = setup_logging(full_name, args.log_level)
     try:

@@ -35,6 +35,8 @@ from services.plant.drive_service import open_can_bus
 
 NODES = wire.DRIVE_NODE_IDS
 NAN3 = np.full(3, np.nan)
+INS_STALE_S = 0.05  # 10 INS periods
+TPDO_STALE_S = 0.02  # 20 SYNC periods
 
 
 def drive_of(cob_id: int) -> int | None:
@@ -126,6 +128,9 @@ class ControllerService:
         self.records: list[list[float]] = []
         self.cycle_us: list[float] = []
         self.deadline_misses = 0
+        self.faults = 0
+        self.holds = 0
+        self.holding = False
 
     def on_frame(self, msg, t: float) -> None:
         self.master.handle(msg, t)
@@ -135,22 +140,45 @@ class ControllerService:
             self.ins = sample
         return len(data)
 
+    def data_ok(self, t: float) -> bool:
+        """Every drive enabled with fresh TPDOs and a fresh INS sample: else hold."""
+        if not self.master.all_in(Cia402State.OPERATION_ENABLED) or self.ins is None:
+            return False
+        if t - self.ins.t > INS_STALE_S:
+            return False
+        return not self.master.stale(t, TPDO_STALE_S)
+
     def control(self, k: int, t: float) -> None:
-        """One control step: torques for the drives from the latest measurements."""
-        ready = self.master.all_in(Cia402State.OPERATION_ENABLED) and self.ins is not None
+        """One control step: torques for the drives from the latest measurements. While
+        data are missing or stale the torque is held at zero; when they return, the
+        control law starts afresh (no wound-up integrals)."""
         tau = np.zeros(3)
         out = None
-        if ready:
+        ok = self.data_ok(t)
+        if ok:
             if self.active_since is None:
                 self.active_since = t
                 self.service.info("drives enabled: control on", t=t)
+            if self.holding:
+                self.service.info("data back: control law restarted", t=t)
+                self.controller = make_controller(self.scenario.controller)
+                self.holding = False
             states = [self.master.state(n) for n in NODES]
             q = np.array([s.position_rad for s in states])
             dq = np.array([s.velocity_rad_s for s in states])
             out = self.controller.step(t, q, None if self.observer else dq, self.ins)
             tau = out.tau
+        elif self.active_since is not None and not self.holding:
+            self.holding = True
+            self.holds += 1
+            self.service.warn(
+                "stale or missing data: holding torque at zero",
+                t=t,
+                stale_drives=self.master.stale(t, TPDO_STALE_S),
+                ins_age_s=None if self.ins is None else t - self.ins.t,
+            )
         self.master.set_torques([float(x) for x in tau])
-        self.record(k, t, ready, tau, out)
+        self.record(k, t, ok, tau, out)
 
     def record(self, k, t, active, tau, out) -> None:
         def v(x, n=3):
@@ -183,6 +211,15 @@ class ControllerService:
             st = self.master.state(n)
             if not st.started and (st.bootups > 0 or st.nmt_state is not None):
                 self.master.start_nodes([n])
+            if st.state == Cia402State.FAULT and not st.fault_reset:
+                # Leave Fault only through the state machine: reset, then enable again.
+                self.faults += 1
+                self.service.warn(
+                    "drive in fault: resetting",
+                    node=n,
+                    emcy=hex(st.last_emcy.code) if st.last_emcy else None,
+                )
+                self.master.fault_reset([n])
         self.master.enable()
 
     # -- lockstep -----------------------------------------------------------------
@@ -321,11 +358,7 @@ class ControllerService:
             self.on_mavlink(payload)
         elif kind == "tick":
             tick = messages.ClockTick.decode(payload)
-            offset = (
-                min(offset, tick.t - time.monotonic())
-                if offset is not None
-                else (tick.t - time.monotonic())
-            )
+            offset = tick.t - time.monotonic()  # the plant's clock, as of its latest tick
         return offset
 
     def save(self) -> None:
@@ -339,6 +372,8 @@ class ControllerService:
             "active_since_s": self.active_since,
             "cycles": len(self.records),
             "deadline_misses": self.deadline_misses,
+            "drive_faults": self.faults,
+            "holds": self.holds,
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
             "mavlink": self.decoder.counters(),

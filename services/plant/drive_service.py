@@ -118,6 +118,8 @@ class DriveService:
         self.gate = GatedBus(self.bus)
         self.gate.closed = self.lockstep
         self.node = DriveNode(self.gate, node_id, CiA402Drive(), notifier=False)
+        if cfg.run.rpdo_timeout_ms:  # as a commissioning tool would set it
+            self.node.node.sdo[wire.OD_RPDO1_COMM][5].raw = cfg.run.rpdo_timeout_ms
         self.truth: dict[int, messages.PlantTruthMsg] = {}
         self.latencies_us: list[float] = []
         self._sync_wall = None

@@ -22,6 +22,7 @@ from services.vessel.service import VesselFeedClient
 
 NODES = (1, 2, 3)
 READY_TIMEOUT_S = 60.0
+MAX_LAG_S = 0.05
 
 
 def wait_until_ready(service: Service, names) -> None:
@@ -96,14 +97,20 @@ def run(service: Service) -> int:
         if lockstep:
             tau = _wait_torques(service, pending, k, cfg.run.step_timeout_s)
         else:
+            # Real time: physics keeps the wall clock; a step that starts late is counted.
             deadline = wall0 + (k + 1) * h
             while True:
                 event = service.next_event(max(0.0, deadline - time.perf_counter()))
                 if event is None:
                     break
                 _take_torque(service, event, latest)
-            if time.perf_counter() > deadline + h:
+                if time.perf_counter() >= deadline:
+                    break
+            lag = time.perf_counter() - deadline
+            if lag > h:
                 late_steps += 1
+                if lag > MAX_LAG_S:  # hopelessly behind: let time slip, do not burst
+                    wall0 += lag
             tau = latest.copy()
         for name, value in (
             ("q", s.q),

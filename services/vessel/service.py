@@ -8,6 +8,7 @@ which needs no start-up ordering and no flow control.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 import numpy as np
@@ -34,36 +35,64 @@ def build_chunk(model: VesselModel, n: int, h: float) -> messages.VesselChunk:
 
 class VesselFeedClient:
     """The vessel motion at step boundaries and midpoints, fetched chunk by chunk
-    from the vessel service (the same ``at(k, half)`` as the embedded feed)."""
+    from the vessel service (the same ``at(k, half)`` as the embedded feed). The
+    next chunk is asked for as soon as a chunk is first used, so a real-time loop
+    does not wait for it."""
 
     def __init__(self, session, rate_hz: float, timeout_s: float = 60.0):
         self.session = session
         self.h = 1.0 / rate_hz
         self.per = chunk_half_steps(rate_hz)
         self.timeout = timeout_s
-        self._chunk = None
-        self._first = 0
+        self._chunks: dict[int, np.ndarray] = {}
+        self._asked: set[int] = set()
+        self._lock = threading.Condition()
+        self._current = -1
 
-    def _fetch(self, n: int) -> None:
-        deadline = time.monotonic() + self.timeout
-        while time.monotonic() < deadline:  # the vessel service may still be starting
-            for reply in self.session.get(f"{keys.vessel_motion()}?chunk={n}", timeout=1.0):
-                if reply.ok is None:
-                    raise ServiceError(
-                        f"vessel service refused chunk {n}: {reply.err.payload.to_string()}"
-                    )
-                chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
-                self._chunk = chunk.rows
-                self._first = chunk.first_index
+    def _ask(self, n: int) -> None:
+        if n in self._asked:
+            return
+        self._asked.add(n)
+
+        def on_reply(reply) -> None:
+            if reply.ok is None:
+                with self._lock:
+                    self._asked.discard(n)  # refused or timed out: ask again
+                    self._lock.notify_all()
                 return
-            time.sleep(0.1)
-        raise ServiceError(f"no vessel service answered for chunk {n} within {self.timeout} s")
+            chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
+            with self._lock:
+                self._chunks[n] = chunk.rows
+                self._lock.notify_all()
+
+        self.session.get(f"{keys.vessel_motion()}?chunk={n}", on_reply, timeout=5.0)
+
+    def _chunk(self, n: int) -> np.ndarray:
+        deadline = time.monotonic() + self.timeout
+        with self._lock:
+            while n not in self._chunks:
+                self._ask(n)  # the vessel service may still be starting
+                if not self._lock.wait(timeout=min(0.5, max(0.0, deadline - time.monotonic()))):
+                    self._asked.discard(n)
+                if time.monotonic() >= deadline:
+                    raise ServiceError(
+                        f"no vessel service answered for chunk {n} within {self.timeout:g} s"
+                    )
+            if n != self._current:
+                self._current = n
+                for old in [c for c in self._chunks if c < n]:
+                    del self._chunks[old]
+                self._ask(n + 1)
+            return self._chunks[n]
 
     def at(self, k: int, half: int):
         i = 2 * k + half
-        if self._chunk is None or not (self._first <= i < self._first + len(self._chunk)):
-            self._fetch(i // self.per)
-        return messages.motion_from_row(self._chunk[i - self._first])
+        n = i // self.per
+        rows = self._chunk(n)
+        if i - n * self.per >= len(rows):  # pragma: no cover - chunks overlap by one row
+            rows = self._chunk(n + 1)
+            n += 1
+        return messages.motion_from_row(rows[i - n * self.per])
 
 
 def run(service: Service) -> int:
