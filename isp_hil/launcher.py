@@ -177,6 +177,22 @@ def main(argv=None) -> int:
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
     p.add_argument(
+        "--zenoh",
+        metavar="ENDPOINT",
+        help="one host: the router endpoint (default a free tcp/127.0.0.1 port)",
+    )
+    p.add_argument(
+        "--no-router",
+        action="store_true",
+        help="one host: use the router already listening at --zenoh",
+    )
+    p.add_argument(
+        "--can-interface",
+        default="zenoh",
+        help="python-can interface of the drives and the controller (zenoh, socketcan)",
+    )
+    p.add_argument("--can-channel", default="can0", help="CAN channel (can0, vcan0, ...)")
+    p.add_argument(
         "--rpdo-timeout-ms",
         type=int,
         metavar="MS",

@@ -1,0 +1,78 @@
+"""Helpers for end-to-end tests: start the real processes, clean up after them."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+START_ALL = ROOT / "ops" / "start_all.sh"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_all(*args: str, timeout: float = 900.0) -> tuple[dict, subprocess.CompletedProcess]:
+    """Run ops/start_all.sh --json with args; return (metrics, process)."""
+    proc = subprocess.Popen(
+        ["bash", str(START_ALL), "--json", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGTERM)  # start_all stops its services on SIGTERM
+        out, err = proc.communicate(timeout=30)
+        raise AssertionError(f"start_all timed out:\n{err[-3000:]}") from None
+    done = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    assert proc.returncode == 0, f"start_all failed ({proc.returncode}):\n{err[-4000:]}"
+    lines = [line for line in out.splitlines() if line.strip()]
+    assert len(lines) == 1, f"stdout must be the JSON object alone, got:\n{out}"
+    return json.loads(lines[0]), done
+
+
+@contextmanager
+def background(cmd: list[str], **kw):
+    """A process for the duration of a with-block, stopped by SIGINT (then killed)."""
+    proc = subprocess.Popen(cmd, start_new_session=True, **kw)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+
+
+def router(port: int):
+    return background(
+        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL,
+    )
+
+
+def wait_port(port: int, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), 0.5).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"nothing listens on port {port}")

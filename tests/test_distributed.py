@@ -1,0 +1,131 @@
+"""The distributed emulator end to end: the real services, real Zenoh sessions,
+real CAN frames, real MAVLink bytes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from e2e import ROOT, background, free_port, router, start_all, wait_port
+
+from isp_hil.scenario import Scenario
+from isp_hil.sim import run as run_embedded
+
+pytestmark = pytest.mark.slow
+
+
+def test_lockstep_closed_loop_through_every_service_agrees_with_embedded(tmp_path):
+    metrics, _ = start_all(
+        "--duration", "20", "--controller", "stc", "--seed", "1", "--run-dir", str(tmp_path / "run")
+    )
+    assert metrics["controller"] == "stc" and metrics["clock"] == "lockstep"
+    assert max(metrics["rpy_err_max_deg"]) <= 0.03, metrics
+    assert metrics["control_on_at_s"] is not None and metrics["control_on_at_s"] < 0.05
+    # The same scenario and seed embedded, in one process.
+    embedded = run_embedded(Scenario(duration_s=20.0, seed=1), progress=False)
+    for name in ("rpy_err_max_deg", "rpy_err_rms_deg"):
+        np.testing.assert_allclose(metrics[name], embedded.metrics[name], rtol=0.05)
+    plant = np.load(tmp_path / "run" / "plant_series.npz")
+    dtau = np.abs(plant["tau"] - embedded.series["tau"][: len(plant["tau"])])
+    print(
+        f"largest torque difference embedded vs distributed: {dtau.max():.4f} N m; "
+        f"distributed real-time factor {metrics['real_time_factor']:.3f}"
+    )
+    for f in ("vessel", "plant", "drive1", "drive2", "drive3", "ins", "controller"):
+        log = (tmp_path / "run" / f"{f}.log").read_text().splitlines()
+        assert all(json.loads(line)["service"] == f for line in log if line.startswith("{"))
+
+
+def record_buses(port: int, can_log, mav_log):
+    """can.logger on the Zenoh CAN channel and a raw recorder of the INS's MAVLink bytes."""
+    env = {"ISP_HIL_ZENOH": f"tcp/127.0.0.1:{port}", "PATH": "/usr/bin:/bin"}
+    can_proc = background(
+        [sys.executable, "-m", "can.logger", "-i", "zenoh", "-c", "can0", "-f", str(can_log)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+    )
+    mav_code = (
+        "import signal, sys, zenoh\n"
+        "from bus_schemas import keys\n"
+        "from isp_hil.transport.zenoh_session import open_session\n"
+        f"s = open_session('client', ['tcp/127.0.0.1:{port}'])\n"
+        f"out = open({str(mav_log)!r}, 'wb')\n"
+        "sub = s.declare_subscriber(keys.mavlink_bytes('ins'),"
+        " lambda x: out.write(x.payload.to_bytes()))\n"
+        "signal.sigwait([signal.SIGINT, signal.SIGTERM])\n"
+        "sub.undeclare(); out.close(); s.close()\n"
+    )
+    mav_proc = background([sys.executable, "-c", mav_code], cwd=str(ROOT))
+    return can_proc, mav_proc
+
+
+def frames_of(asc_path) -> list[tuple[str, str]]:
+    frames = []
+    for line in asc_path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) > 6 and parts[1] == "1" and parts[3] == "Rx":
+            frames.append((parts[2], " ".join(parts[6 : 6 + int(parts[5])])))
+    return frames
+
+
+def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
+    """Two runs, same seed: the same CAN frames and MAVLink bytes in the same order."""
+    captures = []
+    for i in range(2):
+        port = free_port()
+        with router(port):
+            wait_port(port)
+            can_log, mav_log = tmp_path / f"can{i}.asc", tmp_path / f"mav{i}.bin"
+            can_proc, mav_proc = record_buses(port, can_log, mav_log)
+            with can_proc, mav_proc:
+                time.sleep(2.0)  # both subscribed before the run starts
+                start_all(
+                    "--duration",
+                    "0.3",
+                    "--zenoh",
+                    f"tcp/127.0.0.1:{port}",
+                    "--no-router",
+                    "--run-dir",
+                    str(tmp_path / f"run{i}"),
+                )
+                time.sleep(1.0)
+        captures.append((frames_of(can_log), mav_log.read_bytes()))
+    (frames_a, mav_a), (frames_b, mav_b) = captures
+    assert len(frames_a) > 2500  # ~10 a cycle (SYNC, 6 TPDOs, 3 RPDOs) plus boot-up and NMT
+    assert frames_a == frames_b
+    assert len(mav_a) > 1000 and mav_a == mav_b
+
+
+def test_realtime_loop_closes_and_reports_latency(tmp_path):
+    metrics, _ = start_all(
+        "--duration", "10", "--clock", "realtime", "--run-dir", str(tmp_path / "rt")
+    )
+    assert metrics["clock"] == "realtime"
+    assert metrics["control_on_at_s"] is not None  # drives booted and enabled
+    assert metrics["cycles"] > 2000  # the controller kept cycling on the wall clock
+    for key in (
+        "sync_to_torque_p50_us",
+        "sync_to_torque_p99_us",
+        "deadline_miss_rate",
+        "cycle_p50_us",
+        "cycle_p99_us",
+    ):
+        assert metrics[key] is not None and np.isfinite(metrics[key]), key
+    plant = np.load(tmp_path / "rt" / "plant_series.npz")
+    assert np.all(np.isfinite(plant["q"])) and np.any(plant["tau"] != 0)
+    print(
+        "realtime:",
+        {
+            k: metrics[k]
+            for k in (
+                "sync_to_torque_p50_us",
+                "sync_to_torque_p99_us",
+                "deadline_miss_rate",
+                "real_time_factor",
+            )
+        },
+    )
