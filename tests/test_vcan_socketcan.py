@@ -20,7 +20,7 @@ RECV_TIMEOUT = 5.0  # generous: Python in the emulated (TCG) VM is slow
 IFF_UP = 0x1
 
 
-def _socketcan_unavailable_reason() -> str | None:
+def vcan0_unavailable_reason() -> str | None:
     """Return why SocketCAN on ``vcan0`` cannot be used here, or None if it can."""
     if not hasattr(socket, "AF_CAN"):
         return "this Python has no socket.AF_CAN"
@@ -44,7 +44,7 @@ def _socketcan_unavailable_reason() -> str | None:
 @pytest.fixture
 def open_bus():
     """Factory that opens socketcan buses on vcan0 and shuts them all down afterwards."""
-    reason = _socketcan_unavailable_reason()
+    reason = vcan0_unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
     buses: list[can.BusABC] = []
