@@ -153,6 +153,7 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
         f"run_dir = {json.dumps(str(run_dir))}\n"
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
+        f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
         "[zenoh]\n"
         f"connect = {json.dumps(connect)}\n"
         'mode = "client"\n'
@@ -176,6 +177,7 @@ def main(argv=None) -> int:
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
+    p.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
     p.add_argument(
         "--zenoh",
         metavar="ENDPOINT",

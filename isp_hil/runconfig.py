@@ -23,6 +23,7 @@ class RunSettings:
     controller: str = "stc"
     scenario: str = ""  # scenario TOML; empty: the paper's scenario
     run_dir: str = "runs/latest"
+    faults: str = ""  # fault plan TOML (isp_hil.faults); empty: none
     #: Real time: the controller sends its RPDOs at the latest this long after SYNC.
     cycle_deadline_ms: float = 0.9
     #: The emulated drives' RPDO watchdog (0x1400 sub5), ms; 0 keeps the EDS's 3 ms.
@@ -100,4 +101,7 @@ def load_run_config(path: str | Path) -> RunConfig:
     config = _build(RunConfig, data, "")
     config.validate()
     config.scenario()  # fail now, not in the middle of a run
+    from isp_hil.faults import load_fault_plan
+
+    load_fault_plan(config.run.faults)
     return config

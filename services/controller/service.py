@@ -27,6 +27,8 @@ from bus_schemas import keys, messages
 from bus_schemas.canopen import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil import quaternion as quat
+from isp_hil.fault_bus import FaultyBus
+from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.controller.canopen_master import CanopenMaster
@@ -66,16 +68,14 @@ def start_mavlink_reader(service: Service, link) -> threading.Thread:
     return thread
 
 
-class CountingBus:
-    """Counts, per drive, the frames the master sends that the drive consumes, so each
+class SentCounter:
+    """Counts, per drive, the frames put on the bus that the drive consumes, so each
     drive knows in lockstep when it has all of a cycle's."""
 
-    def __init__(self, bus):
-        self.bus = bus
+    def __init__(self):
         self.sent_to = {n: 0 for n in NODES}
 
-    def send(self, msg, timeout=None) -> None:
-        self.bus.send(msg, timeout)
+    def __call__(self, msg) -> None:
         cob = msg.arbitration_id
         for n in NODES:
             if cob in (
@@ -114,8 +114,12 @@ class ControllerService:
                 )
             ],
         )
-        self.counting = CountingBus(self.bus)
-        self.master = CanopenMaster(self.counting, NODES, notifier=False)
+        self.counting = SentCounter()
+        self.injector = FaultInjector(
+            load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"
+        )
+        self.faulty = FaultyBus(self.bus, self.injector, on_sent=self.counting)
+        self.master = CanopenMaster(self.faulty, NODES, notifier=False)
         try:
             self.link = open_link(cfg.mavlink.url, session=service.session)
         except (ValueError, LinkError) as exc:
@@ -179,6 +183,8 @@ class ControllerService:
             )
         self.master.set_torques([float(x) for x in tau])
         self.record(k, t, ok, tau, out)
+        for event in self.injector.take_events():
+            self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
     def record(self, k, t, active, tau, out) -> None:
         def v(x, n=3):
@@ -242,6 +248,7 @@ class ControllerService:
                         kind, key, payload, k, dones, frames, mav_bytes
                     )
             t = k * self.h
+            self.faulty.advance(k, t)
             self.supervise()
             self.master.sync(t)
             # Wait until the drives and the INS are done with cycle k.
@@ -325,6 +332,7 @@ class ControllerService:
                 break
             k = int(round(t / self.h))
             cycle_start = time.monotonic()
+            self.faulty.advance(k, t)
             self.supervise()
             self.master.sync(t)
             got = set()
@@ -374,6 +382,7 @@ class ControllerService:
             "deadline_misses": self.deadline_misses,
             "drive_faults": self.faults,
             "holds": self.holds,
+            "faults_injected": self.injector.counts,
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
             "mavlink": self.decoder.counters(),

@@ -21,6 +21,8 @@ import numpy as np
 
 from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
+from isp_hil.fault_bus import FaultyBus
+from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.scenario import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from services.plant.cia402 import CiA402Drive
@@ -73,7 +75,7 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
 class GatedBus:
     """Holds back what the drive node sends until the drive's turn in the cycle."""
 
-    def __init__(self, bus: can.BusABC):
+    def __init__(self, bus: FaultyBus):
         self.bus = bus
         self.closed = False
         self.held: list[can.Message] = []
@@ -84,10 +86,11 @@ class GatedBus:
         else:
             self.bus.send(msg, timeout)
 
-    def release(self) -> int:
-        n = len(self.held)
+    def release(self, cycle: int, t: float) -> int:
+        """Send what the cycle holds (after the fault plan); returns the frames sent."""
+        n = self.bus.advance(cycle, t)
         for msg in self.held:
-            self.bus.send(msg)
+            n += self.bus.send(msg)
         self.held.clear()
         return n
 
@@ -115,7 +118,11 @@ class DriveService:
                 wire.heartbeat_id(wire.MASTER_NODE_ID),
             ],
         )
-        self.gate = GatedBus(self.bus)
+        self.faults = FaultInjector(
+            load_fault_plan(cfg.run.faults), scenario.seed, f"drive{node_id}"
+        )
+        self.faulty = FaultyBus(self.bus, self.faults)
+        self.gate = GatedBus(self.faulty)
         self.gate.closed = self.lockstep
         self.node = DriveNode(self.gate, node_id, CiA402Drive(), notifier=False)
         if cfg.run.rpdo_timeout_ms:  # as a commissioning tool would set it
@@ -127,6 +134,8 @@ class DriveService:
     # -- shared -----------------------------------------------------------------
     def feedback(self, truth: messages.PlantTruthMsg) -> None:
         i = self.node_id - 1
+        self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
+        self.faults.silent = self.faults.drive_silent(truth.t, self.node_id)
         reading = self.encoder.read(truth.q[i : i + 1], truth.dq[i : i + 1])
         self.node.set_feedback(int(reading.position_counts[0]), int(reading.velocity_cps[0]))
 
@@ -137,6 +146,10 @@ class DriveService:
             self.service.count("rejected_truth")
             self.service.warn("rejected truth message", error=str(exc))
             return None
+
+    def publish_faults(self) -> None:
+        for event in self.faults.take_events():
+            self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
     def publish_torque(self, step: int, t: float) -> None:
         self.service.publish(
@@ -191,7 +204,8 @@ class DriveService:
                     self.node.handle(msg, t)
                     progress = True
                 if synced and not turn_taken and (self.node_id == 1 or k in done_prev):
-                    count = self.gate.release()
+                    count = self.gate.release(k, t)
+                    self.publish_faults()
                     s.publish(
                         keys.clock_done(f"drive{self.node_id}"),
                         messages.StepDone(k, count).encode(),
@@ -234,6 +248,7 @@ class DriveService:
                 msg = payload
                 if msg.arbitration_id == 0x080:
                     self._sync_wall = msg.timestamp
+                    self.faulty.advance(s.step, s.t)
                     self.node.tick(t)
                 self.node.handle(msg, t)
                 if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
@@ -276,7 +291,12 @@ def run(service: Service) -> int:
     finally:
         service.stop.set()
         drive.close()
-        report = drive.latency_report() | {"counters": vars(drive.node.counters_snapshot())}
+        report = drive.latency_report() | {
+            "counters": vars(drive.node.counters_snapshot()),
+            "faults_injected": drive.faults.counts,
+        }
+        if drive.faults.counts:
+            service.info("faults injected", **drive.faults.counts)
         run_dir = service.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / f"drive{node_id}_report.json").write_text(json.dumps(report, default=str))

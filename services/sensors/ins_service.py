@@ -12,6 +12,7 @@ import sys
 
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
+from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.scenario import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
@@ -25,6 +26,8 @@ def run(service: Service) -> int:
     rate = scenario.controller.rate_hz
     n_steps = int(round(scenario.duration_s * rate))
     model = InsModel(scenario.ins, rng_streams(scenario.seed)["ins"])
+    base_attitude_bias = model.attitude_bias.copy()
+    faults = FaultInjector(load_fault_plan(cfg.run.faults), scenario.seed, "ins")
     encoder = InsEncoder()
     feed = VesselFeedClient(service.session, rate)
     try:
@@ -54,8 +57,14 @@ def run(service: Service) -> int:
             service.step, service.t = tick.step, tick.t
             if tick.step >= n_steps:
                 break
+            model.extra_gyro_bias = faults.gyro_bias(tick.t)
+            model.attitude_bias = base_attitude_bias + faults.attitude_bias(tick.t)
             sample = model.sample(feed.at(tick.step, 0))
             sent = 0
+            if sample is not None and not faults.mavlink_sample(sample.t):
+                sample = None
+            for event in faults.take_events():
+                service.publish(keys.fault_event(), fault_event_payload(service.name, event))
             if sample is not None:
                 data = encoder.encode(sample)
                 link.write(data)

@@ -1,0 +1,59 @@
+"""A python-can bus wrapper that injects a fault plan's CAN faults on the frames a
+service sends (drop, duplicate, corrupt, delay by whole cycles)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import can
+
+from isp_hil.faults import FaultInjector
+
+
+class FaultyBus:
+    """Sends through ``bus`` what the injector lets through; ``on_sent`` sees every
+    frame actually put on the bus, so lockstep counts stay exact."""
+
+    def __init__(
+        self,
+        bus,
+        injector: FaultInjector | None,
+        on_sent: Callable[[can.Message], None] | None = None,
+    ):
+        self.bus = bus
+        self.injector = injector
+        self.on_sent = on_sent
+        self.t = 0.0
+        self.cycle = 0
+        self._delayed: list[tuple[int, can.Message]] = []
+
+    def _put(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+        if self.on_sent is not None:
+            self.on_sent(msg)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> int:
+        """Returns the number of frames put on the bus now."""
+        if self.injector is None:
+            self._put(msg)
+            return 1
+        sent = 0
+        for cob_id, data, delay in self.injector.can_frame(
+            self.t, msg.arbitration_id, bytes(msg.data)
+        ):
+            out = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+            if delay:
+                self._delayed.append((self.cycle + delay, out))
+            else:
+                self._put(out)
+                sent += 1
+        return sent
+
+    def advance(self, cycle: int, t: float) -> int:
+        """Enter a cycle: send the delayed frames that are due; returns how many."""
+        self.cycle, self.t = cycle, t
+        due = [m for c, m in self._delayed if c <= cycle]
+        self._delayed = [(c, m) for c, m in self._delayed if c > cycle]
+        for msg in due:
+            self._put(msg)
+        return len(due)

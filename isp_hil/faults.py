@@ -1,0 +1,261 @@
+"""Fault plans: the faults real buses and sensors have, injected on purpose.
+
+A plan is TOML; every fault has a kind, a time window and its parameters::
+
+    seed = 7                      # optional: default, the run's seed
+    [[fault]]
+    kind = "can_drop"             # also can_duplicate, can_corrupt, can_delay
+    objects = ["TPDO"]            # SYNC, TPDO, RPDO, NMT, HEARTBEAT, EMCY, SDO
+    nodes = [1, 2, 3]             # drive nodes (for node objects)
+    fraction = 0.05               # of the matching frames
+    start_s = 0.0                 # window, simulated time
+    end_s = 1e9
+    [[fault]]
+    kind = "mavlink_drop"         # a fraction of the INS samples
+    fraction = 0.2
+    [[fault]]
+    kind = "gyro_bias"            # added to the INS gyro from start_s
+    dps = [0.05, 0.0, 0.0]
+    start_s = 20.0
+    [[fault]]
+    kind = "attitude_bias"        # added to the INS attitude, deg
+    deg = [0.02, 0.0, 0.0]
+    [[fault]]
+    kind = "encoder_offset"       # counts added to one drive's position
+    node = 2
+    counts = 4096
+    [[fault]]
+    kind = "ins_outage"           # the INS sends nothing in the window
+    start_s = 20.0
+    end_s = 22.0
+    [[fault]]
+    kind = "drive_outage"         # one drive sends nothing in the window
+    node = 3
+
+``can_delay`` holds a frame for ``cycles`` control cycles (lockstep) before it
+goes on the bus. Decisions are drawn from a random stream per fault, in the
+order frames are offered, so in lockstep a plan gives the same faults in every
+run. Every injected fault is logged and published on ``isp/v1/fault/event``.
+Plain code: the services call it, it touches no bus.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from isp_hil.scenario import ScenarioError, tomllib
+
+CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
+KINDS = CAN_KINDS + (
+    "mavlink_drop",
+    "gyro_bias",
+    "attitude_bias",
+    "encoder_offset",
+    "ins_outage",
+    "drive_outage",
+)
+OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
+
+
+def can_object(cob_id: int) -> tuple[str, int | None]:
+    """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set)."""
+    if cob_id == 0x000:
+        return "NMT", None
+    if cob_id == 0x080:
+        return "SYNC", None
+    base, node = cob_id & 0x780, cob_id & 0x7F
+    kind = {
+        0x080: "EMCY",
+        0x180: "TPDO",
+        0x280: "TPDO",
+        0x200: "RPDO",
+        0x300: "RPDO",
+        0x580: "SDO",
+        0x600: "SDO",
+        0x700: "HEARTBEAT",
+    }.get(base, "OTHER")
+    return kind, node
+
+
+@dataclass
+class Fault:
+    kind: str
+    start_s: float = 0.0
+    end_s: float = math.inf
+    fraction: float = 1.0
+    objects: list[str] = field(default_factory=lambda: list(OBJECTS))
+    nodes: list[int] = field(default_factory=lambda: [1, 2, 3])
+    node: int = 0
+    cycles: int = 1
+    counts: int = 0
+    dps: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    def active(self, t: float) -> bool:
+        return self.start_s <= t < self.end_s
+
+    def describe(self) -> dict:
+        out = {"kind": self.kind, "start_s": self.start_s}
+        if math.isfinite(self.end_s):
+            out["end_s"] = self.end_s
+        return out
+
+
+@dataclass
+class FaultPlan:
+    faults: list[Fault] = field(default_factory=list)
+    seed: int | None = None
+
+    def of(self, *kinds: str) -> list[tuple[int, Fault]]:
+        return [(i, f) for i, f in enumerate(self.faults) if f.kind in kinds]
+
+
+def _fault_from_dict(i: int, d: dict) -> Fault:
+    where = f"fault[{i}]"
+    if not isinstance(d, dict) or "kind" not in d:
+        raise ScenarioError(f"{where} needs a kind (one of {', '.join(KINDS)})")
+    known = set(Fault.__dataclass_fields__)
+    unknown = set(d) - known
+    if unknown:
+        raise ScenarioError(f"unknown key(s) in {where}: {', '.join(sorted(unknown))}")
+    f = Fault(
+        **{k: (float(v) if isinstance(v, int) and k.endswith("_s") else v) for k, v in d.items()}
+    )
+    if f.kind not in KINDS:
+        raise ScenarioError(f"{where}.kind must be one of {', '.join(KINDS)}, got {f.kind!r}")
+    if not (isinstance(f.fraction, (int, float)) and 0 <= f.fraction <= 1):
+        raise ScenarioError(f"{where}.fraction must be within 0..1, got {f.fraction!r}")
+    if not (
+        isinstance(f.start_s, float)
+        and isinstance(f.end_s, float)
+        and f.start_s <= f.end_s
+        and not math.isnan(f.start_s)
+    ):
+        raise ScenarioError(f"{where}: start_s and end_s must be numbers, start_s <= end_s")
+    bad = [o for o in f.objects if o not in OBJECTS]
+    if bad:
+        raise ScenarioError(f"{where}.objects: unknown {', '.join(bad)} (use {', '.join(OBJECTS)})")
+    if f.kind in ("encoder_offset", "drive_outage") and f.node not in (1, 2, 3):
+        raise ScenarioError(f"{where}.node must be 1, 2 or 3")
+    if not (isinstance(f.cycles, int) and 0 <= f.cycles <= 1000):
+        raise ScenarioError(f"{where}.cycles must be an integer within 0..1000")
+    for name in ("dps", "deg"):
+        vec = getattr(f, name)
+        if len(vec) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in vec):
+            raise ScenarioError(f"{where}.{name} must be 3 finite numbers")
+    return f
+
+
+def load_fault_plan(path: str | Path | None) -> FaultPlan:
+    if not path:
+        return FaultPlan()
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ScenarioError(f"cannot read fault plan {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"fault plan {path} is not valid TOML: {exc}") from exc
+    unknown = set(data) - {"fault", "seed"}
+    if unknown:
+        raise ScenarioError(f"unknown key(s) in fault plan: {', '.join(sorted(unknown))}")
+    faults = data.get("fault", [])
+    if not isinstance(faults, list):
+        raise ScenarioError("fault plan: use [[fault]] tables")
+    seed = data.get("seed")
+    if seed is not None and not isinstance(seed, int):
+        raise ScenarioError("fault plan seed must be an integer")
+    return FaultPlan([_fault_from_dict(i, d) for i, d in enumerate(faults)], seed)
+
+
+class FaultInjector:
+    """Draws the plan's decisions for one service; reports what it injected."""
+
+    def __init__(self, plan: FaultPlan, run_seed: int, who: str):
+        self.plan = plan
+        seed = plan.seed if plan.seed is not None else run_seed
+        # One stream per fault and service: a frame offered elsewhere never shifts these.
+        self._rng = {
+            i: np.random.default_rng([seed, i, sum(map(ord, who))]) for i in range(len(plan.faults))
+        }
+        self.events: list[dict] = []
+        self.counts: dict[str, int] = {}
+        self.silent = False  # a drive outage: nothing this service sends goes out
+
+    def _hit(self, i: int, f: Fault) -> bool:
+        return f.fraction >= 1.0 or self._rng[i].random() < f.fraction
+
+    def _event(self, t: float, f: Fault, **detail) -> None:
+        self.counts[f.kind] = self.counts.get(f.kind, 0) + 1
+        self.events.append({"t": t, "kind": f.kind, **detail})
+
+    def take_events(self) -> list[dict]:
+        events, self.events = self.events, []
+        return events
+
+    def can_frame(self, t: float, cob_id: int, data: bytes) -> list[tuple[int, bytes, int]]:
+        """What goes on the bus for one frame offered at t: (cob_id, data, delay cycles),
+        none (dropped), one, or two (duplicated)."""
+        obj, node = can_object(cob_id)
+        if self.silent:
+            self.counts["drive_outage"] = self.counts.get("drive_outage", 0) + 1
+            return []
+        out = [(cob_id, bytes(data), 0)]
+        for i, f in self.plan.of(*CAN_KINDS):
+            if not f.active(t) or obj not in f.objects:
+                continue
+            if node is not None and obj not in ("NMT", "SYNC") and node not in f.nodes:
+                continue
+            if not self._hit(i, f):
+                continue
+            detail = {"cob_id": hex(cob_id)}
+            if f.kind == "can_drop":
+                self._event(t, f, **detail)
+                return []
+            if f.kind == "can_duplicate":
+                out.append(out[0])
+            elif f.kind == "can_corrupt" and data:
+                flipped = bytearray(data)
+                flipped[int(self._rng[i].integers(len(flipped)))] ^= 0xFF
+                out = [(cob_id, bytes(flipped), d) for _, _, d in out]
+            elif f.kind == "can_delay":
+                out = [(c, d_, f.cycles) for c, d_, _ in out]
+            self._event(t, f, **detail)
+        return out
+
+    def mavlink_sample(self, t: float) -> bool:
+        """False when this INS sample is not sent (outage or drop)."""
+        for i, f in self.plan.of("ins_outage", "mavlink_drop"):
+            if f.active(t) and (f.kind == "ins_outage" or self._hit(i, f)):
+                self._event(t, f)
+                return False
+        return True
+
+    def drive_silent(self, t: float, node: int) -> bool:
+        return any(f.node == node and f.active(t) for _, f in self.plan.of("drive_outage"))
+
+    def encoder_offset(self, t: float, node: int) -> int:
+        return sum(
+            f.counts
+            for _, f in self.plan.of("encoder_offset")
+            if f.node == node and t >= f.start_s and t < f.end_s
+        )
+
+    def gyro_bias(self, t: float) -> np.ndarray:
+        return sum(
+            (np.deg2rad(f.dps) for _, f in self.plan.of("gyro_bias") if f.active(t)), np.zeros(3)
+        )
+
+    def attitude_bias(self, t: float) -> np.ndarray:
+        return sum(
+            (np.deg2rad(f.deg) for _, f in self.plan.of("attitude_bias") if f.active(t)),
+            np.zeros(3),
+        )
+
+
+def fault_event_payload(service: str, event: dict) -> bytes:
+    return json.dumps({"v": 1, "service": service, **event}).encode()
