@@ -75,6 +75,13 @@ def cmd_sim(args) -> int:
     except ScenarioError as exc:
         print(f"isp-hil sim: {exc}", file=sys.stderr)
         return 2
+    from isp_hil.faults import load_fault_plan
+
+    try:
+        plan = load_fault_plan(args.faults)
+    except ScenarioError as exc:
+        print(f"isp-hil sim: {exc}", file=sys.stderr)
+        return 2
     kinds = list(KINDS) if args.compare else [scenario.controller.kind]
     results = {}
     for kind in kinds:
@@ -85,7 +92,7 @@ def cmd_sim(args) -> int:
             file=sys.stderr,
             flush=True,
         )
-        result = run(scenario, progress=not args.quiet)
+        result = run(scenario, progress=not args.quiet, faults=plan)
         results[kind] = result.metrics
         if args.out:
             _save(result, Path(args.out) / kind if args.compare else Path(args.out))
@@ -173,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 1000)")
     sim.add_argument("--scenario", metavar="FILE", help="scenario TOML for everything else")
     sim.add_argument("--compare", action="store_true", help="run all four controllers")
+    sim.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
     sim.add_argument("--out", metavar="DIR", help="save time series and PNG plots here")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON only")
     sim.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -185,6 +185,7 @@ class FaultInjector:
         self.events: list[dict] = []
         self.counts: dict[str, int] = {}
         self.silent = False  # a drive outage: nothing this service sends goes out
+        self._started: set[int] = set()  # window faults whose start was reported
 
     def _hit(self, i: int, f: Fault) -> bool:
         return f.fraction >= 1.0 or self._rng[i].random() < f.fraction

@@ -8,6 +8,7 @@ a lockstep distributed run of one scenario and seed agree.
 from __future__ import annotations
 
 import math
+import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -15,11 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from isp_hil import quaternion as quat
+from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
 from services.controller.controllers import make_controller
 from services.controller.nominal import camera_in_base, camera_kinematics, joints_for_orientation
 from services.controller.reference import reference_at
 from services.controller.stc import tracking_error
+from services.controller.supervisor import ControlSupervisor
 from services.plant.model import Plant, camera_jacobian
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel
@@ -27,12 +30,11 @@ from services.vessel.model import VesselModel
 from services.vessel.motion import BaseMotion
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
-
-
-def quantize_torque(tau: np.ndarray, rated_nm: float, limit_nm: float) -> np.ndarray:
-    """Target torque as a CiA 402 drive receives it: INTEGER16 per mille of rated torque."""
-    permille = np.clip(np.rint(tau / rated_nm * 1000.0), -32768, 32767)
-    return np.clip(permille * rated_nm / 1000.0, -limit_nm, limit_nm)
+NODES = (1, 2, 3)
+# PDO layouts of bus_schemas/cia402_drive.eds, as the drives put them on the wire.
+TPDO1 = struct.Struct("<Hi")  # statusword, position actual (counts)
+TPDO2 = struct.Struct("<ih")  # velocity actual (counts/s), torque actual (per mille)
+RPDO1 = struct.Struct("<Hh")  # controlword, target torque (per mille)
 
 
 def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
@@ -45,12 +47,6 @@ def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
         q = joints_for_orientation(base.R.T @ ref.R)
     offset = math.radians(scenario.initial.pointing_offset_deg) / math.sqrt(2.0)
     return q + np.array([offset, offset, 0.0])
-
-
-def read_encoders(encoders: list[EncoderModel], q: np.ndarray, dq: np.ndarray):
-    """(q, dq) as the controller converts the drives' counts."""
-    readings = [e.to_joint(e.read(q[i : i + 1], dq[i : i + 1])) for i, e in enumerate(encoders)]
-    return (np.array([r[0][0] for r in readings]), np.array([r[1][0] for r in readings]))
 
 
 class VesselFeed:
@@ -72,6 +68,94 @@ class VesselFeed:
             self._motions = self.model.evaluate_many(times)
             i = half
         return self._motions[i]
+
+
+class EmbeddedBuses:
+    """What the CAN bus and the INS link do to the data in an embedded run, with the
+    same fault plan, the same per-service random streams and the same frame order
+    as the distributed run: SYNC from the controller, then per drive TPDO1
+    (statusword + position) and TPDO2 (velocity + torque), then RPDO1 per drive.
+    Frames are encoded as on the wire, so a corrupted byte corrupts the value.
+    Not modelled here: heartbeats, NMT and a corrupted statusword (the drives stay
+    enabled)."""
+
+    def __init__(self, plan: FaultPlan, seed: int):
+        self.drives = {n: FaultInjector(plan, seed, f"drive{n}") for n in NODES}
+        self.controller = FaultInjector(plan, seed, "controller")
+        self.ins = FaultInjector(plan, seed, "ins")
+        self.joint_q = np.zeros(3)
+        self.joint_dq = np.zeros(3)
+        self._tpdo1: list[float | None] = [None] * 3  # time of each drive's last TPDO1
+        self._tpdo2: list[float | None] = [None] * 3
+        self.torque = np.zeros(3)
+        self._late: list[tuple[int, int, bytes]] = []  # (cycle due, cob_id, data)
+        self.fault_counts: dict[str, int] = {}
+
+    def _deliver(self, k: int, cob_id: int, data: bytes, t: float, enc: EncoderModel | None):
+        node = cob_id & 0x7F
+        i = node - 1
+        if 0x180 < cob_id <= 0x183:
+            _, pos = TPDO1.unpack(data)
+            self.joint_q[i] = pos * enc.rad_per_count
+            self._tpdo1[i] = t
+        elif 0x280 < cob_id <= 0x283:
+            vel, _ = TPDO2.unpack(data)
+            self.joint_dq[i] = vel * enc.rad_per_count
+            self._tpdo2[i] = t
+        elif 0x200 < cob_id <= 0x203:
+            _, permille = RPDO1.unpack(data)
+            self.torque[i] = permille * self.rated / 1000.0
+
+    def _offer(self, inj: FaultInjector, k: int, t: float, cob_id: int, data: bytes, enc=None):
+        for c, d, delay in inj.can_frame(t, cob_id, data):
+            if delay:
+                self._late.append((k + delay, c, d))
+            else:
+                self._deliver(k, c, d, t, enc)
+
+    def cycle(
+        self, k: int, t: float, encoders: list[EncoderModel], q: np.ndarray, dq: np.ndarray
+    ) -> None:
+        """SYNC and the TPDOs of cycle k: updates the measurements the controller has."""
+        for _, c, d in [x for x in self._late if x[0] <= k]:
+            self._deliver(k, c, d, t, encoders[(c & 0x7F) - 1])
+        self._late = [x for x in self._late if x[0] > k]
+        if not self.controller.can_frame(t, 0x080, b""):
+            return
+        for n, enc in zip(NODES, encoders, strict=True):
+            inj = self.drives[n]
+            inj.silent = inj.drive_silent(t, n)
+            enc.offset_counts[0] = inj.encoder_offset(t, n)
+            r = enc.read(q[n - 1 : n], dq[n - 1 : n])
+            pos, vel = int(r.position_counts[0]), int(r.velocity_cps[0])
+            self._offer(inj, k, t, 0x180 + n, TPDO1.pack(0x1637, _i32(pos)), enc)
+            self._offer(inj, k, t, 0x280 + n, TPDO2.pack(_i32(vel), 0), enc)
+
+    @property
+    def joint_t(self) -> list[float | None]:
+        """Per joint, the age of its older TPDO, as the master judges freshness."""
+        return [
+            None if a is None or b is None else min(a, b)
+            for a, b in zip(self._tpdo1, self._tpdo2, strict=True)
+        ]
+
+    def command(self, k: int, t: float, tau_cmd: np.ndarray) -> np.ndarray:
+        """The RPDOs of cycle k; returns the torque each drive applies from now."""
+        for n in NODES:
+            permille = int(np.clip(np.rint(tau_cmd[n - 1] / self.rated * 1000.0), -32768, 32767))
+            self._offer(self.controller, k, t, 0x200 + n, RPDO1.pack(0x000F, permille))
+        return np.clip(self.torque.copy(), -self.limit, self.limit)
+
+    def counts(self) -> dict[str, int]:
+        total: dict[str, int] = {}
+        for inj in [*self.drives.values(), self.controller, self.ins]:
+            for key, v in inj.counts.items():
+                total[key] = total.get(key, 0) + v
+        return total
+
+
+def _i32(x: int) -> int:
+    return max(-(2**31), min(2**31 - 1, x))
 
 
 @dataclass
@@ -108,7 +192,9 @@ class TrueErrors:
         return quat.to_rpy(tr.e), s_y
 
 
-def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResult:
+def run(
+    scenario: Scenario, progress: bool = True, stream=sys.stderr, faults: FaultPlan | None = None
+) -> RunResult:
     from isp_hil.metrics import compute_metrics
 
     scenario.validate()
@@ -127,11 +213,14 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
         scenario.plant.torque_limit_nm,
         scenario.plant.friction_enabled,
     )
-    controller = make_controller(c)
-    truth_errors = TrueErrors(scenario)
-    rated = scenario.drive.rated_torque_nm
-    pending = [np.zeros(3)] * c.actuation_delay_steps
     observer = c.kind == "stc-hosmo"
+    supervisor = ControlSupervisor(lambda: make_controller(c), observer)
+    truth_errors = TrueErrors(scenario)
+    buses = EmbeddedBuses(faults or FaultPlan(), scenario.seed)
+    buses.rated = scenario.drive.rated_torque_nm
+    buses.limit = scenario.plant.torque_limit_nm
+    base_attitude_bias = ins.attitude_bias.copy()
+    pending = [np.zeros(3)] * c.actuation_delay_steps
     sliding = c.kind in ("stc", "stc-hosmo")
 
     cols = {
@@ -156,12 +245,16 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
         t = k * h
         base = vessel.at(k, 0)
         state = plant.state
+        ins.extra_gyro_bias = buses.ins.gyro_bias(t)
+        ins.attitude_bias = base_attitude_bias + buses.ins.attitude_bias(t)
         sample = ins.sample(base)
-        if sample is not None:
+        if sample is not None and buses.ins.mavlink_sample(sample.t):
             latest_ins = sample
-        q_m, dq_m = read_encoders(encoders, state.q, state.dq)
-        out = controller.step(t, q_m, None if observer else dq_m, latest_ins)
-        tau_cmd = quantize_torque(out.tau, rated, scenario.plant.torque_limit_nm)
+        buses.cycle(k, t, encoders, state.q, state.dq)
+        ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
+        result = supervisor.step(t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins)
+        out = result.out
+        tau_cmd = buses.command(k, t, result.tau)
         pending.append(tau_cmd)
         tau = pending.pop(0)
         rpy_err, s_y_true = truth_errors.evaluate(t, state.q, state.dq, base)
@@ -171,13 +264,14 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
         series["tau"][k] = tau
         series["tau_cmd"][k] = tau_cmd
         series["rpy_err"][k] = rpy_err
-        series["rpy_err_meas"][k] = quat.to_rpy(out.e)
-        if sliding:
+        if out is not None:
+            series["rpy_err_meas"][k] = quat.to_rpy(out.e)
+        if sliding and out is not None:
             series["s_x"][k] = state.dq - out.w_int
             series["s_y"][k] = s_y_true
             series["s_x_meas"][k] = out.s_x
             series["s_y_meas"][k] = out.s_y
-        if observer:
+        if observer and out is not None:
             series["dq_err"][k] = state.dq - out.dq_hat
         plant.step(h, tau, base, vessel.at(k, 1), vessel.at(k + 1, 0))
         if progress and t >= next_report:
@@ -190,4 +284,7 @@ def run(scenario: Scenario, progress: bool = True, stream=sys.stderr) -> RunResu
             next_report += 5.0
     wall = time.perf_counter() - wall0
     metrics = compute_metrics(series, c.kind, scenario.plant.torque_limit_nm, wall)
+    if faults is not None and faults.faults:
+        metrics["faults_injected"] = buses.counts()
+        metrics["holds"] = supervisor.holds
     return RunResult(scenario, series, metrics, wall)

@@ -33,12 +33,11 @@ from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
+from services.controller.supervisor import ControlSupervisor
 from services.plant.drive_service import open_can_bus
 
 NODES = wire.DRIVE_NODE_IDS
 NAN3 = np.full(3, np.nan)
-INS_STALE_S = 0.05  # 10 INS periods
-TPDO_STALE_S = 0.02  # 20 SYNC periods
 
 
 def drive_of(cob_id: int) -> int | None:
@@ -125,16 +124,15 @@ class ControllerService:
         except (ValueError, LinkError) as exc:
             raise ServiceError(f"cannot open the INS link {cfg.mavlink.url}: {exc}") from exc
         self.decoder = InsDecoder()
-        self.controller = make_controller(self.scenario.controller)
-        self.observer = self.scenario.controller.kind == "stc-hosmo"
+        self.supervisor = ControlSupervisor(
+            lambda: make_controller(self.scenario.controller),
+            self.scenario.controller.kind == "stc-hosmo",
+        )
         self.ins = None
-        self.active_since = None
         self.records: list[list[float]] = []
         self.cycle_us: list[float] = []
         self.deadline_misses = 0
         self.faults = 0
-        self.holds = 0
-        self.holding = False
 
     def on_frame(self, msg, t: float) -> None:
         self.master.handle(msg, t)
@@ -144,45 +142,34 @@ class ControllerService:
             self.ins = sample
         return len(data)
 
-    def data_ok(self, t: float) -> bool:
-        """Every drive enabled with fresh TPDOs and a fresh INS sample: else hold."""
-        if not self.master.all_in(Cia402State.OPERATION_ENABLED) or self.ins is None:
-            return False
-        if t - self.ins.t > INS_STALE_S:
-            return False
-        return not self.master.stale(t, TPDO_STALE_S)
-
     def control(self, k: int, t: float) -> None:
-        """One control step: torques for the drives from the latest measurements. While
-        data are missing or stale the torque is held at zero; when they return, the
-        control law starts afresh (no wound-up integrals)."""
-        tau = np.zeros(3)
-        out = None
-        ok = self.data_ok(t)
-        if ok:
-            if self.active_since is None:
-                self.active_since = t
-                self.service.info("drives enabled: control on", t=t)
-            if self.holding:
-                self.service.info("data back: control law restarted", t=t)
-                self.controller = make_controller(self.scenario.controller)
-                self.holding = False
-            states = [self.master.state(n) for n in NODES]
-            q = np.array([s.position_rad for s in states])
-            dq = np.array([s.velocity_rad_s for s in states])
-            out = self.controller.step(t, q, None if self.observer else dq, self.ins)
-            tau = out.tau
-        elif self.active_since is not None and not self.holding:
-            self.holding = True
-            self.holds += 1
+        """One control step, through the supervisor: torques from the latest measurements,
+        or zero while data are missing or stale."""
+        states = [self.master.state(n) for n in NODES]
+        enabled = all(st.state == Cia402State.OPERATION_ENABLED for st in states)
+        times = [
+            None
+            if st.last_tpdo1_t is None or st.last_tpdo2_t is None
+            else min(st.last_tpdo1_t, st.last_tpdo2_t)
+            for st in states
+        ]
+        ok = self.supervisor.ok(t, enabled, times, self.ins)
+        q = np.array([st.position_rad for st in states])
+        dq = np.array([st.velocity_rad_s for st in states])
+        result = self.supervisor.step(t, ok, q, dq, self.ins)
+        if result.event == "on":
+            self.service.info("drives enabled: control on", t=t)
+        elif result.event == "resume":
+            self.service.info("data back: control law restarted", t=t)
+        elif result.event == "hold":
             self.service.warn(
                 "stale or missing data: holding torque at zero",
                 t=t,
-                stale_drives=self.master.stale(t, TPDO_STALE_S),
                 ins_age_s=None if self.ins is None else t - self.ins.t,
+                joint_data_t=times,
             )
-        self.master.set_torques([float(x) for x in tau])
-        self.record(k, t, ok, tau, out)
+        self.master.set_torques([float(x) for x in result.tau])
+        self.record(k, t, ok, result.tau, result.out)
         for event in self.injector.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
@@ -377,11 +364,11 @@ class ControllerService:
         cyc = np.array(self.cycle_us)
         report = {
             "kind": self.scenario.controller.kind,
-            "active_since_s": self.active_since,
+            "active_since_s": self.supervisor.active_since,
             "cycles": len(self.records),
             "deadline_misses": self.deadline_misses,
             "drive_faults": self.faults,
-            "holds": self.holds,
+            "holds": self.supervisor.holds,
             "faults_injected": self.injector.counts,
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
