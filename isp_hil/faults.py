@@ -31,6 +31,11 @@ A plan is TOML; every fault has a kind, a time window and its parameters::
     [[fault]]
     kind = "drive_outage"         # one drive sends nothing in the window
     node = 3
+    [[fault]]
+    kind = "kill"                 # SIGKILL a service at start_s (real time only)
+    service = "controller"
+    start_s = 3.0
+    restart_after_s = 1.5         # start it again; < 0: never
 
 ``can_delay`` holds a frame for ``cycles`` control cycles (lockstep) before it
 goes on the bus. Decisions are drawn from a random stream per fault, in the
@@ -58,7 +63,11 @@ KINDS = CAN_KINDS + (
     "encoder_offset",
     "ins_outage",
     "drive_outage",
+    "kill",
 )
+#: Services a ``kill`` fault may end (ops/start_all.sh carries it out, in real time).
+KILLABLE = ("controller", "ins", "drive1", "drive2", "drive3", "vessel")
+
 OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 
 
@@ -95,6 +104,8 @@ class Fault:
     counts: int = 0
     dps: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    service: str = ""
+    restart_after_s: float = -1.0  # kill: start the service again this long after; < 0: never
 
     def active(self, t: float) -> bool:
         return self.start_s <= t < self.end_s
@@ -142,6 +153,10 @@ def _fault_from_dict(i: int, d: dict) -> Fault:
         raise ScenarioError(f"{where}.objects: unknown {', '.join(bad)} (use {', '.join(OBJECTS)})")
     if f.kind in ("encoder_offset", "drive_outage") and f.node not in (1, 2, 3):
         raise ScenarioError(f"{where}.node must be 1, 2 or 3")
+    if f.kind == "kill" and f.service not in KILLABLE:
+        raise ScenarioError(f"{where}.service must be one of {', '.join(KILLABLE)}")
+    if not isinstance(f.restart_after_s, (int, float)) or math.isnan(f.restart_after_s):
+        raise ScenarioError(f"{where}.restart_after_s must be a number")
     if not (isinstance(f.cycles, int) and 0 <= f.cycles <= 1000):
         raise ScenarioError(f"{where}.cycles must be an integer within 0..1000")
     for name in ("dps", "deg"):

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import CLOCKS, SERVICES
 from services.controller.config import KINDS
 
@@ -206,6 +207,15 @@ def main(argv=None) -> int:
         p.error("--duration must be > 0")
     if args.no_router and (args.hosts or not args.zenoh):
         p.error("--no-router needs --zenoh and no --hosts")
+    try:
+        plan = load_fault_plan(args.faults)
+    except ValueError as exc:
+        p.error(str(exc))
+    if plan.of("kill") and args.clock != "realtime":
+        p.error(
+            "kill faults need --clock realtime: in lockstep every step waits for every "
+            "service, so a killed service stops the clock"
+        )
     if args.rpdo_timeout_ms is None:
         args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0
     root = Path(__file__).resolve().parents[1]
@@ -250,28 +260,29 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         config = run_dir / f"run-{host.name}.toml"
         write_run_config(config, args, run_dir, [host.endpoint])
         for name in host.services:
-            cmd = isp + [
-                "service",
-                name.rstrip("123") if name.startswith("drive") else name,
-                "--config",
-                str(config),
-            ]
-            if name.startswith("drive"):
-                cmd += ["--node-id", name[-1]]
-            launcher.start(name, cmd, host.prefix)
+            launcher.start(name, service_command(isp, name, config), host.prefix)
     say(
         f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
         f"{args.controller}, seed {args.seed}"
     )
     procs = dict(launcher.procs)
+    commands = {
+        name: (cmd, host.prefix)
+        for host in hosts
+        for name in host.services
+        for cmd in [service_command(isp, name, run_dir / f"run-{host.name}.toml")]
+    }
+    kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
     deadline = time.monotonic() + max(120.0, 30.0 * args.duration)
     t0 = time.monotonic()
     next_report = t0 + 5.0
-    while procs["plant"].poll() is None or procs["controller"].poll() is None:
+    while procs["plant"].poll() is None or (
+        procs["controller"].poll() is None and "controller" not in kills.killed
+    ):
         failed = [
             n
-            for n, pr in launcher.procs
-            if not n.startswith("router") and pr.poll() not in (None, 0)
+            for n, pr in procs.items()
+            if not n.startswith("router") and pr.poll() not in (None, 0) and n not in kills.killed
         ]
         if failed:
             raise LaunchError(
@@ -279,6 +290,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
             )
         if time.monotonic() > deadline:
             raise LaunchError("the run did not finish in time")
+        kills.poll(procs)
         if time.monotonic() > next_report:
             say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
             next_report += 5.0
@@ -309,6 +321,66 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
                 print(f"{key:32s} {metrics[key]}")
     say(f"done: logs and series in {run_dir}")
     return 0
+
+
+def service_command(isp: list[str], name: str, config: Path) -> list[str]:
+    cmd = isp + ["service", "drive" if name.startswith("drive") else name, "--config", str(config)]
+    return cmd + ["--node-id", name[-1]] if name.startswith("drive") else cmd
+
+
+def plant_started_at(run_dir: Path) -> float | None:
+    """Wall time (s since the epoch) at which the plant started running."""
+    try:
+        for line in (run_dir / "plant.log").read_text().splitlines():
+            if '"running"' in line:
+                return json.loads(line)["ts"]
+    except (OSError, json.JSONDecodeError, KeyError):
+        return None
+    return None
+
+
+class KillSchedule:
+    """Carries out a fault plan's ``kill`` faults: SIGKILL a service at a simulated time
+    (real time: simulated time follows the wall clock from the plant's start) and,
+    if asked, start it again. Logs every kill and restart in fault_events.jsonl."""
+
+    def __init__(self, plan, launcher: Launcher, commands: dict, run_dir: Path):
+        self.pending = [f for _, f in plan.of("kill")]
+        self.launcher = launcher
+        self.commands = commands
+        self.run_dir = run_dir
+        self.killed: set[str] = set()
+        self.restarts: list[tuple[float, str]] = []
+        self.t0 = None
+
+    def _log(self, event: dict) -> None:
+        with open(self.run_dir / "fault_events.jsonl", "a") as f:
+            f.write(json.dumps(event) + "\n")
+        self.launcher.say(f"fault: {event['kind']} {event['service']} at t = {event['t']:.2f} s")
+
+    def poll(self, procs: dict) -> None:
+        if not self.pending and not self.restarts:
+            return
+        if self.t0 is None:
+            self.t0 = plant_started_at(self.run_dir)
+            if self.t0 is None:
+                return
+        t = time.time() - self.t0
+        for f in [f for f in self.pending if t >= f.start_s]:
+            self.pending.remove(f)
+            proc = procs[f.service]
+            _signal_group(proc, signal.SIGKILL)
+            proc.wait(5)
+            self.killed.add(f.service)
+            self._log({"kind": "kill", "service": f.service, "t": t, "wall": time.time()})
+            if f.restart_after_s >= 0:
+                self.restarts.append((f.start_s + f.restart_after_s, f.service))
+        for due, name in [r for r in self.restarts if t >= r[0]]:
+            self.restarts.remove((due, name))
+            cmd, prefix = self.commands[name]
+            procs[name] = self.launcher.start(name, cmd, prefix)
+            self.killed.discard(name)
+            self._log({"kind": "restart", "service": name, "t": t, "wall": time.time()})
 
 
 def progress(run_dir: Path) -> str:

@@ -1,0 +1,135 @@
+"""The recorder as an ISP-HIL service: every sample under ``isp/v1/**`` into one MCAP file.
+
+``isp-hil service recorder --config run.toml [--out FILE.mcap]`` (default
+``<run_dir>/recording.mcap``). The Zenoh callback only stamps the sample with
+its arrival time (``time.time_ns()``) and enqueues it; the service's loop
+writes it (``isp_hil.recording.McapRecorder``: raw, decoded and rejected
+channels), so a slow disk never stalls the Zenoh session, whose routers block
+their publishers when a subscriber falls behind. Log times are made
+non-decreasing, so file order and log-time order agree.
+
+Health "ready" once subscribed, then every second with counters (samples,
+rejected, queued). On SIGINT/SIGTERM it stops listening, writes what is still
+queued, finishes the file and writes ``<out>.counts.json`` (MCAP messages per
+topic). After a SIGKILL, ``isp-hil recover`` rebuilds the file; about half a
+second of samples is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import sys
+import time
+from pathlib import Path
+
+from bus_schemas import keys
+from isp_hil.recording import DEFAULT_CHUNK_SECONDS, McapRecorder
+from isp_hil.service import Service, ServiceError, service_main
+
+SAMPLE = "sample"
+
+
+def counts_path(out: Path) -> Path:
+    return out.with_name(out.name + ".counts.json")
+
+
+def extra_args(parser) -> None:
+    parser.add_argument(
+        "--out", metavar="FILE.mcap", help="output file (default <run_dir>/recording.mcap)"
+    )
+    parser.add_argument(
+        "--chunk-seconds",
+        type=float,
+        default=DEFAULT_CHUNK_SECONDS,
+        metavar="S",
+        help="close a chunk at least this often: what a crash may cost (default %(default)s)",
+    )
+    parser.add_argument(
+        "--compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression"
+    )
+    parser.add_argument(
+        "--no-decoded",
+        action="store_true",
+        help="raw and rejected channels only (no DBC / MAVLink decoding: cheaper)",
+    )
+
+
+def run(service: Service) -> int:
+    args = service.args
+    out = Path(args.out) if args.out else service.config.run_dir / "recording.mcap"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        recorder = McapRecorder(
+            out,
+            chunk_seconds=args.chunk_seconds,
+            compression=args.compression,
+            decoded=not args.no_decoded,
+            metadata={"service": service.name, "key_expr": keys.ALL},
+        )
+    except (OSError, ValueError) as exc:
+        raise ServiceError(f"cannot record to {out}: {exc}") from exc
+    events = service.events
+
+    def on_sample(sample) -> None:
+        events.put((SAMPLE, str(sample.key_expr), (time.time_ns(), sample.payload.to_bytes())))
+
+    subscriber = service.session.declare_subscriber(keys.ALL, on_sample)
+    service.info("recording", out=str(out), key_expr=keys.ALL)
+    last_ns = 0
+
+    def write(key: str, stamped: tuple[int, bytes]) -> None:
+        nonlocal last_ns
+        t_ns, payload = stamped
+        last_ns = max(last_ns, t_ns)  # arrival order = file order, log times non-decreasing
+        recorder.write(key, payload, last_ns)
+
+    def update_counters() -> None:
+        service.counters = {
+            "samples": recorder.samples,
+            "rejected": recorder.rejected,
+            "queued": events.qsize(),
+            "chunks": recorder.chunks_closed,
+        }
+
+    try:
+        update_counters()
+        service.health("ready")
+        while not service.stop.is_set():
+            event = service.next_event(0.25)
+            update_counters()
+            if event is None:
+                continue
+            kind, key, payload = event
+            if kind == "stop":
+                break
+            if kind == SAMPLE:
+                write(key, payload)
+    finally:
+        subscriber.undeclare()
+        while True:  # what arrived before the subscriber went
+            try:
+                kind, key, payload = events.get_nowait()
+            except queue.Empty:
+                break
+            if kind == SAMPLE:
+                write(key, payload)
+        counts = recorder.finish()
+        counts_path(out).write_text(json.dumps(dict(sorted(counts.items())), indent=2) + "\n")
+        update_counters()
+        service.info(
+            "recording finished",
+            out=str(out),
+            samples=recorder.samples,
+            rejected=recorder.rejected,
+            messages=sum(counts.values()),
+        )
+    return 0
+
+
+def main(argv=None) -> int:
+    return service_main("recorder", run, argv, extra_args=extra_args, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
