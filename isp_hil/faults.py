@@ -251,26 +251,34 @@ class FaultInjector:
                 return False
         return True
 
+    def _window(self, t: float, kind: str, node: int | None = None) -> list[Fault]:
+        """The active faults of a kind; reports each one's start and end once."""
+        active = []
+        for i, f in self.plan.of(kind):
+            if node is not None and f.node != node:
+                continue
+            on = f.active(t)
+            if on and i not in self._started:
+                self._started.add(i)
+                self._event(t, f, phase="start")
+            elif not on and i in self._started:
+                self._started.discard(i)
+                self._event(t, f, phase="end")
+            if on:
+                active.append(f)
+        return active
+
     def drive_silent(self, t: float, node: int) -> bool:
-        return any(f.node == node and f.active(t) for _, f in self.plan.of("drive_outage"))
+        return bool(self._window(t, "drive_outage", node))
 
     def encoder_offset(self, t: float, node: int) -> int:
-        return sum(
-            f.counts
-            for _, f in self.plan.of("encoder_offset")
-            if f.node == node and t >= f.start_s and t < f.end_s
-        )
+        return sum(f.counts for f in self._window(t, "encoder_offset", node))
 
     def gyro_bias(self, t: float) -> np.ndarray:
-        return sum(
-            (np.deg2rad(f.dps) for _, f in self.plan.of("gyro_bias") if f.active(t)), np.zeros(3)
-        )
+        return sum((np.deg2rad(f.dps) for f in self._window(t, "gyro_bias")), np.zeros(3))
 
     def attitude_bias(self, t: float) -> np.ndarray:
-        return sum(
-            (np.deg2rad(f.deg) for _, f in self.plan.of("attitude_bias") if f.active(t)),
-            np.zeros(3),
-        )
+        return sum((np.deg2rad(f.deg) for f in self._window(t, "attitude_bias")), np.zeros(3))
 
 
 def fault_event_payload(service: str, event: dict) -> bytes:

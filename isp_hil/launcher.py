@@ -273,7 +273,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         for cmd in [service_command(isp, name, run_dir / f"run-{host.name}.toml")]
     }
     kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
-    deadline = time.monotonic() + max(120.0, 30.0 * args.duration)
+    deadline = time.monotonic() + 600.0 + 60.0 * args.duration
     t0 = time.monotonic()
     next_report = t0 + 5.0
     while procs["plant"].poll() is None or (

@@ -23,7 +23,7 @@ from isp_hil.scenario import ScenarioError
 from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
 
 HEALTH_PERIOD_S = 1.0
-STARTUP_GRACE_S = 90.0
+STARTUP_GRACE_S = 300.0
 SWITCH_INTERVAL_S = 2e-4
 
 

@@ -38,10 +38,24 @@ def start_all(*args: str, timeout: float = 900.0) -> tuple[dict, subprocess.Comp
         out, err = proc.communicate(timeout=30)
         raise AssertionError(f"start_all timed out:\n{err[-3000:]}") from None
     done = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-    assert proc.returncode == 0, f"start_all failed ({proc.returncode}):\n{err[-4000:]}"
+    assert proc.returncode == 0, (
+        f"start_all failed ({proc.returncode}):\n{err[-4000:]}" + log_tails(args)
+    )
     lines = [line for line in out.splitlines() if line.strip()]
     assert len(lines) == 1, f"stdout must be the JSON object alone, got:\n{out}"
     return json.loads(lines[0]), done
+
+
+def log_tails(args, lines: int = 8) -> str:
+    """The last lines of every service log of the run folder named in args."""
+    if "--run-dir" not in args:
+        return ""
+    run_dir = Path(args[list(args).index("--run-dir") + 1])
+    parts = []
+    for log in sorted(run_dir.glob("*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-lines:]
+        parts.append(f"--- {log.name}\n" + "\n".join(tail))
+    return "\n" + "\n".join(parts)
 
 
 @contextmanager

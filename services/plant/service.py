@@ -21,7 +21,7 @@ from services.plant.model import Plant
 from services.vessel.service import VesselFeedClient
 
 NODES = (1, 2, 3)
-READY_TIMEOUT_S = 60.0
+READY_TIMEOUT_S = 300.0  # slow machines (an emulated VM) start seven Pythons slowly
 MAX_LAG_S = 0.05
 
 
