@@ -22,8 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def start_all(*args: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        p = subprocess.run(["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--run-dir",
-                            tmp, *args], capture_output=True, text=True, timeout=3600)
+        p = subprocess.run(
+            ["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--run-dir", tmp, *args],
+            capture_output=True,
+            text=True,
+            timeout=3600,
+        )
     if p.returncode != 0:
         sys.exit(f"start_all failed:\n{p.stderr[-2000:]}")
     return json.loads(p.stdout)
@@ -36,16 +40,25 @@ def main() -> None:
     args = parser.parse_args()
     d = str(args.duration)
     lock = [start_all("--duration", d)["real_time_factor"] for _ in range(args.repeat)]
-    print(f"lockstep, 1 kHz, {d} s, 7 processes: real-time factor median "
-          f"{statistics.median(lock):.3f} (runs {', '.join(f'{x:.3f}' for x in lock)})")
+    print(
+        f"lockstep, 1 kHz, {d} s, 7 processes: real-time factor median "
+        f"{statistics.median(lock):.3f} (runs {', '.join(f'{x:.3f}' for x in lock)})"
+    )
     rt = [start_all("--duration", d, "--clock", "realtime") for _ in range(args.repeat)]
-    for key, unit in (("sync_to_torque_p50_us", "us"), ("sync_to_torque_p99_us", "us"),
-                      ("deadline_miss_rate", ""), ("cycle_p50_us", "us"),
-                      ("cycle_p99_us", "us"), ("real_time_factor", "")):
+    for key, unit in (
+        ("sync_to_torque_p50_us", "us"),
+        ("sync_to_torque_p99_us", "us"),
+        ("deadline_miss_rate", ""),
+        ("cycle_p50_us", "us"),
+        ("cycle_p99_us", "us"),
+        ("real_time_factor", ""),
+    ):
         values = [m.get(key) for m in rt if m.get(key) is not None]
         if values:
-            print(f"real time, 1 kHz: {key} median {statistics.median(values):.4g} {unit} "
-                  f"(runs {', '.join(f'{x:.4g}' for x in values)})")
+            print(
+                f"real time, 1 kHz: {key} median {statistics.median(values):.4g} {unit} "
+                f"(runs {', '.join(f'{x:.4g}' for x in values)})"
+            )
 
 
 if __name__ == "__main__":
