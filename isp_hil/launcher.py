@@ -295,7 +295,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
             say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
             next_report += 5.0
         time.sleep(0.2)
-    codes = {n: procs[n].returncode for n in ("plant", "controller")}
+    codes = {n: procs[n].returncode for n in ("plant", "controller") if n not in kills.killed}
     if any(codes.values()):
         raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
     launcher.stop_all()

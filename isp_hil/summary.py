@@ -30,7 +30,8 @@ _CTRL = {
 
 def load_run(run_dir: Path) -> tuple[dict, dict]:
     plant = np.load(run_dir / "plant_series.npz")
-    records = np.load(run_dir / "controller_series.npz")["records"]
+    ctrl_path = run_dir / "controller_series.npz"  # absent if the controller was killed
+    records = np.load(ctrl_path)["records"] if ctrl_path.exists() else np.zeros((0, 21))
     n = int(plant["steps"])
     series = {name: plant[name][:n] for name in ("t", "q", "dq", "tau", "rpy_err")}
     nan3 = np.full((n, 3), np.nan)
@@ -49,7 +50,19 @@ def load_run(run_dir: Path) -> tuple[dict, dict]:
     active = np.isfinite(ctrl["s_x"][:, 0])
     series["s_y"] = np.where(active[:, None], plant["s_y"][:n], np.nan)
     series["dq_err"] = series["dq"] - ctrl["dq_hat"]
-    report = json.loads((run_dir / "controller_report.json").read_text())
+    report_path = run_dir / "controller_report.json"
+    report = (
+        json.loads(report_path.read_text())
+        if report_path.exists()
+        else {
+            "kind": "unknown",
+            "active_since_s": None,
+            "deadline_misses": 0,
+            "cycles": 0,
+            "cycle_p50_us": None,
+            "cycle_p99_us": None,
+        }
+    )
     return series, {"wall_s": float(plant["wall_s"]), "controller": report}
 
 
