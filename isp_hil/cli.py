@@ -124,7 +124,9 @@ SERVICE_MAINS = {
     "drive": "services.plant.drive_service",
     "ins": "services.sensors.ins_service",
     "controller": "services.controller.service",
+    "recorder": "isp_hil.recorder_service",
 }
+RECORDING_MAINS = {"recover": "recover_main", "report": "report_main", "replay": "replay_main"}
 
 
 def cmd_summary(args) -> int:
@@ -189,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     service = sub.add_parser("service", help="run one service: isp-hil service NAME --help")
     service.add_argument("name", choices=sorted(SERVICE_MAINS))
     sub.add_parser("router", help="a Zenoh router (no zenohd needed): isp-hil router --help")
+    sub.add_parser("recover", help="rewrite an MCAP file cut short: isp-hil recover --help")
+    sub.add_parser("report", help="metrics and plots from a recording: isp-hil report --help")
+    sub.add_parser("replay", help="re-publish a recording, or replay it into a controller")
     summary = sub.add_parser("summary", help="the metrics of a distributed run folder")
     summary.add_argument("run_dir")
     summary.add_argument("--json", action="store_true")
@@ -203,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         from isp_hil.transport.zenoh_session import router_main
 
         return router_main(argv[1:])
+    if argv[:1] and argv[0] in RECORDING_MAINS:
+        from isp_hil import recording_cli
+
+        return getattr(recording_cli, RECORDING_MAINS[argv[0]])(argv[1:])
     if argv[:1] == ["service"] and len(argv) > 1 and argv[1] in SERVICE_MAINS:
         import importlib
 

@@ -155,6 +155,7 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         f"run_dir = {json.dumps(str(run_dir))}\n"
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
         f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
+        f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
         f"connect = {json.dumps(connect)}\n"
         'mode = "client"\n'
@@ -179,6 +180,7 @@ def main(argv=None) -> int:
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
     p.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every key of the run to MCAP")
     p.add_argument(
         "--zenoh",
         metavar="ENDPOINT",
@@ -259,6 +261,20 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     for host in hosts:
         config = run_dir / f"run-{host.name}.toml"
         write_run_config(config, args, run_dir, [host.endpoint])
+        if args.record and host is hosts[0]:  # subscribed before the plant starts the clock
+            launcher.start(
+                "recorder",
+                isp
+                + [
+                    "service",
+                    "recorder",
+                    "--config",
+                    str(config),
+                    "--out",
+                    str(Path(args.record).resolve()),
+                ],
+                host.prefix,
+            )
         for name in host.services:
             launcher.start(name, service_command(isp, name, config), host.prefix)
     say(

@@ -6,13 +6,16 @@ its arrival time (``time.time_ns()``) and enqueues it; the service's loop
 writes it (``isp_hil.recording.McapRecorder``: raw, decoded and rejected
 channels), so a slow disk never stalls the Zenoh session, whose routers block
 their publishers when a subscriber falls behind. Log times are made
-non-decreasing, so file order and log-time order agree.
+non-decreasing, so file order and log-time order agree. Its own health samples
+are not recorded (the subscription takes other sessions' samples only).
 
 Health "ready" once subscribed, then every second with counters (samples,
 rejected, queued). On SIGINT/SIGTERM it stops listening, writes what is still
 queued, finishes the file and writes ``<out>.counts.json`` (MCAP messages per
 topic). After a SIGKILL, ``isp-hil recover`` rebuilds the file; about half a
-second of samples is lost.
+second of samples is lost, plus whatever was still queued (health: "queued").
+Writing costs about 25 us per CAN frame with the decoded channels, 12 us
+without (``--no-decoded``), on the machine this was written on.
 """
 
 from __future__ import annotations
@@ -74,7 +77,12 @@ def run(service: Service) -> int:
     def on_sample(sample) -> None:
         events.put((SAMPLE, str(sample.key_expr), (time.time_ns(), sample.payload.to_bytes())))
 
-    subscriber = service.session.declare_subscriber(keys.ALL, on_sample)
+    import zenoh
+
+    # Other sessions' samples only: the recorder's own health stays out of the file.
+    subscriber = service.session.declare_subscriber(
+        keys.ALL, on_sample, allowed_origin=zenoh.Locality.REMOTE
+    )
     service.info("recording", out=str(out), key_expr=keys.ALL)
     last_ns = 0
 

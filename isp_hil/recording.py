@@ -127,10 +127,10 @@ class McapRecorder:
 
     def write(self, key: str, payload: bytes, log_time_ns: int) -> int:
         """Record one sample; returns how many MCAP messages it gave."""
-        records = self.decoder.channel_for(key, payload)
-        with self._lock:
+        with self._lock:  # the decoder too: a MAVLink stream must be parsed in write order
             if self._finished:
                 raise ValueError(f"recording {self.path} is finished")
+            records = self.decoder.channel_for(key, payload)
             first = self._chunk_first_log
             if first is not None and log_time_ns - first >= self._chunk_ns:
                 self._close_chunk()

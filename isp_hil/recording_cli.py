@@ -393,13 +393,16 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
                 "replayed_tau_nm": [float(x) for x in c.tau],
             }
 
-    for sample in read_samples(path):
+    for sample in read_samples(path, include_rejected=False):
         key, payload = sample.key, sample.payload
         if key == mav_key:
             for s in decoder.feed(payload):
                 ins = s
         elif key == tel_key:
-            tel = messages.ControllerTelemetry.decode(payload)
+            try:
+                tel = messages.ControllerTelemetry.decode(payload)
+            except messages.MessageError:
+                continue
             result.cycles += 1
             if cycle.step is not None:  # two telemetry records in one SYNC interval
                 close(cycle)

@@ -24,6 +24,7 @@ class RunSettings:
     scenario: str = ""  # scenario TOML; empty: the paper's scenario
     run_dir: str = "runs/latest"
     faults: str = ""  # fault plan TOML (isp_hil.faults); empty: none
+    record: str = ""  # MCAP file a recorder service writes; empty: no recording
     #: Real time: the controller sends its RPDOs at the latest this long after SYNC.
     cycle_deadline_ms: float = 0.9
     #: The emulated drives' RPDO watchdog (0x1400 sub5), ms; 0 keeps the EDS's 3 ms.

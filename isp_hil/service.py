@@ -74,6 +74,8 @@ class Service:
         self.t = 0.0
         self._subscribers = []
         self._publishers: dict[str, object] = {}
+        #: Samples this service put on each key (for the recorder's nothing-lost check).
+        self.published: dict[str, int] = {}
         self._last_health = 0.0
 
     def info(self, msg: str, **fields) -> None:
@@ -105,6 +107,7 @@ class Service:
             )
             self._publishers[key] = pub
         pub.put(payload)
+        self.published[key] = self.published.get(key, 0) + 1
 
     def health(self, state: str | None = None, force: bool = False) -> None:
         if state is not None and state != self.state:
@@ -147,6 +150,15 @@ class Service:
             sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
+
+
+def _save_published(service: Service) -> None:
+    try:
+        out = service.config.run_dir / "published"
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"{service.name}.json").write_text(json.dumps(service.published, indent=1))
+    except OSError as exc:
+        service.warn("cannot save published counts", error=str(exc))
 
 
 def service_main(
@@ -203,6 +215,7 @@ def service_main(
             service.info("stopped by signal")
         service.health("stopped" if code == 0 else "failed", force=True)
         service.close()
+        _save_published(service)
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

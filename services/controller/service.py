@@ -379,6 +379,9 @@ class ControllerService:
 
     def close(self) -> None:
         self.master.close()
+        sent = getattr(self.bus, "sent_frames", None)
+        if sent is not None:
+            self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
         self.bus.shutdown()
         self.link.close()
 

@@ -273,6 +273,9 @@ class DriveService:
 
     def close(self) -> None:
         self.node.close()
+        sent = getattr(self.bus, "sent_frames", None)
+        if sent is not None:
+            self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
         self.bus.shutdown()
 
 

@@ -67,7 +67,9 @@ def run(service: Service) -> int:
     service.subscribe(keys.drive_torque_all(), "torque")
     service.subscribe(keys.health_all(), "health")
     service.health("ready")
-    wait_until_ready(service, [s for s in SERVICES if s != "plant"])
+    wait_until_ready(
+        service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
+    )
     lockstep = cfg.run.clock == "lockstep"
     service.info("running", clock=cfg.run.clock, steps=n_steps, rate_hz=c.rate_hz)
     service.health("running")

@@ -35,6 +35,11 @@ def run(service: Service) -> int:
     except (ValueError, LinkError) as exc:
         raise ServiceError(f"cannot open the INS link {cfg.mavlink.ins_url}: {exc}") from exc
     service.subscribe(keys.plant_truth(), "tick")
+    link_key = (
+        keys.mavlink_bytes(cfg.mavlink.ins_url.split(":", 1)[1])
+        if (cfg.mavlink.ins_url.startswith("zenoh:"))
+        else cfg.mavlink.ins_url
+    )
     lockstep = cfg.run.clock == "lockstep"
     service.health("ready")
     try:
@@ -69,6 +74,8 @@ def run(service: Service) -> int:
                 data = encoder.encode(sample)
                 link.write(data)
                 sent = len(data)
+                writes = service.published.get(link_key, 0) + 1
+                service.published[link_key] = writes
                 service.count("samples")
             if lockstep:
                 service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())

@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from bus_schemas import keys, messages
 from isp_hil.scenario import rng_streams
@@ -19,6 +20,7 @@ from isp_hil.service import Service, ServiceError, service_main
 from services.vessel.model import VesselModel
 
 CHUNK_S = 1.0
+QUERY_TIMEOUT_S = 30.0
 
 
 def chunk_half_steps(rate_hz: float) -> int:
@@ -56,24 +58,32 @@ class VesselFeedClient:
 
         def on_reply(reply) -> None:
             if reply.ok is None:
-                with self._lock:
-                    self._asked.discard(n)  # refused or timed out: ask again
-                    self._lock.notify_all()
-                return
+                return  # refused or timed out: on_done lets it be asked again
             chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
             with self._lock:
                 self._chunks[n] = chunk.rows
                 self._lock.notify_all()
 
-        self.session.get(f"{keys.vessel_motion()}?chunk={n}", on_reply, timeout=5.0)
+        def on_done() -> None:  # the query is over: answered, refused, timed out, or no one
+            with self._lock:
+                if n not in self._chunks:
+                    self._asked.discard(n)
+                self._lock.notify_all()
+
+        self.session.get(
+            f"{keys.vessel_motion()}?chunk={n}",
+            zenoh.handlers.Callback(on_reply, on_done),
+            timeout=QUERY_TIMEOUT_S,
+        )
 
     def _chunk(self, n: int) -> np.ndarray:
         deadline = time.monotonic() + self.timeout
         with self._lock:
             while n not in self._chunks:
                 self._ask(n)  # the vessel service may still be starting
-                if not self._lock.wait(timeout=min(0.5, max(0.0, deadline - time.monotonic()))):
-                    self._asked.discard(n)
+                # A query that fails or times out un-asks itself (on_reply), no re-ask here:
+                # a slow vessel service must not be flooded with duplicate queries.
+                self._lock.wait(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
                 if time.monotonic() >= deadline:
                     raise ServiceError(
                         f"no vessel service answered for chunk {n} within {self.timeout:g} s"
@@ -104,6 +114,7 @@ def run(service: Service) -> int:
         service.events.put(("query", "", query))
 
     queryable = service.session.declare_queryable(keys.vessel_motion(), on_query)
+    cache: dict[int, bytes] = {}
     service.info(
         "serving vessel motion",
         significant_roll_pitch_deg=list(np.rad2deg(model.significant_amplitudes()[:2])),
@@ -131,7 +142,11 @@ def run(service: Service) -> int:
                 query.reply_err(f"bad selector parameters {query.parameters!s}: need chunk=N >= 0")
                 query.drop()
                 continue
-            query.reply(keys.vessel_motion(), build_chunk(model, n, h).encode())
+            if n not in cache:  # the plant and the INS ask for the same chunks
+                cache[n] = build_chunk(model, n, h).encode()
+                for old in [c for c in cache if c < n - 2]:
+                    del cache[old]
+            query.reply(keys.vessel_motion(), cache[n])
             query.drop()
             service.count("chunks_served")
             service.health()
