@@ -129,3 +129,42 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
             )
         },
     )
+
+
+def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
+    run_dir, mcap = tmp_path / "run", tmp_path / "run.mcap"
+    metrics, _ = start_all("--duration", "1", "--record", str(mcap), "--run-dir", str(run_dir))
+    published: dict[str, int] = {}
+    for path in (run_dir / "published").glob("*.json"):
+        for key, n in json.loads(path.read_text()).items():
+            published[key] = published.get(key, 0) + n
+    recorded = json.loads((tmp_path / "run.mcap.counts.json").read_text())
+    for key, n in published.items():
+        if "/health/" not in key:  # health is periodic: it goes on after the recorder stops
+            assert recorded.get(key) == n, key
+    assert published["isp/v1/can/can0"] > 9000
+    # The recording feeds a fresh controller: the same torque commands, cycle for cycle.
+    p = subprocess.run(
+        [sys.executable, "-m", "isp_hil.cli", "replay", str(mcap), "--controller", "stc"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "isp_hil.cli",
+            "report",
+            str(mcap),
+            "--out",
+            str(tmp_path / "report"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "report" / "rpy_error.png").exists()
