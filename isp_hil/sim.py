@@ -252,7 +252,10 @@ def run(
             latest_ins = sample
         buses.cycle(k, t, encoders, state.q, state.dq)
         ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
-        result = supervisor.step(t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins)
+        joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
+        result = supervisor.step(
+            t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins, joints_ok
+        )
         out = result.out
         tau_cmd = buses.command(k, t, result.tau)
         pending.append(tau_cmd)

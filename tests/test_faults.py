@@ -77,15 +77,19 @@ def test_windows_and_biases_report_start_and_end(tmp_path):
     assert [e.get("phase") for e in inj.take_events()] == ["start", "end"]
 
 
-def test_ins_outage_makes_the_controller_hold_then_recover(tmp_path):
-    p = plan(tmp_path, '[[fault]]\nkind = "ins_outage"\nstart_s = 3.0\nend_s = 3.5\n')
-    r = run(Scenario(duration_s=6.0), progress=False, faults=p)
+def test_ins_outage_holds_the_joints_then_tracking_recovers(tmp_path):
+    p = plan(tmp_path, '[[fault]]\nkind = "ins_outage"\nstart_s = 12.0\nend_s = 14.0\n')
+    r = run(Scenario(duration_s=22.0), progress=False, faults=p)
     assert r.metrics["holds"] == 1
-    t, tau = r.series["t"], r.series["tau"]
-    held = (t > 3.06) & (t < 3.5)
-    assert np.all(tau[held] == 0)  # torque held at zero while the INS is silent
-    assert np.any(tau[t > 3.6] != 0)  # and control comes back afterwards
-    assert np.all(np.isfinite(r.series["rpy_err"]))
+    t, q = r.series["t"], r.series["q"]
+    held = (t > 12.1) & (t < 14.0)
+    # The joints stay where they were (the camera moves with the ship, nothing falls).
+    assert np.max(np.abs(q[held] - q[held][0])) < np.deg2rad(0.5)
+    rpy = np.rad2deg(np.abs(r.series["rpy_err"]))
+    peak = rpy[held].max()
+    assert peak < 10.0
+    # Tracking comes back on the sliding surface's 2 s time constant (K_c = 1).
+    assert rpy[t > 21.0].max() < 0.05 * peak
 
 
 def test_dropped_tpdos_degrade_tracking_gracefully(tmp_path):

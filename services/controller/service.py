@@ -156,7 +156,8 @@ class ControllerService:
         ok = self.supervisor.ok(t, enabled, times, self.ins)
         q = np.array([st.position_rad for st in states])
         dq = np.array([st.velocity_rad_s for st in states])
-        result = self.supervisor.step(t, ok, q, dq, self.ins)
+        joints_ok = self.supervisor.joints_ok(t, enabled, times)
+        result = self.supervisor.step(t, ok, q, dq, self.ins, joints_ok)
         if result.event == "on":
             self.service.info("drives enabled: control on", t=t)
         elif result.event == "resume":

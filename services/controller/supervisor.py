@@ -1,8 +1,11 @@
 """When the control law may run: the controller's safety logic, plain code.
 
 The law runs only while every drive is enabled and its data and the INS's are
-fresh; otherwise the torque is held at zero. When the data come back the law
-starts afresh, so no integral winds up while it could not act.
+fresh. Without a fresh INS but with fresh encoders the gimbal is held where it
+was in joint space (a PID on the joint angles, scaled by the nominal mass
+matrix): the camera then moves with the ship, but nothing falls. Without fresh
+encoders, or with a drive not enabled, the torque is zero. When the data come
+back the law starts afresh, so no integral winds up while it could not act.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from services.sensors.ins import InsSample
 
 INS_STALE_S = 0.05  # 10 INS periods
 JOINT_STALE_S = 0.02  # 20 SYNC periods
+# Joint hold: a triple pole at -HOLD_POLE rad/s on each joint.
+HOLD_POLE = 10.0
 
 
 @dataclass(frozen=True)
@@ -35,22 +40,34 @@ class ControlSupervisor:
         self.holding = False
         self.holds = 0
 
+    def joints_ok(self, t: float, enabled: bool, joint_times: list[float | None]) -> bool:
+        return enabled and all(jt is not None and t - jt <= JOINT_STALE_S for jt in joint_times)
+
     def ok(
         self, t: float, enabled: bool, joint_times: list[float | None], ins: InsSample | None
     ) -> bool:
-        if not enabled or ins is None or t - ins.t > INS_STALE_S:
+        if ins is None or t - ins.t > INS_STALE_S:
             return False
-        return all(jt is not None and t - jt <= JOINT_STALE_S for jt in joint_times)
+        return self.joints_ok(t, enabled, joint_times)
 
     def step(
-        self, t: float, ok: bool, q: np.ndarray, dq: np.ndarray, ins: InsSample | None
+        self,
+        t: float,
+        ok: bool,
+        q: np.ndarray,
+        dq: np.ndarray,
+        ins: InsSample | None,
+        joints_ok: bool = False,
     ) -> SupervisedOutput:
         event = None
         if not ok:
             if self.active_since is not None and not self.holding:
                 self.holding = True
                 self.holds += 1
+                self._hold_q, self._hold_i = q.copy(), np.zeros(3)
                 event = "hold"
+            if self.holding and joints_ok:
+                return SupervisedOutput(self._joint_hold(q, dq), None, event)
             return SupervisedOutput(np.zeros(3), None, event)
         if self.active_since is None:
             self.active_since = t
@@ -61,3 +78,10 @@ class ControlSupervisor:
             event = "resume"
         out = self.law.step(t, q, None if self.observer else dq, ins)
         return SupervisedOutput(out.tau, out, event)
+
+    def _joint_hold(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        p = HOLD_POLE
+        err = self._hold_q - q
+        self._hold_i += self.law.h * err
+        accel = 3 * p * p * err + p**3 * self._hold_i - 3 * p * dq
+        return self.law.clip(self.law.nominal.mass_matrix(q) @ accel)
