@@ -47,6 +47,7 @@ import canopen
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
+from isp_hil.transport.canopen_glue import CountingNetwork, HandleListener
 
 log = logging.getLogger(__name__)
 
@@ -138,29 +139,6 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
     }[state]
 
 
-class _Network(canopen.Network):
-    """A canopen Network that never starts a Notifier of its own and counts sends."""
-
-    def __init__(self, bus: can.BusABC, counters: wire.FrameCounters):
-        super().__init__(bus)
-        self._counters = counters
-
-    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        super().send_message(can_id, data, remote)
-        self._counters.sent += 1
-
-
-class _Listener(can.Listener):
-    def __init__(self, master: CanopenMaster):
-        self._master = master
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._master.handle(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        log.error("master: bus receive error: %s", exc)
-
-
 class CanopenMaster:
     """CANopen master for CiA 402 torque drives on one bus."""
 
@@ -187,7 +165,7 @@ class CanopenMaster:
         self._now = 0.0
         self._next_hb_t: float | None = None
 
-        self.network = _Network(bus, self.counters)
+        self.network = CountingNetwork(bus, self.counters)
         self.remotes: dict[int, canopen.RemoteNode] = {}
         self._nodes: dict[int, NodeState] = {}
         self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
@@ -213,7 +191,7 @@ class CanopenMaster:
         resolution = od[wire.OD_ENCODER_RESOLUTION]
         self.counts_per_rev = resolution[1].default // max(1, resolution[2].default)
 
-        self._notifier = can.Notifier(bus, [_Listener(self)]) if notifier else None
+        self._notifier = can.Notifier(bus, [HandleListener(self, "master")]) if notifier else None
 
     # --- frames in -----------------------------------------------------------------------------
 
@@ -488,7 +466,7 @@ class CanopenMaster:
         if self._notifier is not None:
             yield
             return
-        temporary = can.Notifier(self.network.bus, [_Listener(self)], timeout=0.05)
+        temporary = can.Notifier(self.network.bus, [HandleListener(self, "master")], timeout=0.05)
         try:
             yield
         finally:

@@ -46,6 +46,7 @@ from canopen.sdo import SdoAbortedError
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State
+from isp_hil.transport.canopen_glue import CountingNetwork, HandleListener
 from services.plant.cia402 import CiA402Drive, DriveInputs, DriveOutputs
 
 log = logging.getLogger(__name__)
@@ -60,29 +61,6 @@ _SUPPORTED_MODES = (0, wire.MODE_CST)
 # SDO abort codes (CiA 301).
 _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_VALUE_TOO_LOW = 0x06090032
-
-
-class _Network(canopen.Network):
-    """A canopen Network that never starts a Notifier of its own and counts sends."""
-
-    def __init__(self, bus: can.BusABC, counters: wire.FrameCounters):
-        super().__init__(bus)
-        self._counters = counters
-
-    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
-        super().send_message(can_id, data, remote)
-        self._counters.sent += 1
-
-
-class _Listener(can.Listener):
-    def __init__(self, node: DriveNode):
-        self._node = node
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self._node.handle(msg)
-
-    def on_error(self, exc: Exception) -> None:
-        log.error("drive %d: bus receive error: %s", self._node.node_id, exc)
 
 
 @dataclass
@@ -123,7 +101,7 @@ class DriveNode:
         self._clock = clock
         self._events: list[tuple[float, float]] = []
 
-        self.network = _Network(bus, self.counters)
+        self.network = CountingNetwork(bus, self.counters)
         self.node = canopen.LocalNode(node_id, str(eds))
         self.network.add_node(self.node)
         # This glue owns NMT and the heartbeat: canopen's NmtSlave would start a
@@ -154,7 +132,9 @@ class DriveNode:
         self._load_od_settings()
         self._load_pdo_config()
 
-        self._notifier = can.Notifier(bus, [_Listener(self)]) if notifier else None
+        self._notifier = (
+            can.Notifier(bus, [HandleListener(self, f"drive {node_id}")]) if notifier else None
+        )
 
     # --- public API ----------------------------------------------------------------------------
 
