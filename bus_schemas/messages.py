@@ -258,6 +258,30 @@ class ControllerTelemetry:
     rpy_err_meas: np.ndarray
     e: np.ndarray  # quaternion error, 4
 
+    @staticmethod
+    def from_output(step: int, t: float, active: bool, tau, out, rpy_of) -> ControllerTelemetry:
+        """From a controller's output (None while it holds); ``rpy_of`` turns the
+        quaternion error into roll, pitch, yaw."""
+
+        def v(name: str, n: int = 3) -> np.ndarray:
+            x = None if out is None else getattr(out, name)
+            return np.full(n, np.nan) if x is None else np.asarray(x, dtype=float)
+
+        e = v("e", 4)
+        rpy = rpy_of(e) if out is not None and out.e is not None else np.full(3, np.nan)
+        return ControllerTelemetry(
+            step,
+            t,
+            active,
+            np.asarray(tau, dtype=float),
+            v("s_x"),
+            v("s_y"),
+            v("dq_hat"),
+            v("w_int"),
+            rpy,
+            e,
+        )
+
     def encode(self) -> bytes:
         vals = np.concatenate(
             (self.tau_cmd, self.s_x, self.s_y, self.dq_hat, self.w_int, self.rpy_err_meas, self.e)

@@ -92,7 +92,20 @@ def cmd_sim(args) -> int:
             file=sys.stderr,
             flush=True,
         )
-        result = run(scenario, progress=not args.quiet, faults=plan)
+        recorder = None
+        if args.record:
+            from isp_hil.recording import McapRecorder
+
+            path = Path(args.record)
+            if args.compare:
+                path = path.with_name(f"{path.stem}-{kind}{path.suffix}")
+            recorder = McapRecorder(path)
+        try:
+            result = run(scenario, progress=not args.quiet, faults=plan, recorder=recorder)
+        finally:
+            if recorder is not None:
+                recorder.finish()
+                print(f"recorded {path}", file=sys.stderr)
         results[kind] = result.metrics
         if args.out:
             _save(result, Path(args.out) / kind if args.compare else Path(args.out))
@@ -183,6 +196,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--scenario", metavar="FILE", help="scenario TOML for everything else")
     sim.add_argument("--compare", action="store_true", help="run all four controllers")
     sim.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
+    sim.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record the run to MCAP (the same channels and schemas as ops/start_all.sh --record)",
+    )
     sim.add_argument("--out", metavar="DIR", help="save time series and PNG plots here")
     sim.add_argument("--json", action="store_true", help="print the metrics as JSON only")
     sim.add_argument("--quiet", action="store_true", help="no progress lines")

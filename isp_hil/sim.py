@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
 from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
@@ -89,6 +90,8 @@ class EmbeddedBuses:
         self._tpdo2: list[float | None] = [None] * 3
         self.torque = np.zeros(3)
         self._late: list[tuple[int, int, bytes]] = []  # (cycle due, cob_id, data)
+        #: Called with (t, cob_id, data) for every frame that goes on the bus (recording).
+        self.on_frame = None
         self.fault_counts: dict[str, int] = {}
 
     def _deliver(self, k: int, cob_id: int, data: bytes, t: float, enc: EncoderModel | None):
@@ -111,16 +114,25 @@ class EmbeddedBuses:
             if delay:
                 self._late.append((k + delay, c, d))
             else:
+                self._on_bus(t, c, d)
                 self._deliver(k, c, d, t, enc)
+
+    def _on_bus(self, t: float, cob_id: int, data: bytes) -> None:
+        if self.on_frame is not None:
+            self.on_frame(t, cob_id, data)
 
     def cycle(
         self, k: int, t: float, encoders: list[EncoderModel], q: np.ndarray, dq: np.ndarray
     ) -> None:
         """SYNC and the TPDOs of cycle k: updates the measurements the controller has."""
         for _, c, d in [x for x in self._late if x[0] <= k]:
+            self._on_bus(t, c, d)
             self._deliver(k, c, d, t, encoders[(c & 0x7F) - 1])
         self._late = [x for x in self._late if x[0] > k]
-        if not self.controller.can_frame(t, 0x080, b""):
+        syncs = self.controller.can_frame(t, 0x080, b"")
+        for c, d, _ in syncs:
+            self._on_bus(t, c, d)
+        if not syncs:
             return
         for n, enc in zip(NODES, encoders, strict=True):
             inj = self.drives[n]
@@ -158,6 +170,62 @@ def _i32(x: int) -> int:
     return max(-(2**31), min(2**31 - 1, x))
 
 
+class Recording:
+    """The embedded run's samples, as the services would publish them."""
+
+    def __init__(self, recorder, buses: EmbeddedBuses):
+        from bus_schemas import can_frame, keys, messages
+        from isp_hil.faults import fault_event_payload
+
+        self.recorder, self.keys, self.messages = recorder, keys, messages
+        self.can_key = keys.can_frames("can0")
+        self.fault_event_payload = fault_event_payload
+        self.buses = buses
+
+        def on_frame(t, cob_id, data):
+            msg = _CanMessage(cob_id, data)
+            self.write(t, self.can_key, can_frame.encode(msg, timestamp=t))
+
+        buses.on_frame = on_frame
+
+    def write(self, t: float, key: str, payload: bytes) -> None:
+        self.recorder.write(key, payload, int(round(t * 1e9)))
+
+    def step(self, k, t, state, tau, rpy_err, active, result) -> None:
+        m, keys = self.messages, self.keys
+        self.write(
+            t,
+            keys.plant_truth(),
+            m.PlantTruthMsg(k, t, state.q, state.dq, self._tau, rpy_err).encode(),
+        )
+        self.write(t, keys.clock_tick(), m.ClockTick(k, t).encode())
+        self.write(
+            t,
+            keys.controller_telemetry(),
+            m.ControllerTelemetry.from_output(
+                k, t, active, result.tau, result.out, quat.to_rpy
+            ).encode(),
+        )
+        for n in NODES:
+            self.write(t, keys.drive_torque(n), m.DriveTorque(k, t, float(tau[n - 1])).encode())
+        for inj in [*self.buses.drives.values(), self.buses.controller, self.buses.ins]:
+            for event in inj.take_events():
+                self.write(t, keys.fault_event(), self.fault_event_payload("sim", event))
+        self._tau = tau
+
+    _tau = np.zeros(3)
+
+
+class _CanMessage:
+    """The attributes of a can.Message that can_frame.encode reads."""
+
+    is_extended_id = is_remote_frame = is_error_frame = is_fd = False
+    bitrate_switch = error_state_indicator = False
+
+    def __init__(self, cob_id: int, data: bytes):
+        self.arbitration_id, self.data, self.dlc = cob_id, data, len(data)
+
+
 @dataclass
 class RunResult:
     scenario: Scenario
@@ -193,8 +261,15 @@ class TrueErrors:
 
 
 def run(
-    scenario: Scenario, progress: bool = True, stream=sys.stderr, faults: FaultPlan | None = None
+    scenario: Scenario,
+    progress: bool = True,
+    stream=sys.stderr,
+    faults: FaultPlan | None = None,
+    recorder=None,
 ) -> RunResult:
+    """The embedded run. ``recorder`` (an isp_hil.recording.McapRecorder) gets the
+    samples the services would publish, on the same keys: CAN frames, MAVLink
+    bytes, plant truth, clock, drive torques, controller telemetry, fault events."""
     from isp_hil.metrics import compute_metrics
 
     scenario.validate()
@@ -221,6 +296,8 @@ def run(
     buses.limit = scenario.plant.torque_limit_nm
     base_attitude_bias = ins.attitude_bias.copy()
     pending = [np.zeros(3)] * c.actuation_delay_steps
+    rec = Recording(recorder, buses) if recorder is not None else None
+    ins_encoder, ins_decoder = InsEncoder(), InsDecoder()
     sliding = c.kind in ("stc", "stc-hosmo")
 
     cols = {
@@ -249,7 +326,11 @@ def run(
         ins.attitude_bias = base_attitude_bias + buses.ins.attitude_bias(t)
         sample = ins.sample(base)
         if sample is not None and buses.ins.mavlink_sample(sample.t):
-            latest_ins = sample
+            # Through the MAVLink wire (float32 fields), as the controller service gets it.
+            data = ins_encoder.encode(sample)
+            latest_ins = ins_decoder.feed(data)[-1]
+            if rec:
+                rec.write(t, rec.keys.mavlink_bytes("ins"), data)
         buses.cycle(k, t, encoders, state.q, state.dq)
         ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
         joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
@@ -261,6 +342,8 @@ def run(
         pending.append(tau_cmd)
         tau = pending.pop(0)
         rpy_err, s_y_true = truth_errors.evaluate(t, state.q, state.dq, base)
+        if rec:
+            rec.step(k, t, state, tau, rpy_err, ok, result)
         series["t"][k] = t
         series["q"][k] = state.q
         series["dq"][k] = state.dq

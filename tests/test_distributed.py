@@ -168,3 +168,44 @@ def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
     )
     assert p.returncode == 0, p.stderr
     assert (tmp_path / "report" / "rpy_error.png").exists()
+    # isp-hil sim --record writes the same channels with the same schemas.
+    sim_mcap = tmp_path / "sim.mcap"
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "isp_hil.cli",
+            "sim",
+            "--duration",
+            "1",
+            "--quiet",
+            "--record",
+            str(sim_mcap),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stderr
+
+    def channels(path):
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        # Lockstep plumbing, and the boot (NMT) and heartbeats the embedded run does not model.
+        skip = ("/health/", "/clock/done/", "/decoded/NMT", "/decoded/Heartbeat")
+        return {
+            (c.topic, summary.schemas[c.schema_id].name)
+            for c in summary.channels.values()
+            if not any(x in c.topic for x in skip)
+        }
+
+    assert channels(sim_mcap) == channels(mcap)
+    p = subprocess.run(
+        [sys.executable, "-m", "isp_hil.cli", "replay", str(sim_mcap), "--controller", "stc"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr

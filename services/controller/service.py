@@ -37,7 +37,6 @@ from services.controller.supervisor import ControlSupervisor
 from services.plant.drive_service import open_can_bus
 
 NODES = wire.DRIVE_NODE_IDS
-NAN3 = np.full(3, np.nan)
 
 
 def drive_of(cob_id: int) -> int | None:
@@ -175,26 +174,20 @@ class ControllerService:
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
     def record(self, k, t, active, tau, out) -> None:
-        def v(x, n=3):
-            return np.full(n, np.nan) if x is None else x
-
-        e = v(out.e if out else None, 4)
-        rpy = quat.to_rpy(e) if out is not None and out.e is not None else NAN3
-        msg = messages.ControllerTelemetry(
-            k,
-            t,
-            active,
-            tau,
-            v(out.s_x if out else None),
-            v(out.s_y if out else None),
-            v(out.dq_hat if out else None),
-            v(out.w_int if out else None),
-            rpy,
-            e,
-        )
+        msg = messages.ControllerTelemetry.from_output(k, t, active, tau, out, quat.to_rpy)
         self.service.publish(keys.controller_telemetry(), msg.encode())
         self.records.append(
-            [k, t, float(active), *tau, *msg.s_x, *msg.s_y, *msg.dq_hat, *msg.w_int, *rpy]
+            [
+                k,
+                t,
+                float(active),
+                *tau,
+                *msg.s_x,
+                *msg.s_y,
+                *msg.dq_hat,
+                *msg.w_int,
+                *msg.rpy_err_meas,
+            ]
         )
 
     def supervise(self) -> None:
