@@ -19,6 +19,8 @@ on the host; the run folder must be at the same path there (a shared folder).
 
 from __future__ import annotations
 
+# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
+# scouting and sets every endpoint explicitly.
 import argparse
 import contextlib
 import json

@@ -17,6 +17,8 @@ Frames keep the CAN side's receive timestamps on Zenoh (``preserve_timestamps``)
 
 from __future__ import annotations
 
+# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
+# scouting and sets every endpoint explicitly.
 import argparse
 import errno
 import logging

@@ -51,6 +51,8 @@ Payloads on the key that are not valid frames are counted in
 
 from __future__ import annotations
 
+# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
+# scouting and sets every endpoint explicitly.
 import contextlib
 import logging
 import queue

@@ -27,7 +27,6 @@ A real serial or UDP INS is thus reached by changing the URL only.
 
 from __future__ import annotations
 
-import json
 import queue
 import re
 import socket
@@ -256,24 +255,13 @@ def _open_zenoh(url: str, name: str, *, session, zenoh_connect, zenoh_mode, **_)
 
 
 def _zenoh_config(mode: str, connect: Sequence[str]) -> zenoh.Config:
-    """Minimal session config: multicast scouting off, explicit endpoints, no listening.
-
-    Local stand-in until isp_hil.transport.zenoh_session (being written) is the
-    one shared config helper; switch to it then.
-    """
-    import zenoh
+    """The project's one Zenoh config helper: multicast scouting off, explicit endpoints,
+    no listening."""
+    from isp_hil.transport.zenoh_session import zenoh_config
 
     if mode not in ("client", "peer"):
         raise ValueError(f"zenoh mode must be client or peer, got {mode!r}")
-    if isinstance(connect, str):
-        connect = [connect]
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(mode))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    # A peer listens on every interface unless told otherwise: listen nowhere.
-    config.insert_json5("listen/endpoints", "[]")
-    return config
+    return zenoh_config(mode, connect, [])
 
 
 def _open_udp(url: str, rest: str, **_) -> PymavlinkLink:
