@@ -234,6 +234,14 @@ class RunResult:
     wall_s: float
 
 
+@dataclass(frozen=True)
+class _CameraState:
+    """What the tracking error reads of a camera: orientation and rate."""
+
+    q_c: np.ndarray
+    w_c: np.ndarray
+
+
 class TrueErrors:
     """The errors a user cares about, from the plant's truth."""
 
@@ -248,14 +256,7 @@ class TrueErrors:
         w_c = camera_jacobian(q) @ dq + w_0c
         v_c = base.v + base.R @ (quat.cross(base.w, p_0c) + Jv @ dq)
         ref = reference_at(t, self.target, base.p + base.R @ p_0c, v_c, base.a)
-        q_c = quat.from_matrix(R_c)
-
-        class _Cam:  # the tracking error needs only orientation and rate
-            pass
-
-        cam = _Cam()
-        cam.q_c, cam.w_c = q_c, w_c
-        tr = tracking_error(ref, cam)
+        tr = tracking_error(ref, _CameraState(quat.from_matrix(R_c), w_c))
         s_y = tr.e_w + self.k_c * tr.e[1:]
         return quat.to_rpy(tr.e), s_y
 

@@ -36,3 +36,24 @@ class HandleListener(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         log.error("%s: bus receive error: %s", self._name, exc)
+
+
+def screen(msg: can.Message, counters: wire.FrameCounters) -> tuple[int, bytes] | None:
+    """(COB-ID, data) of a frame a CANopen endpoint may consume, counting it as
+    received; None, counted as ignored or unknown, for a frame it never consumes."""
+    counters.received += 1
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+        counters.ignored += 1
+        return None
+    if msg.is_extended_id:  # CANopen CC here is 11-bit only
+        counters.unknown_id += 1
+        return None
+    return msg.arbitration_id, bytes(msg.data)
+
+
+def count_unconsumed(cob_id: int, counters: wire.FrameCounters) -> None:
+    """Count a frame with no handler: foreign if it is a CANopen object, else unknown."""
+    if wire.describe_cob_id(cob_id) is None:
+        counters.unknown_id += 1
+    else:
+        counters.foreign += 1

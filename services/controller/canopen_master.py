@@ -47,7 +47,12 @@ import canopen
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
-from isp_hil.transport.canopen_glue import CountingNetwork, HandleListener
+from isp_hil.transport.canopen_glue import (
+    CountingNetwork,
+    HandleListener,
+    count_unconsumed,
+    screen,
+)
 
 log = logging.getLogger(__name__)
 
@@ -200,21 +205,13 @@ class CanopenMaster:
         with self._lock:
             t = self._time(t)
             c = self.counters
-            c.received += 1
-            if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
-                c.ignored += 1
+            frame = screen(msg, c)
+            if frame is None:
                 return False
-            if msg.is_extended_id:  # CANopen CC here is 11-bit only
-                c.unknown_id += 1
-                return False
-            cob_id = msg.arbitration_id
-            data = bytes(msg.data)
+            cob_id, data = frame
             rx = self._rx.get(cob_id)
             if rx is None:
-                if wire.describe_cob_id(cob_id) is None:
-                    c.unknown_id += 1
-                else:
-                    c.foreign += 1
+                count_unconsumed(cob_id, c)
                 return False
             dlcs, handler = rx
             if len(data) not in dlcs:

@@ -46,7 +46,12 @@ from canopen.sdo import SdoAbortedError
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State
-from isp_hil.transport.canopen_glue import CountingNetwork, HandleListener
+from isp_hil.transport.canopen_glue import (
+    CountingNetwork,
+    HandleListener,
+    count_unconsumed,
+    screen,
+)
 from services.plant.cia402 import CiA402Drive, DriveInputs, DriveOutputs
 
 log = logging.getLogger(__name__)
@@ -226,22 +231,14 @@ class DriveNode:
 
     def _handle(self, msg: can.Message, t: float) -> bool:
         c = self.counters
-        c.received += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
-            c.ignored += 1
+        frame = screen(msg, c)
+        if frame is None:
             return False
-        if msg.is_extended_id:  # CANopen CC here is 11-bit only
-            c.unknown_id += 1
-            return False
-        cob_id = msg.arbitration_id
-        data = bytes(msg.data)
+        cob_id, data = frame
         self._refresh_pdo_config()
         rx = self._rx.get(cob_id)
         if rx is None:
-            if wire.describe_cob_id(cob_id) is None:
-                c.unknown_id += 1
-            else:
-                c.foreign += 1
+            count_unconsumed(cob_id, c)
             return False
         if len(data) not in rx.dlcs:
             c.bad_dlc += 1
