@@ -1,4 +1,4 @@
-"""Wire layout of one CAN frame on Zenoh (key ``bus_schemas.keys.can_frames(channel)``).
+"""Wire layout of one CAN frame on Zenoh (key ``bus_schemas.keys.can_frame(channel, id)``).
 
 One Zenoh sample carries one frame, little-endian, layout version 1::
 

@@ -15,8 +15,32 @@ ALL = f"{ROOT}/**"
 
 
 def can_frames(channel: str) -> str:
-    """Raw CAN frames of one emulated CAN channel (payload: bus_schemas.can_frame)."""
+    """One emulated CAN channel: the prefix of its frames' keys, and the key under
+    which recordings and published counts gather all its frames."""
     return f"{ROOT}/can/{channel}"
+
+
+def can_frame(channel: str, can_id: int, extended: bool = False) -> str:
+    """The key of the frames with one identifier (payload: bus_schemas.can_frame):
+    ``isp/v1/can/can0/181``, ``isp/v1/can/can0/x18ff0001`` if extended. One key per
+    identifier lets Zenoh route a frame only to the buses whose filters pass it."""
+    return (
+        f"{ROOT}/can/{channel}/x{can_id:08x}" if extended else f"{ROOT}/can/{channel}/{can_id:03x}"
+    )
+
+
+def can_frames_all(channel: str) -> str:
+    """Every frame of one CAN channel."""
+    return f"{ROOT}/can/{channel}/*"
+
+
+def gathered(key: str) -> str:
+    """The key a sample is counted and recorded under: a CAN frame's key gathers
+    into its channel's (``isp/v1/can/can0/181`` -> ``isp/v1/can/can0``)."""
+    head = f"{ROOT}/can/"
+    if key.startswith(head) and key.count("/") == ROOT.count("/") + 3:
+        return key.rpartition("/")[0]
+    return key
 
 
 def mavlink_bytes(link: str) -> str:
@@ -50,7 +74,7 @@ def health(service: str) -> str:
 
 
 def clock_tick() -> str:
-    """Lockstep clock: the step the plant is about to take."""
+    """The plant's clock: the step it is about to take, every ``TICK_EVERY_STEPS``."""
     return f"{ROOT}/clock/tick"
 
 

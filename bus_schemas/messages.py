@@ -59,10 +59,15 @@ def _schema(title: str, props: dict) -> dict:
 
 _TICK = struct.Struct("<BQd")
 
+#: The plant ticks at step 0 (every service is up: the run starts) and every this
+#: many steps: the simulated time, for those who must not see the truth (the
+#: controller). Not every step: a sample less per step on the lockstep critical path.
+TICK_EVERY_STEPS = 100
+
 
 @dataclass(frozen=True)
 class ClockTick:
-    """The plant is at step k, time t: every service may do its work for step k."""
+    """The plant is at step k, time t (published every TICK_EVERY_STEPS steps)."""
 
     step: int
     t: float

@@ -291,6 +291,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         for cmd in [service_command(isp, name, run_dir / f"run-{host.name}.toml")]
     }
     kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
+    if kills.pending:
+        kills.connect(hosts[0].endpoint)
     deadline = time.monotonic() + 600.0 + 60.0 * args.duration
     t0 = time.monotonic()
     next_report = t0 + 5.0
@@ -313,6 +315,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
             say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
             next_report += 5.0
         time.sleep(0.2)
+    kills.close()
     codes = {n: procs[n].returncode for n in ("plant", "controller") if n not in kills.killed}
     if any(codes.values()):
         raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
@@ -360,7 +363,9 @@ def plant_started_at(run_dir: Path) -> float | None:
 class KillSchedule:
     """Carries out a fault plan's ``kill`` faults: SIGKILL a service at a simulated time
     (real time: simulated time follows the wall clock from the plant's start) and,
-    if asked, start it again. Logs every kill and restart in fault_events.jsonl."""
+    if asked, start it again. Logs every kill and restart in fault_events.jsonl and,
+    once connected to a router of the run, on the fault-event key (so a recording
+    has them, as it has the faults the services inject)."""
 
     def __init__(self, plan, launcher: Launcher, commands: dict, run_dir: Path):
         self.pending = [f for _, f in plan.of("kill")]
@@ -370,10 +375,31 @@ class KillSchedule:
         self.killed: set[str] = set()
         self.restarts: list[tuple[float, str]] = []
         self.t0 = None
+        self.session = None
+
+    def connect(self, endpoint: str) -> None:
+        from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
+
+        try:
+            self.session = open_session("client", [endpoint], wait=5.0)
+        except ZenohSessionError as exc:  # a router in another namespace: the file only
+            self.launcher.say(f"kill events go to fault_events.jsonl only: {exc}")
+
+    def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
 
     def _log(self, event: dict) -> None:
         with open(self.run_dir / "fault_events.jsonl", "a") as f:
             f.write(json.dumps(event) + "\n")
+        if self.session is not None:
+            from bus_schemas import keys
+            from isp_hil.faults import fault_event_payload
+
+            announced = {k: v for k, v in event.items() if k != "service"}
+            announced["target"] = event["service"]  # "service" names the announcer
+            self.session.put(keys.fault_event(), fault_event_payload("start_all", announced))
         self.launcher.say(f"fault: {event['kind']} {event['service']} at t = {event['t']:.2f} s")
 
     def poll(self, procs: dict) -> None:

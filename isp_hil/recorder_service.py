@@ -6,7 +6,8 @@ its arrival time (``time.time_ns()``) and enqueues it; the service's loop
 writes it (``isp_hil.recording.McapRecorder``: raw, decoded and rejected
 channels), so a slow disk never stalls the Zenoh session, whose routers block
 their publishers when a subscriber falls behind. Log times are made
-non-decreasing, so file order and log-time order agree. Its own health samples
+non-decreasing, so file order and log-time order agree. A CAN frame, on the key
+of its identifier, is recorded under its channel's (``keys.gathered``). Its own health samples
 are not recorded (the subscription takes other sessions' samples only).
 
 Health "ready" once subscribed, then every second with counters (samples,
@@ -29,6 +30,7 @@ from pathlib import Path
 from bus_schemas import keys
 from isp_hil.recording import DEFAULT_CHUNK_SECONDS, McapRecorder
 from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.transport.zenoh_session import on_zenoh_thread
 
 SAMPLE = "sample"
 
@@ -75,13 +77,19 @@ def run(service: Service) -> int:
     events = service.events
 
     def on_sample(sample) -> None:
-        events.put((SAMPLE, str(sample.key_expr), (time.time_ns(), sample.payload.to_bytes())))
+        events.put(
+            (
+                SAMPLE,
+                keys.gathered(str(sample.key_expr)),
+                (time.time_ns(), sample.payload.to_bytes()),
+            )
+        )
 
     import zenoh
 
     # Other sessions' samples only: the recorder's own health stays out of the file.
     subscriber = service.session.declare_subscriber(
-        keys.ALL, on_sample, allowed_origin=zenoh.Locality.REMOTE
+        keys.ALL, on_zenoh_thread(on_sample), allowed_origin=zenoh.Locality.REMOTE
     )
     service.info("recording", out=str(out), key_expr=keys.ALL)
     last_ns = 0

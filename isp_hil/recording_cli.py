@@ -250,6 +250,17 @@ def parse_speed(text: str) -> float | None:
     return speed
 
 
+def _can_frame_key(channel_key: str, payload: bytes) -> str:
+    """The Zenoh key a recorded frame of the channel ``channel_key`` travels on: its
+    identifier's (a payload that does not unpack stays on the channel's key)."""
+    try:
+        flags, _, can_id, *_ = can_frame.unpack(payload)
+    except can_frame.CanFrameError:
+        return channel_key
+    channel = channel_key.rsplit("/", 1)[-1]
+    return keys.can_frame(channel, can_id, bool(flags & can_frame.FLAG_EXTENDED))
+
+
 def republish(path, speed: float | None, session, can_bus=None) -> dict:
     """Publish every recorded sample on its key at the recorded pace divided by ``speed``
     (None: no waiting); CAN frames also onto ``can_bus``. Returns counts."""
@@ -267,14 +278,16 @@ def republish(path, speed: float | None, session, can_bus=None) -> dict:
             delay = start + (sample.log_time_ns - first_log) / 1e9 / speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        pub = publishers.get(sample.key)
+        is_can = table.codec_for(sample.key) is table.CAN
+        key = _can_frame_key(sample.key, sample.payload) if is_can else sample.key
+        pub = publishers.get(key)
         if pub is None:
-            pub = publishers[sample.key] = session.declare_publisher(
-                sample.key, congestion_control=zenoh.CongestionControl.BLOCK
+            pub = publishers[key] = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
             )
         pub.put(sample.payload)
         counts[sample.key] += 1
-        if can_bus is not None and table.codec_for(sample.key) is table.CAN:
+        if can_bus is not None and is_can:
             try:
                 can_bus.send(can_frame.decode(sample.payload))
                 can_sent += 1

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from bus_schemas import keys, messages
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
-from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
+from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, open_session
 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 300.0
@@ -69,6 +69,8 @@ class Service:
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.stop = threading.Event()
         self.counters: dict[str, int] = {}
+        self._count_lock = threading.Lock()
+        self._last_reject_log: dict[str, float] = {}
         self.state = "starting"
         self.step = 0
         self.t = 0.0
@@ -85,16 +87,42 @@ class Service:
         self.log.warning(msg, extra={"fields": fields})
 
     def count(self, name: str, n: int = 1) -> None:
-        self.counters[name] = self.counters.get(name, 0) + n
+        with self._count_lock:  # Zenoh callbacks count rejections on their own thread
+            self.counters[name] = self.counters.get(name, 0) + n
 
-    def subscribe(self, key: str, kind: str) -> None:
-        """Enqueue (kind, key, payload bytes) for every sample on key."""
+    def reject(self, what: str, error: str, **fields) -> None:
+        """Count a rejected input as ``rejected_<what>`` and log it, at most once a
+        second per kind (a flood of garbage must not flood the log)."""
+        self.count(f"rejected_{what}")
+        now = time.monotonic()
+        if now - self._last_reject_log.get(what, -1e9) >= 1.0:
+            self._last_reject_log[what] = now
+            self.warn(
+                f"rejected {what}",
+                error=error,
+                rejected_so_far=self.counters[f"rejected_{what}"],
+                **fields,
+            )
+
+    def subscribe(
+        self, key: str, kind: str, decode: Callable[[bytes], object] | None = None
+    ) -> None:
+        """Enqueue (kind, key, payload) for every sample on key: the bytes, or what
+        ``decode`` makes of them. A payload ``decode`` refuses (``ValueError``) is
+        counted and logged as ``rejected_<kind>`` and never reaches the loop."""
         events = self.events
 
         def on_sample(sample) -> None:
-            events.put((kind, str(sample.key_expr), sample.payload.to_bytes()))
+            key_expr, payload = str(sample.key_expr), sample.payload.to_bytes()
+            if decode is None:
+                events.put((kind, key_expr, payload))
+                return
+            try:
+                events.put((kind, key_expr, decode(payload)))
+            except ValueError as exc:
+                self.reject(kind, str(exc), key=key_expr, payload=payload[:32].hex())
 
-        self._subscribers.append(self.session.declare_subscriber(key, on_sample))
+        self._subscribers.append(self.session.declare_subscriber(key, on_zenoh_thread(on_sample)))
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
@@ -153,10 +181,13 @@ class Service:
 
 
 def _save_published(service: Service) -> None:
+    """The samples published per key (published/NAME.json), and the counters,
+    rejections included (counters/NAME.json)."""
     try:
-        out = service.config.run_dir / "published"
-        out.mkdir(parents=True, exist_ok=True)
-        (out / f"{service.name}.json").write_text(json.dumps(service.published, indent=1))
+        for folder, data in (("published", service.published), ("counters", service.counters)):
+            out = service.config.run_dir / folder
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{service.name}.json").write_text(json.dumps(data, indent=1))
     except OSError as exc:
         service.warn("cannot save published counts", error=str(exc))
 

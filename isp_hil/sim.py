@@ -198,7 +198,8 @@ class Recording:
             keys.plant_truth(),
             m.PlantTruthMsg(k, t, state.q, state.dq, self._tau, rpy_err).encode(),
         )
-        self.write(t, keys.clock_tick(), m.ClockTick(k, t).encode())
+        if k % m.TICK_EVERY_STEPS == 0:
+            self.write(t, keys.clock_tick(), m.ClockTick(k, t).encode())
         self.write(
             t,
             keys.controller_telemetry(),

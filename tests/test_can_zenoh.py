@@ -420,6 +420,35 @@ def test_channels_are_isolated(zenv, buses):
             can.Bus(interface="zenoh", channel=bad)
 
 
+def until_heard(sender: can.BusABC, bus: can.BusABC, cob: int, timeout: float = 5.0) -> bool:
+    """Send ``cob`` until ``bus`` receives it; True with ``bus``'s queue empty after."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sender.send(msg(cob, b"hi"))
+        if any(m.arbitration_id == cob for m in drain(bus, 0.05)):
+            drain(bus, 0.1)
+            return True
+    return False
+
+
+def test_exact_filters_subscribe_to_their_identifiers_only(zenv, buses):
+    exact = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in (0x080, 0x201)]
+    drive = buses(channel="flt", can_filters=exact)
+    masked = buses(channel="flt", can_filters=[{"can_id": 0x180, "can_mask": 0x780}])
+    master = buses(channel="flt")
+    assert drive.subscribed_keys == [keys.can_frame("flt", 0x080), keys.can_frame("flt", 0x201)]
+    assert masked.subscribed_keys == [keys.can_frames_all("flt")]
+    for bus in (drive, masked):  # until their subscriptions have reached the router
+        assert until_heard(master, bus, 0x201 if bus is drive else 0x181)
+    for cob in (0x080, 0x181, 0x201, 0x202, 0x1FF):
+        master.send(msg(cob, b"\x01"))
+    assert [m.arbitration_id for m in drain(drive)] == [0x080, 0x201]
+    assert [m.arbitration_id for m in drain(masked, 0.1)] == [0x181, 0x1FF]
+    drive.set_filters(None)  # back to the whole channel
+    assert drive.subscribed_keys == [keys.can_frames_all("flt")]
+    assert until_heard(master, drive, 0x202)
+
+
 def test_own_frames_only_on_request(zenv, buses):
     quiet, other = buses(channel="own"), buses(channel="own")
     loud = buses(channel="own", receive_own_messages=True)
@@ -436,7 +465,9 @@ def test_buses_sharing_a_session_see_each_other_but_not_themselves(zenv, buses):
     with zs.open_session() as session:
         x, y = buses(channel="shared", session=session), buses(channel="shared", session=session)
         seen: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        session.declare_subscriber(x.key, lambda s: seen.put(s.payload.to_bytes()))
+        session.declare_subscriber(
+            keys.can_frames_all("shared"), lambda s: seen.put(s.payload.to_bytes())
+        )
         x.send(msg(0x1, b"x"))
         assert [m.data for m in drain(y, 0.2)] == [b"x"]
         assert drain(x, 0.1) == []
@@ -451,7 +482,7 @@ def test_garbage_payloads_are_counted_not_raised(zenv, buses):
     bus = buses(channel="junk")
     good = msg(0x42, b"ok")
     with zs.open_session() as raw:
-        key = keys.can_frames("junk")
+        key = keys.can_frame("junk", 0x42)
         for payload in (
             b"",
             b"garbage",

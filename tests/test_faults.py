@@ -1,5 +1,7 @@
 """Fault plans: parsing, determinism, and what the controller does under them."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -99,3 +101,70 @@ def test_dropped_tpdos_degrade_tracking_gracefully(tmp_path):
     assert r.metrics["holds"] == 0
     rpy = np.rad2deg(np.abs(r.series["rpy_err"]))
     assert rpy[-1].max() < rpy[0].max() / 2  # still converging from the initial offset
+
+
+def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_path):
+    """End to end, in real time (lockstep would stop with its master): SIGKILL the
+    controller at 3 s, start it again 1.5 s later. Every drive's RPDO watchdog fires:
+    torque off, EMCY 0x8250, Fault in the statusword; the new controller resets the
+    faults through the state machine, boots the drives and controls again."""
+    from e2e import start_all
+
+    from bus_schemas import canopen as wire
+    from bus_schemas import keys
+    from isp_hil.recording import read_samples
+
+    scenario = tmp_path / "rt250.toml"
+    scenario.write_text("[controller]\nrate_hz = 250.0\n")  # what two cores sustain
+    faults = tmp_path / "kill.toml"
+    faults.write_text(
+        '[[fault]]\nkind = "kill"\nservice = "controller"\nstart_s = 3.0\nrestart_after_s = 1.5\n'
+    )
+    run_dir, mcap = tmp_path / "run", tmp_path / "kill.mcap"
+    start_all(
+        "--clock", "realtime", "--duration", "9", "--scenario", str(scenario),
+        "--faults", str(faults), "--record", str(mcap), "--run-dir", str(run_dir),
+    )  # fmt: skip
+    events = [json.loads(line) for line in (run_dir / "fault_events.jsonl").open()]
+    assert [(e["kind"], e["service"]) for e in events] == [
+        ("kill", "controller"),
+        ("restart", "controller"),
+    ]
+    kill, restart = events
+    plant = np.load(run_dir / "plant_series.npz")
+    t, tau = plant["t"], plant["tau"]
+    assert np.any(tau[(t > 1.0) & (t < kill["t"])] != 0)  # controlled before the kill
+    off = t[(t > kill["t"]) & np.all(tau == 0, axis=1)]
+    assert off.size and off[0] - kill["t"] < 0.5  # watchdog 50 ms, plus this busy host
+    assert np.all(tau[(t > kill["t"] + 0.5) & (t < restart["t"])] == 0)
+    assert np.any(tau[t > restart["t"] + 1.0] != 0)  # controlled again
+
+    emcy: dict[int, list[int]] = {n: [] for n in (1, 2, 3)}
+    states: dict[int, list[tuple[float, object]]] = {n: [] for n in (1, 2, 3)}
+    recorded_faults = []
+    for s in read_samples(mcap):
+        if s.key == keys.fault_event():
+            recorded_faults.append(json.loads(s.payload))
+        if s.key != keys.can_frames("can0"):
+            continue
+        cob, data, wall = int.from_bytes(s.payload[3:7], "little"), s.payload[23:], s.log_time_ns
+        node = cob & 0x7F
+        if cob - node == wire.EMCY_BASE and node in emcy and wall / 1e9 > kill["wall"]:
+            emcy[node].append(int.from_bytes(data[:2], "little"))
+        elif node in states and cob == wire.tpdo_id(node):
+            states[node].append((wall / 1e9, wire.state_from_statusword(data[0] | data[1] << 8)))
+    S = wire.Cia402State
+    for n in (1, 2, 3):
+        assert wire.EMCY_RPDO_TIMEOUT in emcy[n], n
+        # No SYNC while the master is away, so no TPDO: the first one after the kill
+        # answers the new master's first SYNC, in Fault; the way back to Operation
+        # enabled goes through Fault reset -> Switch on disabled.
+        after = [st for w, st in states[n] if w > kill["wall"]]
+        assert after[0] == S.FAULT and after[-1] == S.OPERATION_ENABLED, (n, after[:5])
+        back = after.index(S.OPERATION_ENABLED)
+        assert S.SWITCH_ON_DISABLED in after[:back], (n, after[:back])
+    assert (run_dir / "controller.log").read_text().count("drives enabled: control on") == 2
+    assert [(e["kind"], e["target"]) for e in recorded_faults if e["service"] == "start_all"] == [
+        ("kill", "controller"),
+        ("restart", "controller"),
+    ]

@@ -760,7 +760,11 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
         finally:
             rx.close()
             tx.close()
-        assert got == samples
+        assert [(keys.gathered(k), p) for k, p in got] == samples
+        for k, p in got:  # a frame travels on the key of its identifier
+            if keys.gathered(k) == CAN_KEY and k != CAN_KEY:
+                assert k == keys.can_frame("can0", can_frame.decode(p).arbitration_id)
+        assert sum(k != CAN_KEY and keys.gathered(k) == CAN_KEY for k, _ in got) > 0
         assert stats["samples"] == len(samples)
         # the command line: as fast as possible onto the router
         rx = open_session("client", [endpoint])
@@ -777,7 +781,7 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
             sub.undeclare()
         finally:
             rx.close()
-        assert got == samples
+        assert [(keys.gathered(k), p) for k, p in got] == samples
         n_can = sum(1 for k, p in samples if k == CAN_KEY and p[:1] == b"\x01")
         assert stats["can_sent"] == len(frames) == n_can
     finally:

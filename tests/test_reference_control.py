@@ -120,3 +120,25 @@ def test_controller_config_rejects_bad_values():
         setattr(cfg, field, value)
         with pytest.raises(ValueError, match=field):
             cfg.validate()
+
+
+def test_a_non_finite_torque_never_leaves_the_supervisor():
+    from services.controller.stc import ControlOutput
+    from services.controller.supervisor import ControlSupervisor
+    from services.sensors.ins import InsSample
+
+    class DivergedLaw:
+        h = 1e-3
+        made = 0
+
+        def __init__(self):
+            DivergedLaw.made += 1
+
+        def step(self, t, q, dq, ins):
+            return ControlOutput(tau=np.array([0.1, np.nan, np.inf]))
+
+    sup = ControlSupervisor(DivergedLaw, observer=False)
+    ins = InsSample(0.0, np.array([1.0, 0, 0, 0]), *np.zeros((4, 3)))
+    result = sup.step(0.0, True, np.zeros(3), np.zeros(3), ins)
+    assert result.event == "law_fault" and np.array_equal(result.tau, np.zeros(3))
+    assert sup.law_faults == 1 and DivergedLaw.made == 2  # restarted afresh

@@ -10,9 +10,10 @@
     python -m can.viewer -i zenoh -c can0
     python -m can.player -i zenoh -c can0 file.asc
 
-Every bus on a channel publishes its frames on ``bus_schemas.keys.can_frames(channel)``
-(layout: ``bus_schemas.can_frame``) and receives the frames of every other bus on
-that channel, in the order each sender sent them. Like python-can's ``virtual``
+Every bus on a channel publishes each frame on the key of its identifier,
+``bus_schemas.keys.can_frame(channel, id)`` (``isp/v1/can/can0/181``; layout:
+``bus_schemas.can_frame``), and receives the frames of every other bus on that
+channel that its filters pass, in the order each sender sent them. Like python-can's ``virtual``
 bus and SocketCAN, a bus does not receive its own frames unless
 ``receive_own_messages=True``: each bus stamps its frames with a random
 non-zero sender id, so this works even for buses that share one Zenoh session.
@@ -40,8 +41,10 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   for ``recv`` (as a python-can Listener would be, minus the Notifier thread),
   for services that merge CAN frames into an event loop of their own.
 
-``can_filters`` are applied natively, in the Zenoh callback: a frame that no
-filter passes costs a header check and is neither decoded nor queued.
+``can_filters`` are applied natively: a bus whose filters each name one
+identifier (full mask, ``extended`` given) subscribes to those identifiers'
+keys only, so Zenoh never delivers the other frames; with any other filter it
+subscribes to the whole channel and checks the filters in its callback.
 
 Other arguments python-can's tools pass (``bitrate``, ``data_bitrate``,
 ``timing``, ``single_handle``...) mean nothing here and are ignored.
@@ -74,6 +77,7 @@ from isp_hil.transport.zenoh_session import (
     ZenohSessionError,
     default_connect,
     default_mode,
+    on_zenoh_thread,
     open_session,
     parse_endpoints,
 )
@@ -124,6 +128,22 @@ def channel_name(channel: Any) -> str:
             "'#' or spaces"
         )
     return name
+
+
+def _filter_keys(channel: str, filters: can.typechecking.CanFilters | None) -> list[str]:
+    """The key expressions that carry every frame some filter passes."""
+    if not filters:
+        return [keys.can_frames_all(channel)]
+    out: list[str] = []
+    for f in filters:
+        extended = f.get("extended")
+        full = can_frame.MAX_EXTENDED_ID if extended else can_frame.MAX_STANDARD_ID
+        if extended is None or f["can_mask"] & full != full:
+            return [keys.can_frames_all(channel)]
+        key = keys.can_frame(channel, f["can_id"] & full, bool(extended))
+        if key not in out:
+            out.append(key)
+    return out
 
 
 class ZenohCanBus(can.BusABC):
@@ -204,25 +224,19 @@ class ZenohCanBus(can.BusABC):
             if bus is not None:
                 bus._on_sample(sample)
 
+        self._handler = on_sample
         # On its own session nobody else listens locally: publish to remote sessions
         # only (saves a local delivery per frame, ~20 us) and loop own frames back in
         # send(). On a shared session, co-located subscribers must see the frames.
-        destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
+        self._destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
+        self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}
+        self._subscribers: list[zenoh.Subscriber] = []
         try:
-            self._publisher = self._session.declare_publisher(
-                self._key,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-                allowed_destination=destination,
-            )
-            self._subscriber = self._session.declare_subscriber(self._key, on_sample)
-        except zenoh.ZError as exc:
+            super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
+        except can.CanInitializationError:
             if self._own_session:
                 self._session.close()
-            raise can.CanInitializationError(
-                f"zenoh CAN channel {self._channel!r}: cannot declare on {self._key}: {exc}"
-            ) from exc
-        super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
+            raise
 
     # --- python-can interface ---
 
@@ -236,7 +250,7 @@ class ZenohCanBus(can.BusABC):
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
         try:
-            self._publisher.put(payload)
+            self._publisher_for(msg.arbitration_id, msg.is_extended_id).put(payload)
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
         self.sent_frames += 1
@@ -262,7 +276,7 @@ class ZenohCanBus(can.BusABC):
         if self._closed:
             return
         self._closed = True
-        for entity in (self._subscriber, self._publisher, self._probe):
+        for entity in (*self._subscribers, *self._publishers.values(), self._probe):
             if entity is not None:
                 # the shared session may be closed already
                 with contextlib.suppress(zenoh.ZError):
@@ -290,8 +304,14 @@ class ZenohCanBus(can.BusABC):
 
     @property
     def key(self) -> str:
-        """The Zenoh key of this channel."""
+        """The Zenoh key of this channel; its frames are on ``key/<id>``
+        (``bus_schemas.keys.can_frame``)."""
         return self._key
+
+    @property
+    def subscribed_keys(self) -> list[str]:
+        """The key expressions this bus receives on, as its filters made them."""
+        return [str(sub.key_expr) for sub in self._subscribers]
 
     @property
     def sender_id(self) -> int:
@@ -307,7 +327,7 @@ class ZenohCanBus(can.BusABC):
         self._check_open()
         if self._probe is None:
             self._probe = self._session.declare_publisher(
-                self._key, allowed_destination=zenoh.Locality.REMOTE
+                keys.can_frames_all(self._channel), allowed_destination=zenoh.Locality.REMOTE
             )
         deadline = time.monotonic() + timeout
         while not self._probe.matching_status.matching:
@@ -317,6 +337,38 @@ class ZenohCanBus(can.BusABC):
         return True
 
     # --- internals ---
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        """Subscribe to the keys of the identifiers the filters pass: one key per exact
+        filter, so Zenoh delivers nothing else; any other filter takes the whole
+        channel, and every filter is still checked on each frame received."""
+        wanted = _filter_keys(self._channel, filters)
+        if wanted == self.subscribed_keys:
+            return
+        for sub in self._subscribers:
+            with contextlib.suppress(zenoh.ZError):
+                sub.undeclare()
+        self._subscribers = []
+        try:
+            for key in wanted:
+                self._subscribers.append(
+                    self._session.declare_subscriber(key, on_zenoh_thread(self._handler))
+                )
+        except zenoh.ZError as exc:
+            raise can.CanInitializationError(
+                f"zenoh CAN channel {self._channel!r}: cannot subscribe to {key}: {exc}"
+            ) from exc
+
+    def _publisher_for(self, can_id: int, extended: bool) -> zenoh.Publisher:
+        pub = self._publishers.get((can_id, extended))
+        if pub is None:
+            pub = self._publishers[(can_id, extended)] = self._session.declare_publisher(
+                keys.can_frame(self._channel, can_id, extended),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=self._destination,
+            )
+        return pub
 
     def _check_open(self) -> None:
         if self._closed:

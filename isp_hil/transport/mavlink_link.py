@@ -121,6 +121,8 @@ class ZenohLink(MavlinkLink):
     def __init__(self, url: str, name: str, session: zenoh.Session, owns_session: bool):
         import zenoh
 
+        from isp_hil.transport.zenoh_session import on_zenoh_thread
+
         super().__init__(url)
         self.name = name
         self.key = keys.mavlink_bytes(name)
@@ -135,7 +137,7 @@ class ZenohLink(MavlinkLink):
             allowed_destination=zenoh.Locality.REMOTE,
         )
         self._sub = session.declare_subscriber(
-            self.key, self._on_sample, allowed_origin=zenoh.Locality.REMOTE
+            self.key, on_zenoh_thread(self._on_sample), allowed_origin=zenoh.Locality.REMOTE
         )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

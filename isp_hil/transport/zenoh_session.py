@@ -7,6 +7,13 @@ design.md require. Defaults come from the environment:
 - ``ISP_HIL_ZENOH``: comma-separated connect endpoints, default
   ``tcp/127.0.0.1:7447``.
 - ``ISP_HIL_ZENOH_MODE``: ``client`` (default), ``peer`` or ``router``.
+- ``ZENOH_RUNTIME`` (zenoh's own): the thread layout of zenoh's runtime. Unless
+  it is set, a client or peer session opened here sets :data:`RUNTIME`, which
+  hands the network work over to one application thread: on two cores shared by
+  eight processes, that halved the CPU time and the round-trip time of a Zenoh
+  ping-pong between two clients (85-95 against 170-195 us of CPU and 250-290
+  against 460-520 us per round trip, p50). A router keeps zenoh's default: with
+  RUNTIME it forwarded one sample per 300 us, against one per 9 us.
 
 Behaviour of eclipse-zenoh 1.10 that shapes these defaults (seen on this
 machine):
@@ -50,6 +57,14 @@ MODES = ("client", "peer", "router")
 #: A peer waits this long for its connect endpoints before failing.
 PEER_CONNECT_TIMEOUT_MS = 2000
 
+#: The zenoh runtime layout of clients and peers unless ``ZENOH_RUNTIME`` is set (zenoh
+#: reads it when a process opens its first session): one worker thread, to which the
+#: rx, tx, accept and net pools hand over.
+RUNTIME = (
+    "(rx: (handover: app), acc: (handover: app), tx: (handover: app), "
+    "net: (handover: app), app: (worker_threads: 1))"
+)
+
 _IP_PROTOCOLS = {"tcp", "udp", "tls", "quic", "ws"}
 _ENDPOINT_RE = re.compile(r"^(?P<proto>[a-z][a-z0-9+-]*)/(?P<addr>[^?#]+)(?:\?[^#]*)?(?:#.*)?$")
 
@@ -88,6 +103,16 @@ def _short_zenoh_error(cause: object) -> str:
         return ""
     text = re.sub(r"\s*at /\S+\.rs:\d+\.?", "", str(cause))
     return text.strip().rstrip(".!").strip()
+
+
+def on_zenoh_thread(callback: Callable) -> zenoh.handlers.Callback:
+    """A subscriber handler that runs ``callback`` on zenoh's receiving thread.
+
+    zenoh-python otherwise runs a Python callback on a thread of its own, one more
+    thread switch per sample; fine for callbacks that only decode and enqueue,
+    which must not block or call back into zenoh.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 def parse_endpoints(value: EndpointsLike) -> list[str]:
@@ -214,6 +239,8 @@ def open_session(
     """
     mode = _check_mode(mode) if mode is not None else default_mode()
     conf = zenoh_config(mode, connect, listen, gossip=gossip)
+    if mode != "router":
+        os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
     endpoints = json.loads(conf.get_json("connect/endpoints"))
     deadline = time.monotonic() + max(0.0, wait)
     delay = 0.05

@@ -7,8 +7,9 @@ start, CiA 402 state machine to Operation enabled), produces SYNC, and sends
 the torque in RPDO1. The buses are configuration: ``[can] interface/channel``
 and ``[mavlink] url`` (see isp_hil.runconfig).
 
-Lockstep, cycle k (on the plant's clock tick k): SYNC, wait until every drive
-and the INS have said they are done with cycle k, control, RPDOs, say done.
+Lockstep, cycle k: SYNC, wait until every drive and the INS have said they are
+done with cycle k, control, RPDOs, say done; cycle 0 starts on the plant's first
+clock tick, every later one as soon as the previous one is done.
 Real time: a 1 kHz wall-clock cycle; TPDOs that miss the cycle deadline count
 as a deadline miss and the last data are used.
 """
@@ -161,6 +162,9 @@ class ControllerService:
             self.service.info("drives enabled: control on", t=t)
         elif result.event == "resume":
             self.service.info("data back: control law restarted", t=t)
+        elif result.event == "law_fault":
+            self.service.count("law_faults")
+            self.service.warn("control law gave a non-finite torque: zero, law restarted", t=t)
         elif result.event == "hold":
             self.service.warn(
                 "stale or missing data: holding torque at zero",
@@ -169,11 +173,14 @@ class ControllerService:
                 joint_data_t=times,
             )
         self.master.set_torques([float(x) for x in result.tau])
-        self.record(k, t, ok, result.tau, result.out)
+        self._to_record = (k, t, ok, result.tau, result.out)
         for event in self.injector.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
-    def record(self, k, t, active, tau, out) -> None:
+    def record(self) -> None:
+        """Telemetry of the last control step: published once the RPDOs (and in
+        lockstep the dones) are out, off the loop's critical path."""
+        k, t, active, tau, out = self._to_record
         msg = messages.ControllerTelemetry.from_output(k, t, active, tau, out, quat.to_rpy)
         self.service.publish(keys.controller_telemetry(), msg.encode())
         self.records.append(
@@ -219,11 +226,13 @@ class ControllerService:
         k = 0
         s.health("ready")
         while k < self.n_steps and not s.stop.is_set():
-            # Wait for the tick of cycle k.
-            while k not in ticks:
+            # The plant's first tick says every service is up. After it, SYNC k follows
+            # the RPDOs of cycle k-1 at once: a drive holds it until it has the truth
+            # of step k, so the plant's tick is off the critical path.
+            while k == 0 and k not in ticks:
                 kind, key, payload = self._event(k)
                 if kind == "tick":
-                    ticks.add(messages.ClockTick.decode(payload).step)
+                    ticks.add(payload.step)
                 else:
                     mav_bytes, frames = self._absorb(
                         kind, key, payload, k, dones, frames, mav_bytes
@@ -235,9 +244,7 @@ class ControllerService:
             # Wait until the drives and the INS are done with cycle k.
             while not self._cycle_complete(k, dones, frames, mav_bytes):
                 kind, key, payload = self._event(k)
-                if kind == "tick":
-                    ticks.add(messages.ClockTick.decode(payload).step)
-                else:
+                if kind != "tick":
                     mav_bytes, frames = self._absorb(
                         kind, key, payload, k, dones, frames, mav_bytes
                     )
@@ -247,11 +254,11 @@ class ControllerService:
                 s.publish(
                     keys.clock_done(f"controller/drive{n}"), messages.StepDone(k, count).encode()
                 )
+            self.record()
             for d in dones.values():
                 d.pop(k, None)
             frames = {n: 0 for n in NODES}
             mav_bytes = 0
-            ticks.discard(k)
             k += 1
             s.step, s.t = k, k * self.h
             s.health()
@@ -275,8 +282,7 @@ class ControllerService:
         elif kind == "done":
             who = key.rsplit("/", 1)[-1]
             if who in dones:
-                d = messages.StepDone.decode(payload)
-                dones[who][d.step] = d.count
+                dones[who][payload.step] = payload.count
         return mav_bytes, frames
 
     def _cycle_complete(self, k, dones, frames, mav_bytes) -> bool:
@@ -298,8 +304,7 @@ class ControllerService:
                 s.health()
                 continue
             if event[0] == "tick":
-                tick = messages.ClockTick.decode(event[2])
-                offset = tick.t - time.monotonic()
+                offset = event[2].t - time.monotonic()
         next_cycle = time.monotonic()
         while not s.stop.is_set():
             now = time.monotonic()
@@ -333,6 +338,7 @@ class ControllerService:
             self.control(k, t)
             self.master.send_rpdos(t)
             self.cycle_us.append((time.monotonic() - cycle_start) * 1e6)
+            self.record()
             s.step, s.t = k, t
             s.health()
             next_cycle += self.h
@@ -346,8 +352,7 @@ class ControllerService:
         elif kind == "mavlink":
             self.on_mavlink(payload)
         elif kind == "tick":
-            tick = messages.ClockTick.decode(payload)
-            offset = tick.t - time.monotonic()  # the plant's clock, as of its latest tick
+            offset = payload.t - time.monotonic()  # the plant's clock, as of its latest tick
         return offset
 
     def save(self) -> None:
@@ -363,6 +368,7 @@ class ControllerService:
             "deadline_misses": self.deadline_misses,
             "drive_faults": self.faults,
             "holds": self.supervisor.holds,
+            "law_faults": self.supervisor.law_faults,
             "faults_injected": self.injector.counts,
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
@@ -376,15 +382,18 @@ class ControllerService:
         sent = getattr(self.bus, "sent_frames", None)
         if sent is not None:
             self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
+        rejected = getattr(self.bus, "rejected_frames", 0)  # payloads that were no frame
+        if rejected:
+            self.service.count("rejected_can_payloads", rejected)
         self.bus.shutdown()
         self.link.close()
 
 
 def run(service: Service) -> int:
     ctl = ControllerService(service)
-    service.subscribe(keys.clock_tick(), "tick")
+    service.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
     if service.config.run.clock == "lockstep":
-        service.subscribe(keys.clock_done_all(), "done")
+        service.subscribe(keys.clock_done_all(), "done", messages.StepDone.decode)
     start_mavlink_reader(service, ctl.link)
     try:
         if service.config.run.clock == "lockstep":

@@ -6,6 +6,8 @@ was in joint space (a PID on the joint angles, scaled by the nominal mass
 matrix): the camera then moves with the ship, but nothing falls. Without fresh
 encoders, or with a drive not enabled, the torque is zero. When the data come
 back the law starts afresh, so no integral winds up while it could not act.
+A law whose torque is not finite (NaN or inf: a state that diverged) never
+reaches the drives: that step's torque is zero and the law starts afresh.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ HOLD_POLE = 10.0
 class SupervisedOutput:
     tau: np.ndarray
     out: ControlOutput | None  # None while holding
-    event: str | None  # "on", "hold", "resume" when the mode changed at this step
+    event: str | None  # "on", "hold", "resume", "law_fault" when the mode changed at this step
 
 
 class ControlSupervisor:
@@ -39,6 +41,7 @@ class ControlSupervisor:
         self.active_since: float | None = None
         self.holding = False
         self.holds = 0
+        self.law_faults = 0
 
     def joints_ok(self, t: float, enabled: bool, joint_times: list[float | None]) -> bool:
         return enabled and all(jt is not None and t - jt <= JOINT_STALE_S for jt in joint_times)
@@ -77,6 +80,10 @@ class ControlSupervisor:
             self.holding = False
             event = "resume"
         out = self.law.step(t, q, None if self.observer else dq, ins)
+        if not np.all(np.isfinite(out.tau)):
+            self.law_faults += 1
+            self.law = self.make_law()
+            return SupervisedOutput(np.zeros(3), None, "law_fault")
         return SupervisedOutput(out.tau, out, event)
 
     def _joint_hold(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:

@@ -1,12 +1,13 @@
 """One motor drive as its own process: a CiA 402 node on the CAN bus whose encoder
 reads the plant's truth and whose torque acts on the plant.
 
-Lockstep, cycle k: the drive waits for the plant's truth of step k before it
-answers SYNC k; drives answer in node order (drive n sends after drive n-1 has
-said it is done), which makes the frame order on the bus the same in every run;
-once the controller has said it is done with cycle k, the drive tells the plant
-the torque it applies during step k. Real time: frames are handled as they come
-and the torque is published as soon as an RPDO is actuated.
+Lockstep, cycle k: the drive holds SYNC k until it has the plant's truth of
+step k, and SYNC k+1 until it is done with cycle k; drives answer in node order
+(drive n sends after drive n-1 has said it is done), which makes the frame order
+on the bus the same in every run; once the controller has said it is done with
+cycle k, the drive tells the plant the torque it applies during step k. Real
+time: frames are handled as they come and the torque is published as soon as an
+RPDO is actuated.
 """
 
 from __future__ import annotations
@@ -139,14 +140,6 @@ class DriveService:
         reading = self.encoder.read(truth.q[i : i + 1], truth.dq[i : i + 1])
         self.node.set_feedback(int(reading.position_counts[0]), int(reading.velocity_cps[0]))
 
-    def decode_truth(self, payload: bytes) -> messages.PlantTruthMsg | None:
-        try:
-            return messages.PlantTruthMsg.decode(payload)
-        except messages.MessageError as exc:
-            self.service.count("rejected_truth")
-            self.service.warn("rejected truth message", error=str(exc))
-            return None
-
     def publish_faults(self) -> None:
         for event in self.faults.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
@@ -177,14 +170,11 @@ class DriveService:
             if kind == "stop":
                 break
             if kind == "truth":
-                truth = self.decode_truth(payload)
-                if truth is not None:
-                    self.truth[truth.step] = truth
+                self.truth[payload.step] = payload
             elif kind == "done_prev":
-                done_prev.add(messages.StepDone.decode(payload).step)
+                done_prev.add(payload.step)
             elif kind == "done_master":
-                d = messages.StepDone.decode(payload)
-                master_done[d.step] = d.count
+                master_done[payload.step] = payload.count
             elif kind == "can":
                 held.append(payload)
             # Work through what this cycle can do now, in order.
@@ -192,12 +182,13 @@ class DriveService:
             while progress and k < self.n_steps:
                 progress = False
                 t = k * self.h
-                while held and (k in self.truth or held[0].arbitration_id != 0x080):
+                # SYNC k waits for the truth of step k; SYNC k+1 for the end of cycle k.
+                while held and (
+                    held[0].arbitration_id != 0x080 or (k in self.truth and not synced)
+                ):
                     msg = held.pop(0)
                     master_frames += 1  # the bus passes only what the master sends us
                     if msg.arbitration_id == 0x080:
-                        if synced:
-                            raise ServiceError(f"second SYNC in cycle {k}")
                         self.feedback(self.truth[k])
                         self.node.tick(t)
                         synced = True
@@ -230,20 +221,14 @@ class DriveService:
         s.health("ready")
         last_torque = None
         while not s.stop.is_set():
-            event = s.next_event(0.5)
+            event = s.next_event(0.05)
             t = time.monotonic() - wall0
-            if event is None:
-                self.node.tick(t)
-                s.health()
-                continue
-            kind, _, payload = event
+            kind, _, payload = event if event is not None else ("idle", "", None)
             if kind == "truth":
-                truth = self.decode_truth(payload)
-                if truth is not None:
-                    self.feedback(truth)
-                    s.step, s.t = truth.step, truth.t
-                    if truth.step >= self.n_steps:
-                        break
+                self.feedback(payload)
+                s.step, s.t = payload.step, payload.t
+                if payload.step >= self.n_steps:
+                    break
             elif kind == "can":
                 msg = payload
                 if msg.arbitration_id == 0x080:
@@ -254,9 +239,13 @@ class DriveService:
                 if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
                     self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
                     self._sync_wall = None
-                if self.node.torque_nm != last_torque:
-                    last_torque = self.node.torque_nm
-                    self.publish_torque(s.step, t)
+            # The monitors run on the plant's steps too: a drive whose master has
+            # gone quiet (no SYNC, no RPDO) must still see its watchdog expire.
+            if kind != "can":
+                self.node.tick(t)
+            if self.node.torque_nm != last_torque:
+                last_torque = self.node.torque_nm
+                self.publish_torque(s.step, t)
             s.health()
 
     def latency_report(self) -> dict:
@@ -276,6 +265,9 @@ class DriveService:
         sent = getattr(self.bus, "sent_frames", None)
         if sent is not None:
             self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
+        rejected = getattr(self.bus, "rejected_frames", 0)  # payloads that were no frame
+        if rejected:
+            self.service.count("rejected_can_payloads", rejected)
         self.bus.shutdown()
 
 
@@ -284,11 +276,12 @@ def run(service: Service) -> int:
     if node_id not in wire.DRIVE_NODE_IDS:
         raise ServiceError(f"--node-id must be one of {wire.DRIVE_NODE_IDS}, got {node_id}")
     drive = DriveService(service, node_id)
-    service.subscribe(keys.plant_truth(), "truth")
+    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
     if drive.lockstep:
+        done = messages.StepDone.decode
         if node_id > 1:
-            service.subscribe(keys.clock_done(f"drive{node_id - 1}"), "done_prev")
-        service.subscribe(keys.clock_done(f"controller/drive{node_id}"), "done_master")
+            service.subscribe(keys.clock_done(f"drive{node_id - 1}"), "done_prev", done)
+        service.subscribe(keys.clock_done(f"controller/drive{node_id}"), "done_master", done)
     try:
         drive.run_lockstep() if drive.lockstep else drive.run_realtime()
     finally:

@@ -1,7 +1,7 @@
 """The plant service: the ISP's dynamics on the moving base; it owns simulated time.
 
-Lockstep: for each step it publishes the clock tick and its truth, waits for the
-torque of every drive for that step, then integrates. Real time: it integrates
+Lockstep: for each step it publishes its truth (and every 100 steps its clock
+tick), waits for the torque of every drive for that step, then integrates. Real time: it integrates
 at the wall-clock rate with the latest torque of each drive (zero-order hold),
 and counts the steps it could not finish in time.
 """
@@ -35,15 +35,10 @@ def wait_until_ready(service: Service, names) -> None:
             raise ServiceError(
                 f"services not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(waiting))}"
             )
-        kind, _, payload = event
+        kind, _, health = event
         if kind == "stop":
             raise ServiceError("stopped while waiting for the other services")
         if kind == "health":
-            try:
-                health = messages.decode_health(payload)
-            except messages.MessageError:
-                service.count("rejected_health")
-                continue
             if health["state"] in ("ready", "running"):
                 waiting.discard(health["service"])
         else:
@@ -64,8 +59,10 @@ def run(service: Service) -> int:
         scenario.plant.friction_enabled,
     )
     truth_errors = TrueErrors(scenario)
-    service.subscribe(keys.drive_torque_all(), "torque")
-    service.subscribe(keys.health_all(), "health")
+    # A drive saturates at its maximum torque; 1 % above it, for the per-mille rounding.
+    limit_nm = 1.01 * scenario.plant.torque_limit_nm
+    service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+    service.subscribe(keys.health_all(), "health", messages.decode_health)
     service.health("ready")
     wait_until_ready(
         service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
@@ -93,11 +90,12 @@ def run(service: Service) -> int:
         service.publish(
             keys.plant_truth(), messages.PlantTruthMsg(k, t, s.q, s.dq, tau, rpy_err).encode()
         )
-        service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
+        if k % messages.TICK_EVERY_STEPS == 0:
+            service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
         if k == n_steps:
             break
         if lockstep:
-            tau = _wait_torques(service, pending, k, cfg.run.step_timeout_s)
+            tau = _wait_torques(service, pending, k, cfg.run.step_timeout_s, limit_nm)
         else:
             # Real time: physics keeps the wall clock; a step that starts late is counted.
             deadline = wall0 + (k + 1) * h
@@ -105,7 +103,7 @@ def run(service: Service) -> int:
                 event = service.next_event(max(0.0, deadline - time.perf_counter()))
                 if event is None:
                     break
-                _take_torque(service, event, latest)
+                _take_torque(service, event, latest, limit_nm)
                 if time.perf_counter() >= deadline:
                     break
             lag = time.perf_counter() - deadline
@@ -151,25 +149,30 @@ def run(service: Service) -> int:
     return 0 if done == n_steps else 1
 
 
-def _take_torque(service: Service, event, latest: np.ndarray) -> tuple[int, int, float] | None:
-    kind, key, payload = event
+def _take_torque(
+    service: Service, event, latest: np.ndarray, limit_nm: float
+) -> tuple[int, int, float] | None:
+    kind, key, msg = event
     if kind != "torque":
         return None
     try:
         node = keys.node_of_drive_key(key)
-        msg = messages.DriveTorque.decode(payload)
-    except (ValueError, messages.MessageError) as exc:
-        service.count("rejected_torque")
-        service.warn("rejected torque message", key=key, error=str(exc))
+    except ValueError as exc:
+        service.reject("torque", str(exc), key=key)
         return None
     if node not in NODES:
-        service.count("rejected_torque")
+        service.reject("torque", f"no drive {node}", key=key)
+        return None
+    if abs(msg.tau_nm) > limit_nm:  # more than the drive can apply: not a torque of its
+        service.reject("torque", f"{msg.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key)
         return None
     latest[node - 1] = msg.tau_nm
     return node, msg.step, msg.tau_nm
 
 
-def _wait_torques(service: Service, pending: dict, k: int, timeout: float) -> np.ndarray:
+def _wait_torques(
+    service: Service, pending: dict, k: int, timeout: float, limit_nm: float
+) -> np.ndarray:
     scratch = np.zeros(3)
     while len(pending.get(k, {})) < len(NODES):
         event = service.next_event(timeout)
@@ -181,7 +184,7 @@ def _wait_torques(service: Service, pending: dict, k: int, timeout: float) -> np
             )
         if event[0] == "stop":
             raise ServiceError("stopped")
-        got = _take_torque(service, event, scratch)
+        got = _take_torque(service, event, scratch, limit_nm)
         if got is not None:
             node, step, value = got
             pending.setdefault(step, {})[node] = value

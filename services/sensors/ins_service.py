@@ -34,7 +34,7 @@ def run(service: Service) -> int:
         link = open_link(cfg.mavlink.ins_url, session=service.session)
     except (ValueError, LinkError) as exc:
         raise ServiceError(f"cannot open the INS link {cfg.mavlink.ins_url}: {exc}") from exc
-    service.subscribe(keys.plant_truth(), "tick")
+    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
     link_key = (
         keys.mavlink_bytes(cfg.mavlink.ins_url.split(":", 1)[1])
         if (cfg.mavlink.ins_url.startswith("zenoh:"))
@@ -50,14 +50,8 @@ def run(service: Service) -> int:
                     raise ServiceError(f"lockstep stalled after step {service.step}")
                 service.health()
                 continue
-            kind, _, payload = event
-            if kind != "tick":
-                continue
-            try:
-                tick = messages.PlantTruthMsg.decode(payload)
-            except messages.MessageError as exc:
-                service.count("rejected_ticks")
-                service.warn("rejected plant message", error=str(exc))
+            kind, _, tick = event
+            if kind != "truth":
                 continue
             service.step, service.t = tick.step, tick.t
             if tick.step >= n_steps:

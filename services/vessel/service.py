@@ -7,6 +7,7 @@ which needs no start-up ordering and no flow control.
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 import time
@@ -18,6 +19,8 @@ from bus_schemas import keys, messages
 from isp_hil.scenario import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from services.vessel.model import VesselModel
+
+log = logging.getLogger(__name__)
 
 CHUNK_S = 1.0
 QUERY_TIMEOUT_S = 30.0
@@ -59,7 +62,11 @@ class VesselFeedClient:
         def on_reply(reply) -> None:
             if reply.ok is None:
                 return  # refused or timed out: on_done lets it be asked again
-            chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
+            try:
+                chunk = messages.VesselChunk.decode(reply.ok.payload.to_bytes())
+            except messages.MessageError as exc:  # on_done lets it be asked again
+                log.warning("rejected vessel chunk %d: %s", n, exc)
+                return
             with self._lock:
                 self._chunks[n] = chunk.rows
                 self._lock.notify_all()

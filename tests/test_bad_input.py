@@ -1,0 +1,159 @@
+"""Bad input into a running emulator: every service counts and logs what it rejects,
+nothing crashes, and the recording keeps every sample, the garbage included.
+
+A real-time run (lockstep would count the injected frames as the cycle's own)
+with a recorder; a tenth process, a client of the run's router, puts on the
+buses what a broken or hostile node would: CAN frames with a wrong length or an
+unknown identifier, payloads that are no CAN frame, MAVLink with a bad CRC, and
+garbage, NaN and out-of-range values on the services' own keys.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import struct
+import subprocess
+import time
+
+import can
+import numpy as np
+from e2e import START_ALL, free_port, log_tails
+
+from bus_schemas import keys, messages
+from bus_schemas.mavlink_ins import InsEncoder
+from isp_hil.recording import read_samples
+from isp_hil.transport import zenoh_session as zs
+from services.sensors.ins import InsSample
+
+GARBAGE = b"\x01garbage, not a message"
+
+
+def frame(cob: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=cob, data=data, is_extended_id=False)
+
+
+def bad_crc_packet() -> bytes:
+    sample = InsSample(0.5, np.array([1.0, 0.0, 0.0, 0.0]), *np.zeros((4, 3)))
+    packet = bytearray(InsEncoder().encode(sample))
+    packet[-1] ^= 0xFF  # the last packet's CRC
+    return bytes(packet)
+
+
+def wait_running(run_dir, proc, timeout: float = 300.0) -> None:
+    """Until the plant says it runs (every service is up)."""
+    deadline = time.monotonic() + timeout
+    log = run_dir / "plant.log"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "start_all ended before the run started"
+        if log.exists() and '"msg": "running"' in log.read_text(errors="replace"):
+            return
+        time.sleep(0.2)
+    raise AssertionError("the plant never started running")
+
+
+def inject(endpoint: str) -> dict[str, list[bytes]]:
+    """Put the bad input on the buses a few times; returns the Zenoh payloads by key."""
+    torque_nan = struct.pack("<BQdd", 1, 10, 0.01, math.nan)
+    torque_huge = messages.DriveTorque(10, 0.01, 1.0e6).encode()
+    torque_nobody = messages.DriveTorque(10, 0.01, 1.0).encode()
+    sent: dict[str, list[bytes]] = {}
+    with zs.open_session("client", [endpoint]) as session:
+        bus = can.Bus(interface="zenoh", channel="can0", session=session)
+        assert bus.wait_for_receivers(10.0)
+        raw = {
+            keys.can_frame("can0", 0x201): GARBAGE,  # to drive 1: no CAN frame
+            keys.can_frame("can0", 0x181): GARBAGE,  # to the controller
+            keys.plant_truth(): GARBAGE,  # to the drives and the INS
+            keys.drive_torque(1): torque_nan,  # to the plant
+            keys.drive_torque(2): torque_huge,
+            keys.drive_torque(9): torque_nobody,
+            keys.clock_tick(): GARBAGE,  # to the controller
+            keys.health("plant"): GARBAGE,  # to the plant
+            keys.mavlink_bytes("ins"): bad_crc_packet(),  # to the controller
+        }
+        for _ in range(3):
+            bus.send(frame(0x201, b"\x0f\x00\x10"))  # RPDO1 of drive 1, 3 bytes of 4
+            bus.send(frame(0x080, b"\x00" * 5))  # SYNC with 5 bytes
+            bus.send(frame(0x181, b"\x37\x02"))  # TPDO1 of drive 1, 2 bytes of 6
+            bus.send(frame(0x555, b"\xde\xad\xbe\xef"))  # no node consumes 0x555
+            for key, payload in raw.items():
+                session.put(key, payload)
+                sent.setdefault(key, []).append(payload)
+            time.sleep(0.3)
+        bus.shutdown()
+    return sent
+
+
+def counters(run_dir, name: str) -> dict:
+    return json.loads((run_dir / "counters" / f"{name}.json").read_text())
+
+
+def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
+    run_dir, mcap = tmp_path / "run", tmp_path / "bad.mcap"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    args = [
+        "--json",
+        "--clock",
+        "realtime",
+        "--duration",
+        "8",
+        "--zenoh",
+        endpoint,
+        "--record",
+        str(mcap),
+        "--run-dir",
+        str(run_dir),
+    ]
+    proc = subprocess.Popen(
+        ["bash", str(START_ALL), *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        wait_running(run_dir, proc)
+        sent = inject(endpoint)
+        out, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)  # start_all stops its services on SIGTERM
+            proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-3000:] + log_tails(args)
+    metrics = json.loads(out)
+    assert metrics["cycles"] > 1000  # the controller kept cycling through it all
+
+    # Each consumer counted what it refused.
+    drive1 = json.loads((run_dir / "drive1_report.json").read_text())["counters"]
+    assert drive1["bad_dlc"] >= 6  # RPDO1 of 3 bytes, SYNC of 5, three times each
+    assert counters(run_dir, "drive1")["rejected_can_payloads"] >= 3
+    for name in ("drive1", "drive2", "drive3"):
+        assert counters(run_dir, name)["rejected_truth"] >= 3, name
+    assert counters(run_dir, "ins")["rejected_truth"] >= 3
+    plant = counters(run_dir, "plant")
+    assert plant["rejected_torque"] >= 9  # NaN, 1e6 N m, drive 9
+    assert plant["rejected_health"] >= 3
+    ctl = counters(run_dir, "controller")
+    assert ctl["rejected_tick"] >= 3 and ctl["rejected_can_payloads"] >= 3
+    report = json.loads((run_dir / "controller_report.json").read_text())
+    assert report["can"]["bad_dlc"] >= 3  # TPDO1 of 2 bytes
+    assert report["mavlink"]["rejected_bad_crc"] >= 3
+    # ... and said so in its log.
+    assert "rejected torque" in (run_dir / "plant.log").read_text()
+    assert "rejected truth" in (run_dir / "ins.log").read_text()
+
+    # The recording is complete and holds every sample, the rejected ones too.
+    recorded: dict[str, list[bytes]] = {}
+    for s in read_samples(mcap):
+        recorded.setdefault(s.key, []).append(s.payload)
+    for key, payloads in sent.items():
+        for payload in payloads:
+            assert payload in recorded.get(keys.gathered(key), []), key
+    cobs = [
+        struct.unpack_from("<I", p, 3)[0] for p in recorded[keys.can_frames("can0")] if len(p) > 7
+    ]
+    assert cobs.count(0x555) == 3 and cobs.count(0x080) > 1000
