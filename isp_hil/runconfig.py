@@ -79,6 +79,14 @@ class RunConfig:
             )
         if not r.step_timeout_s > 0:
             raise ScenarioError("run.step_timeout_s must be > 0")
+        if self.zenoh.mode not in ("client", "peer"):
+            raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
+        from isp_hil.transport.zenoh_session import ZenohConfigError, parse_endpoints
+
+        try:
+            parse_endpoints(self.zenoh.connect)
+        except ZenohConfigError as exc:
+            raise ScenarioError(f"zenoh.connect: {exc}") from exc
 
     def scenario(self) -> Scenario:
         """The scenario with this run's duration, seed and controller."""

@@ -157,3 +157,29 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
         struct.unpack_from("<I", p, 3)[0] for p in recorded[keys.can_frames("can0")] if len(p) > 7
     ]
     assert cobs.count(0x555) == 3 and cobs.count(0x080) > 1000
+
+
+def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
+    """Exit code 2 and one log line that names the key; never a traceback."""
+    import sys
+
+    cases = [
+        ("plant", [], "[run]\nduration_s = -1\n", "run.duration_s"),
+        ("drive", ["--node-id", "1"], '[run]\nclock = "sometimes"\n', "run.clock"),
+        ("drive", ["--node-id", "7"], "", "--node-id"),
+        ("controller", [], '[zenoh]\nconnect = ["nonsense"]\n', "zenoh.connect"),
+        ("ins", [], '[run]\ncontroller = "pid"\n', "controller"),
+        ("vessel", [], "[run\n", "not valid TOML"),
+    ]
+    for name, extra, text, needle in cases:
+        config = tmp_path / f"{name}.toml"
+        config.write_text(text)
+        p = subprocess.run(
+            [sys.executable, "-m", "isp_hil.cli", "service", name, "--config", str(config), *extra],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        out = p.stdout + p.stderr
+        assert needle in out and "Traceback" not in out, (name, out)
+        assert p.returncode == 2, (name, p.returncode, out)

@@ -273,8 +273,6 @@ class DriveService:
 
 def run(service: Service) -> int:
     node_id = service.args.node_id
-    if node_id not in wire.DRIVE_NODE_IDS:
-        raise ServiceError(f"--node-id must be one of {wire.DRIVE_NODE_IDS}, got {node_id}")
     drive = DriveService(service, node_id)
     service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
     if drive.lockstep:
@@ -306,7 +304,11 @@ def main(argv=None) -> int:
         argv,
         description=__doc__,
         extra_args=lambda p: p.add_argument(
-            "--node-id", type=int, required=True, help="CANopen node id (1..3)"
+            "--node-id",
+            type=int,
+            required=True,
+            choices=wire.DRIVE_NODE_IDS,
+            help="CANopen node id (1..3)",
         ),
     )
 
