@@ -168,3 +168,34 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
         ("kill", "controller"),
         ("restart", "controller"),
     ]
+
+
+def test_the_distributed_controller_holds_through_ins_and_drive_outages(tmp_path):
+    """End to end in lockstep: the INS silent 1.5-2.0 s (the joints are held where
+    they were), drive 2 silent 3.0-3.2 s (no joint data: zero torque); the law
+    restarts each time the data come back."""
+    from e2e import start_all
+
+    faults = tmp_path / "outages.toml"
+    faults.write_text(
+        '[[fault]]\nkind = "ins_outage"\nstart_s = 1.5\nend_s = 2.0\n'
+        '[[fault]]\nkind = "drive_outage"\nnode = 2\nstart_s = 3.0\nend_s = 3.2\n'
+    )
+    run_dir = tmp_path / "run"
+    start_all("--duration", "4.5", "--faults", str(faults), "--run-dir", str(run_dir))
+    report = json.loads((run_dir / "controller_report.json").read_text())
+    assert report["holds"] == 2
+    log = (run_dir / "controller.log").read_text()
+    assert log.count("stale or missing data") == 2
+    assert log.count("data back: control law restarted") == 2
+    rec = np.load(run_dir / "controller_series.npz")["records"]
+    t, active, tau = rec[:, 1], rec[:, 2], rec[:, 3:6]
+    ins_out = (t > 1.56) & (t < 2.0)  # the INS is stale 50 ms after its last sample
+    drive_out = (t > 3.03) & (t < 3.2)  # a drive's data 20 ms after its last TPDO
+    assert not active[ins_out].any() and not active[drive_out].any()
+    assert np.all(tau[drive_out] == 0)
+    assert active[t > 3.3].all()
+    plant = np.load(run_dir / "plant_series.npz")
+    held = (plant["t"] > 1.6) & (plant["t"] < 2.0)
+    q = plant["q"][held]
+    assert np.max(np.abs(q - q[0])) < np.deg2rad(1.0)  # held in joint space (0.58 deg measured)
