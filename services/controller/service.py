@@ -129,6 +129,10 @@ class ControllerService:
             self.scenario.controller.kind == "stc-hosmo",
         )
         self.ins = None
+        #: Lockstep: whether this bus brings a drive the controller's frames in order
+        #: with its done messages (the Zenoh CAN bus, on the service's own session).
+        self.ordered = cfg.can.interface == "zenoh"
+        self.applied: dict[int, set[str]] = {}  # lockstep: step -> drives done with it
         self.records: list[list[float]] = []
         self.cycle_us: list[float] = []
         self.deadline_misses = 0
@@ -226,10 +230,16 @@ class ControllerService:
         k = 0
         s.health("ready")
         while k < self.n_steps and not s.stop.is_set():
-            # The plant's first tick says every service is up. After it, SYNC k follows
-            # the RPDOs of cycle k-1 at once: a drive holds it until it has the truth
-            # of step k, so the plant's tick is off the critical path.
-            while k == 0 and k not in ticks:
+            # The plant's first tick says every service is up. After it, cycle k follows
+            # cycle k-1 at once: a drive holds SYNC k until it has the truth of step k,
+            # so the plant's tick is off the critical path. That needs a drive to get
+            # the frames of cycle k after the done of cycle k-1, as it does when both
+            # come through one Zenoh session; on any other CAN bus (SocketCAN...) the
+            # frames could overtake the done, so cycle k waits until every drive has
+            # applied its torque of cycle k-1, that is, has finished it.
+            while (k == 0 and k not in ticks) or (
+                k > 0 and not self.ordered and len(self.applied.get(k - 1, ())) < len(NODES)
+            ):
                 kind, key, payload = self._event(k)
                 if kind == "tick":
                     ticks.add(payload.step)
@@ -237,6 +247,7 @@ class ControllerService:
                     mav_bytes, frames = self._absorb(
                         kind, key, payload, k, dones, frames, mav_bytes
                     )
+            self.applied.pop(k - 1, None)
             t = k * self.h
             self.faulty.advance(k, t)
             self.supervise()
@@ -279,6 +290,8 @@ class ControllerService:
             self.on_frame(payload, k * self.h)
         elif kind == "mavlink":
             mav_bytes += self.on_mavlink(payload)
+        elif kind == "applied":
+            self.applied.setdefault(payload.step, set()).add(key)
         elif kind == "done":
             who = key.rsplit("/", 1)[-1]
             if who in dones:
@@ -394,6 +407,8 @@ def run(service: Service) -> int:
     service.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
     if service.config.run.clock == "lockstep":
         service.subscribe(keys.clock_done_all(), "done", messages.StepDone.decode)
+        if not ctl.ordered:  # the torque a drive applied says it has finished a cycle
+            service.subscribe(keys.drive_torque_all(), "applied", messages.DriveTorque.decode)
     start_mavlink_reader(service, ctl.link)
     try:
         if service.config.run.clock == "lockstep":
