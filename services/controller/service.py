@@ -35,7 +35,7 @@ from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
-from services.plant.drive_service import open_can_bus
+from services.plant.drive_service import close_can_bus, open_can_bus
 
 NODES = wire.DRIVE_NODE_IDS
 
@@ -392,13 +392,7 @@ class ControllerService:
 
     def close(self) -> None:
         self.master.close()
-        sent = getattr(self.bus, "sent_frames", None)
-        if sent is not None:
-            self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
-        rejected = getattr(self.bus, "rejected_frames", 0)  # payloads that were no frame
-        if rejected:
-            self.service.count("rejected_can_payloads", rejected)
-        self.bus.shutdown()
+        close_can_bus(self.service, self.bus)
         self.link.close()
 
 

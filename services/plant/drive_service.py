@@ -52,6 +52,18 @@ def open_can_bus(service: Service, ids: list[int]) -> can.BusABC:
     return bus
 
 
+def close_can_bus(service: Service, bus: can.BusABC) -> None:
+    """Shut the bus down, keeping what it counted: the frames it sent (for the
+    recorder's nothing-lost check) and the payloads on its keys that were no frame."""
+    sent = getattr(bus, "sent_frames", None)
+    if sent is not None:
+        service.published[keys.can_frames(service.config.can.channel)] = sent
+    rejected = getattr(bus, "rejected_frames", 0)
+    if rejected:
+        service.count("rejected_can_payloads", rejected)
+    bus.shutdown()
+
+
 def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
     """A thread that moves received frames into the service's event queue."""
 
@@ -262,13 +274,7 @@ class DriveService:
 
     def close(self) -> None:
         self.node.close()
-        sent = getattr(self.bus, "sent_frames", None)
-        if sent is not None:
-            self.service.published[keys.can_frames(self.service.config.can.channel)] = sent
-        rejected = getattr(self.bus, "rejected_frames", 0)  # payloads that were no frame
-        if rejected:
-            self.service.count("rejected_can_payloads", rejected)
-        self.bus.shutdown()
+        close_can_bus(self.service, self.bus)
 
 
 def run(service: Service) -> int:
