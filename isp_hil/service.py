@@ -1,13 +1,19 @@
 """What every ISP-HIL service shares: command line, structured logging, signals,
 the Zenoh session, health, and one event queue fed by every input.
 
-A service's ``main()`` is config -> session -> wire the model -> loop; subscriber
-callbacks only enqueue, the loop does the work (as keelson's connectors).
+A service's ``main()`` is config -> session -> wire the model -> loop. Every
+input enters through :meth:`Service.post`: it is queued for a loop that pulls
+``next_event`` (as keelson's connectors do), or, once the service runs
+:meth:`Service.run_inline`, handled at once on the thread it arrived on, under
+the service's lock. The second saves a thread switch per message: on this
+machine a Zenoh echo cost 115 us of CPU through a queue and 55 us inline.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import contextlib
 import json
 import logging
 import queue
@@ -79,6 +85,14 @@ class Service:
         #: Samples this service put on each key (for the recorder's nothing-lost check).
         self.published: dict[str, int] = {}
         self._last_health = 0.0
+        #: Inline handling (run_inline): the handler, its lock, the events that came
+        #: while it ran, what it raised, and the event that wakes the waiting thread.
+        self._lock = threading.RLock()
+        self._handler: Callable[[str, str, object], None] | None = None
+        self._busy = False
+        self._pending: collections.deque = collections.deque()
+        self.failure: BaseException | None = None
+        self.wake = threading.Event()
 
     def info(self, msg: str, **fields) -> None:
         self.log.info(msg, extra={"fields": fields})
@@ -110,19 +124,120 @@ class Service:
         """Enqueue (kind, key, payload) for every sample on key: the bytes, or what
         ``decode`` makes of them. A payload ``decode`` refuses (``ValueError``) is
         counted and logged as ``rejected_<kind>`` and never reaches the loop."""
-        events = self.events
+        post = self.post
 
         def on_sample(sample) -> None:
             key_expr, payload = str(sample.key_expr), sample.payload.to_bytes()
             if decode is None:
-                events.put((kind, key_expr, payload))
+                post((kind, key_expr, payload))
                 return
             try:
-                events.put((kind, key_expr, decode(payload)))
+                value = decode(payload)
             except ValueError as exc:
                 self.reject(kind, str(exc), key=key_expr, payload=payload[:32].hex())
+                return
+            post((kind, key_expr, value))
 
         self._subscribers.append(self.session.declare_subscriber(key, on_zenoh_thread(on_sample)))
+
+    def post(self, event: tuple[str, str, object]) -> None:
+        """Take one input (kind, key, payload): queue it, or hand it to the inline
+        handler. A handler's exception stops the inline handling and is raised in
+        the thread that runs :meth:`run_inline`."""
+        with self._lock:
+            if self._handler is None:
+                self.events.put(event)
+            elif self._busy:  # a local delivery of what the handler publishes: after it
+                self._pending.append(event)
+            elif self.failure is None:
+                self._busy = True
+                try:
+                    self._handler(*event)
+                    self._handle_pending()
+                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
+                    self.failure = exc
+                    self.wake.set()
+                finally:
+                    self._busy = False
+
+    def _handle_pending(self) -> None:
+        while self._pending:
+            self._handler(*self._pending.popleft())
+
+    @contextlib.contextmanager
+    def exclusive(self):
+        """Hold off the inline handler, for work on its state from another thread.
+        What this thread publishes meanwhile and receives itself (Zenoh delivers
+        local samples at once, on the publishing thread) is handled after it."""
+        with self._lock:
+            if self._busy:
+                yield
+                return
+            self._busy = True
+            try:
+                yield
+                if self._handler is not None and self.failure is None:
+                    self._handle_pending()
+            finally:
+                self._busy = False
+
+    def handle_inline(self, handler: Callable[[str, str, object], None]) -> None:
+        """From now on handle every event with ``handler(kind, key, payload)`` on the
+        thread it arrives on (Zenoh's, a reader's), one at a time, instead of
+        queueing it. Events queued so far go first."""
+        with self.exclusive():
+            self._handler = handler
+            while True:
+                try:
+                    event = self.events.get_nowait()
+                except queue.Empty:
+                    break
+                if event[0] != "stop":
+                    self._pending.append(event)
+
+    def run_inline(
+        self,
+        handler: Callable[[str, str, object], None],
+        finished: Callable[[], bool],
+        *,
+        period_s: float = HEALTH_PERIOD_S,
+        on_wake: Callable[[], None] | None = None,
+        stall_timeout: Callable[[], float] | None = None,
+        describe: Callable[[], str] = str,
+    ) -> None:
+        """:meth:`handle_inline` until ``finished()`` (checked :meth:`exclusive`) or a
+        stop signal, while the calling thread waits.
+
+        At least every ``period_s``, or when a handler sets :attr:`wake`, the
+        waiting thread calls ``on_wake()`` (without the lock, so it may block, e.g.
+        for the vessel's motion) and publishes health. It raises what a handler
+        raised, and, with ``stall_timeout``, a ServiceError once :attr:`step` has
+        not moved for ``stall_timeout()`` seconds (``describe()`` says where it stood).
+        """
+        self.handle_inline(handler)
+        last_step, since = self.step, time.monotonic()
+        try:
+            while True:
+                self.wake.wait(period_s)
+                self.wake.clear()
+                if on_wake is not None and self.failure is None and not self.stop.is_set():
+                    on_wake()
+                with self.exclusive():
+                    if self.failure is not None:
+                        raise self.failure
+                    if self.stop.is_set() or finished():
+                        return
+                    self.health()
+                    step = self.step
+                now = time.monotonic()
+                if step != last_step:
+                    last_step, since = step, now
+                elif stall_timeout is not None and now - since >= stall_timeout():
+                    raise ServiceError(f"lockstep stalled in cycle {step} ({describe()})")
+        finally:
+            with self._lock:
+                self._pending.clear()
+                self._handler = _ignore
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
@@ -180,6 +295,10 @@ class Service:
             pub.undeclare()
 
 
+def _ignore(kind: str, key: str, payload: object) -> None:
+    """The inline handler once a service has finished: late inputs are dropped."""
+
+
 def _save_published(service: Service) -> None:
     """The samples published per key (published/NAME.json), and the counters,
     rejections included (counters/NAME.json)."""
@@ -229,7 +348,12 @@ def service_main(
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(
-            sig, lambda s, _f: (service.stop.set(), service.events.put(("stop", "", b"")))
+            sig,
+            lambda s, _f: (
+                service.stop.set(),
+                service.events.put(("stop", "", b"")),
+                service.wake.set(),
+            ),
         )
     code = 1
     try:

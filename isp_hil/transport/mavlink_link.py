@@ -116,7 +116,8 @@ class MavlinkLink(ABC):
 
 
 class ZenohLink(MavlinkLink):
-    """Raw MAVLink bytes on one Zenoh key; the subscriber callback only enqueues."""
+    """Raw MAVLink bytes on one Zenoh key. The subscriber callback queues them for
+    ``read``, or, after :meth:`deliver_to`, hands them over directly."""
 
     def __init__(self, url: str, name: str, session: zenoh.Session, owns_session: bool):
         import zenoh
@@ -129,6 +130,7 @@ class ZenohLink(MavlinkLink):
         self._session = session
         self._owns_session = owns_session
         self._queue: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        self._on_receive: Callable[[bytes], None] | None = None
         # BLOCK: a MAVLink stream has no retransmission, so a dropped chunk is a
         # lost sample; at INS rates the link is far from full.
         self._pub = session.declare_publisher(
@@ -140,8 +142,23 @@ class ZenohLink(MavlinkLink):
             self.key, on_zenoh_thread(self._on_sample), allowed_origin=zenoh.Locality.REMOTE
         )
 
+    def deliver_to(self, on_receive: Callable[[bytes], None]) -> None:
+        """Give every chunk received from now on to ``on_receive``, on Zenoh's thread,
+        instead of queueing it for ``read`` (for an event loop of one's own, as the
+        ``zenoh`` CAN bus's ``on_receive``); what is queued goes first."""
+        while True:
+            try:
+                on_receive(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        self._on_receive = on_receive
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        self._queue.put(sample.payload.to_bytes())
+        on_receive = self._on_receive
+        if on_receive is not None:
+            on_receive(sample.payload.to_bytes())
+        else:
+            self._queue.put(sample.payload.to_bytes())
 
     def _write(self, data: bytes) -> None:
         self._pub.put(data)

@@ -11,7 +11,8 @@ Lockstep, cycle k: SYNC, wait until every drive and the INS have said they are
 done with cycle k, control, RPDOs, say done; cycle 0 starts on the plant's first
 clock tick, every later one as soon as the previous one is done.
 Real time: a 1 kHz wall-clock cycle; TPDOs that miss the cycle deadline count
-as a deadline miss and the last data are used.
+as a deadline miss and the last data are used. Either way every input is
+handled on the thread it arrives on (``Service.run_inline``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from isp_hil import quaternion as quat
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.service import Service, ServiceError, service_main
-from isp_hil.transport.mavlink_link import LinkError, open_link
+from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
@@ -49,7 +50,13 @@ def drive_of(cob_id: int) -> int | None:
     return None
 
 
-def start_mavlink_reader(service: Service, link) -> threading.Thread:
+def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
+    """Post what the INS link receives to the service: a Zenoh link hands its bytes
+    over on Zenoh's thread, any other gets a reader thread."""
+    if isinstance(link, ZenohLink):
+        link.deliver_to(lambda data: service.post(("mavlink", "", data)))
+        return None
+
     def read() -> None:
         while not service.stop.is_set():
             try:
@@ -60,7 +67,7 @@ def start_mavlink_reader(service: Service, link) -> threading.Thread:
                 time.sleep(0.1)
                 continue
             if data:
-                service.events.put(("mavlink", "", data))
+                service.post(("mavlink", "", data))
 
     thread = threading.Thread(target=read, name="mavlink-reader", daemon=True)
     thread.start()
@@ -223,150 +230,143 @@ class ControllerService:
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.service
-        ticks: set[int] = set()
-        dones: dict[str, dict[int, int]] = {n: {} for n in ("drive1", "drive2", "drive3", "ins")}
-        frames = {n: 0 for n in NODES}  # frames received from each drive this cycle
-        mav_bytes = 0
-        k = 0
+        self.k = 0
+        self.synced = False  # SYNC k is out
+        self.ticks: set[int] = set()
+        self.dones: dict[str, dict[int, int]] = {
+            n: {} for n in ("drive1", "drive2", "drive3", "ins")
+        }
+        self.frames = {n: 0 for n in NODES}  # frames received from each drive this cycle
+        self.mav_bytes = 0
         s.health("ready")
-        while k < self.n_steps and not s.stop.is_set():
-            # The plant's first tick says every service is up. After it, cycle k follows
-            # cycle k-1 at once: a drive holds SYNC k until it has the truth of step k,
-            # so the plant's tick is off the critical path. That needs a drive to get
-            # the frames of cycle k after the done of cycle k-1, as it does when both
-            # come through one Zenoh session; on any other CAN bus (SocketCAN...) the
-            # frames could overtake the done, so cycle k waits until every drive has
-            # applied its torque of cycle k-1, that is, has finished it.
-            while (k == 0 and k not in ticks) or (
-                k > 0 and not self.ordered and len(self.applied.get(k - 1, ())) < len(NODES)
-            ):
-                kind, key, payload = self._event(k)
-                if kind == "tick":
-                    ticks.add(payload.step)
-                else:
-                    mav_bytes, frames = self._absorb(
-                        kind, key, payload, k, dones, frames, mav_bytes
-                    )
-            self.applied.pop(k - 1, None)
-            t = k * self.h
-            self.faulty.advance(k, t)
-            self.supervise()
-            self.master.sync(t)
-            # Wait until the drives and the INS are done with cycle k.
-            while not self._cycle_complete(k, dones, frames, mav_bytes):
-                kind, key, payload = self._event(k)
-                if kind != "tick":
-                    mav_bytes, frames = self._absorb(
-                        kind, key, payload, k, dones, frames, mav_bytes
-                    )
-            self.control(k, t)
-            self.master.send_rpdos(t)
+        s.run_inline(
+            self.on_lockstep_event,
+            lambda: self.k >= self.n_steps,
+            stall_timeout=s.step_timeout,
+            describe=lambda: f"SYNC {'sent' if self.synced else 'not sent'}",
+        )
+
+    def on_lockstep_event(self, kind: str, key: str, payload) -> None:
+        if kind == "tick":
+            self.ticks.add(payload.step)
+        elif kind == "can":
+            node = drive_of(payload.arbitration_id)
+            if node is not None:
+                self.frames[node] += 1
+            self.on_frame(payload, self.k * self.h)
+        elif kind == "mavlink":
+            self.mav_bytes += self.on_mavlink(payload)
+        elif kind == "applied":
+            self.applied.setdefault(payload.step, set()).add(key)
+        elif kind == "done":
+            who = key.rsplit("/", 1)[-1]
+            if who in self.dones:
+                self.dones[who][payload.step] = payload.count
+        self._advance()
+
+    def _advance(self) -> None:
+        s = self.service
+        while self.k < self.n_steps:
+            k = self.k
+            if not self.synced:
+                # The plant's first tick says every service is up. After it, cycle k
+                # follows cycle k-1 at once: a drive holds SYNC k until it has the truth
+                # of step k, so the plant's tick is off the critical path. That needs a
+                # drive to get the frames of cycle k after the done of cycle k-1, as it
+                # does when both come through one Zenoh session; on any other CAN bus
+                # (SocketCAN...) the frames could overtake the done, so cycle k waits
+                # until every drive has applied its torque of cycle k-1, that is, has
+                # finished it.
+                if (k == 0 and k not in self.ticks) or (
+                    k > 0 and not self.ordered and len(self.applied.get(k - 1, ())) < len(NODES)
+                ):
+                    return
+                self.applied.pop(k - 1, None)
+                t = k * self.h
+                self.faulty.advance(k, t)
+                self.supervise()
+                self.master.sync(t)
+                self.synced = True
+            # Then wait until the drives and the INS are done with cycle k.
+            if not self._cycle_complete(k):
+                return
+            self.control(k, k * self.h)
+            self.master.send_rpdos(k * self.h)
             for n, count in self.counting.take_counts().items():
                 s.publish(
                     keys.clock_done(f"controller/drive{n}"), messages.StepDone(k, count).encode()
                 )
             self.record()
-            for d in dones.values():
+            for d in self.dones.values():
                 d.pop(k, None)
-            frames = {n: 0 for n in NODES}
-            mav_bytes = 0
-            k += 1
-            s.step, s.t = k, k * self.h
+            self.frames = {n: 0 for n in NODES}
+            self.mav_bytes = 0
+            self.k, self.synced = k + 1, False
+            s.step, s.t = k + 1, (k + 1) * self.h
             s.health()
 
-    def _event(self, k: int):
-        event = self.service.next_event(self.service.step_timeout())
-        if event is None:
-            raise ServiceError(f"lockstep stalled in cycle {k}")
-        if event[0] == "stop":
-            raise ServiceError("stopped")
-        return event
-
-    def _absorb(self, kind, key, payload, k, dones, frames, mav_bytes):
-        if kind == "can":
-            node = drive_of(payload.arbitration_id)
-            if node is not None:
-                frames[node] += 1
-            self.on_frame(payload, k * self.h)
-        elif kind == "mavlink":
-            mav_bytes += self.on_mavlink(payload)
-        elif kind == "applied":
-            self.applied.setdefault(payload.step, set()).add(key)
-        elif kind == "done":
-            who = key.rsplit("/", 1)[-1]
-            if who in dones:
-                dones[who][payload.step] = payload.count
-        return mav_bytes, frames
-
-    def _cycle_complete(self, k, dones, frames, mav_bytes) -> bool:
+    def _cycle_complete(self, k: int) -> bool:
         for n in NODES:
-            if dones[f"drive{n}"].get(k) != frames[n]:
+            if self.dones[f"drive{n}"].get(k) != self.frames[n]:
                 return False
-        return dones["ins"].get(k) == mav_bytes
+        return self.dones["ins"].get(k) == self.mav_bytes
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
         s = self.service
         deadline_s = s.config.run.cycle_deadline_ms / 1000.0
-        offset = None  # plant time - wall time, from the plant's clock ticks
+        self.offset = None  # plant time - wall time, from the plant's clock ticks
+        self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
+        tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
+        s.handle_inline(self.on_realtime_event)
         s.health("ready")
         # Wait for the plant's clock before starting to cycle.
-        while offset is None and not s.stop.is_set():
-            event = s.next_event(1.0)
-            if event is None:
-                s.health()
-                continue
-            if event[0] == "tick":
-                offset = event[2].t - time.monotonic()
+        while self.offset is None and not s.stop.is_set():
+            s.wake.wait(1.0)
+            s.health()
         next_cycle = time.monotonic()
         while not s.stop.is_set():
-            now = time.monotonic()
-            while now < next_cycle:
-                event = s.next_event(next_cycle - now)
-                if event is not None:
-                    offset = self._absorb_rt(event, offset)
-                now = time.monotonic()
-            t = now + offset
-            if t >= self.scenario.duration_s:
-                break
-            k = int(round(t / self.h))
-            cycle_start = time.monotonic()
-            self.faulty.advance(k, t)
-            self.supervise()
-            self.master.sync(t)
-            got = set()
-            while len(got) < 2 * len(NODES):
-                remaining = cycle_start + deadline_s - time.monotonic()
-                if remaining <= 0:
-                    self.deadline_misses += 1
+            time.sleep(max(0.0, next_cycle - time.monotonic()))
+            with s.exclusive():
+                cycle_start = time.monotonic()
+                t = cycle_start + self.offset
+                if t >= self.scenario.duration_s:
                     break
-                event = s.next_event(remaining)
-                if event is None:
-                    continue
-                if event[0] == "can" and drive_of(event[2].arbitration_id) is not None:
-                    cob = event[2].arbitration_id
-                    if 0x180 < cob <= 0x2FF:
-                        got.add(cob)
-                offset = self._absorb_rt(event, offset)
-            self.control(k, t)
-            self.master.send_rpdos(t)
-            self.cycle_us.append((time.monotonic() - cycle_start) * 1e6)
-            self.record()
-            s.step, s.t = k, t
-            s.health()
+                k = int(round(t / self.h))
+                self.faulty.advance(k, t)
+                self.supervise()
+                s.wake.clear()
+                self.awaited = set(tpdos)
+                self.master.sync(t)
+            # The TPDOs are handled as they come; the last one wakes this thread.
+            if not s.wake.wait(max(0.0, cycle_start + deadline_s - time.monotonic())):
+                self.deadline_misses += 1
+            with s.exclusive():
+                self.awaited = set()
+                self.control(k, t)
+                self.master.send_rpdos(t)
+                self.cycle_us.append((time.monotonic() - cycle_start) * 1e6)
+                self.record()
+                s.step, s.t = k, t
+                s.health()
             next_cycle += self.h
             if time.monotonic() > next_cycle + self.h:  # fell behind: skip, do not burst
                 next_cycle = time.monotonic()
 
-    def _absorb_rt(self, event, offset):
-        kind, _, payload = event
+    def on_realtime_event(self, kind: str, key: str, payload) -> None:
+        s = self.service
         if kind == "can":
-            self.on_frame(payload, self.service.t)
+            self.on_frame(payload, s.t)
+            if self.awaited:
+                self.awaited.discard(payload.arbitration_id)
+                if not self.awaited:
+                    s.wake.set()
         elif kind == "mavlink":
             self.on_mavlink(payload)
         elif kind == "tick":
-            offset = payload.t - time.monotonic()  # the plant's clock, as of its latest tick
-        return offset
+            if self.offset is None:
+                s.wake.set()  # the plant's clock has started
+            self.offset = payload.t - time.monotonic()  # the plant's clock, as of its latest tick
 
     def save(self) -> None:
         run_dir = self.service.config.run_dir

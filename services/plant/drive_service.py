@@ -7,7 +7,8 @@ step k, and SYNC k+1 until it is done with cycle k; drives answer in node order
 on the bus the same in every run; once the controller has said it is done with
 cycle k, the drive tells the plant the torque it applies during step k. Real
 time: frames are handled as they come and the torque is published as soon as an
-RPDO is actuated.
+RPDO is actuated. Either way every input is handled on the thread it arrives
+on (``Service.run_inline``).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def open_can_bus(service: Service, ids: list[int]) -> can.BusABC:
     if c.interface == "zenoh":
         kwargs = {
             "session": service.session,
-            "on_receive": lambda msg: service.events.put(("can", "", msg)),
+            "on_receive": lambda msg: service.post(("can", "", msg)),
         }
     try:
         bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
@@ -78,7 +79,7 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
                 service.warn("CAN receive error", error=str(exc))
                 continue
             if msg is not None:
-                service.events.put(("can", "", msg))
+                service.post(("can", "", msg))
 
     thread = threading.Thread(target=read, name="can-reader", daemon=True)
     thread.start()
@@ -165,100 +166,117 @@ class DriveService:
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.service
-        done_prev = set()  # steps drive n-1 is done with
-        master_done: dict[int, int] = {}  # step -> frames the master sent us in it
-        held: list[can.Message] = []  # frames that wait for the truth of their cycle
-        k, master_frames, synced, turn_taken = 0, 0, False, False
+        self.done_prev: set[int] = set()  # steps drive n-1 is done with
+        self.master_done: dict[int, int] = {}  # step -> frames the master sent us in it
+        self.held: list[can.Message] = []  # frames that wait for the truth of their cycle
+        self.k, self.master_frames, self.synced, self.turn_taken = 0, 0, False, False
         self.node.start(0.0)
         s.health("ready")
-        while k < self.n_steps and not s.stop.is_set():
-            event = s.next_event(s.step_timeout())
-            if event is None:
-                raise ServiceError(
-                    f"lockstep stalled in cycle {k} (truth {k in self.truth}, "
-                    f"SYNC {synced}, master done {k in master_done})"
+        s.run_inline(
+            self.on_lockstep_event,
+            lambda: self.k >= self.n_steps,
+            stall_timeout=s.step_timeout,
+            describe=lambda: (
+                f"truth {self.k in self.truth}, SYNC {self.synced}, "
+                f"master done {self.k in self.master_done}"
+            ),
+        )
+
+    def on_lockstep_event(self, kind: str, key: str, payload) -> None:
+        if kind == "truth":
+            self.truth[payload.step] = payload
+        elif kind == "done_prev":
+            self.done_prev.add(payload.step)
+        elif kind == "done_master":
+            self.master_done[payload.step] = payload.count
+        elif kind == "can":
+            self.held.append(payload)
+        # Work through what this cycle can do now, in order.
+        s, held = self.service, self.held
+        progress = True
+        while progress and self.k < self.n_steps:
+            progress = False
+            k = self.k
+            t = k * self.h
+            # SYNC k waits for the truth of step k; SYNC k+1 for the end of cycle k.
+            while held and (
+                held[0].arbitration_id != 0x080 or (k in self.truth and not self.synced)
+            ):
+                msg = held.pop(0)
+                self.master_frames += 1  # the bus passes only what the master sends us
+                if msg.arbitration_id == 0x080:
+                    self.feedback(self.truth[k])
+                    self.node.tick(t)
+                    self.synced = True
+                self.node.handle(msg, t)
+                progress = True
+            if self.synced and not self.turn_taken and (self.node_id == 1 or k in self.done_prev):
+                count = self.gate.release(k, t)
+                self.publish_faults()
+                s.publish(
+                    keys.clock_done(f"drive{self.node_id}"), messages.StepDone(k, count).encode()
                 )
-            kind, key, payload = event
-            if kind == "stop":
-                break
-            if kind == "truth":
-                self.truth[payload.step] = payload
-            elif kind == "done_prev":
-                done_prev.add(payload.step)
-            elif kind == "done_master":
-                master_done[payload.step] = payload.count
-            elif kind == "can":
-                held.append(payload)
-            # Work through what this cycle can do now, in order.
-            progress = True
-            while progress and k < self.n_steps:
-                progress = False
-                t = k * self.h
-                # SYNC k waits for the truth of step k; SYNC k+1 for the end of cycle k.
-                while held and (
-                    held[0].arbitration_id != 0x080 or (k in self.truth and not synced)
-                ):
-                    msg = held.pop(0)
-                    master_frames += 1  # the bus passes only what the master sends us
-                    if msg.arbitration_id == 0x080:
-                        self.feedback(self.truth[k])
-                        self.node.tick(t)
-                        synced = True
-                    self.node.handle(msg, t)
-                    progress = True
-                if synced and not turn_taken and (self.node_id == 1 or k in done_prev):
-                    count = self.gate.release(k, t)
-                    self.publish_faults()
-                    s.publish(
-                        keys.clock_done(f"drive{self.node_id}"),
-                        messages.StepDone(k, count).encode(),
-                    )
-                    turn_taken = True
-                    progress = True
-                if turn_taken and master_done.get(k) == master_frames:
-                    self.publish_torque(k, t)
-                    self.truth.pop(k, None)
-                    master_done.pop(k)
-                    done_prev.discard(k)
-                    k, master_frames, synced, turn_taken = k + 1, 0, False, False
-                    s.step, s.t = k, k * self.h
-                    s.health()
-                    progress = True
+                self.turn_taken = True
+                progress = True
+            if self.turn_taken and self.master_done.get(k) == self.master_frames:
+                self.publish_torque(k, t)
+                self.truth.pop(k, None)
+                self.master_done.pop(k)
+                self.done_prev.discard(k)
+                self.k, self.master_frames, self.synced, self.turn_taken = k + 1, 0, False, False
+                s.step, s.t = k + 1, (k + 1) * self.h
+                s.health()
+                progress = True
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
         s = self.service
-        wall0 = time.monotonic()
+        self.wall0 = time.monotonic()
         self.node.start(0.0)
         s.health("ready")
-        last_torque = None
-        while not s.stop.is_set():
-            event = s.next_event(0.05)
-            t = time.monotonic() - wall0
-            kind, _, payload = event if event is not None else ("idle", "", None)
-            if kind == "truth":
-                self.feedback(payload)
-                s.step, s.t = payload.step, payload.t
-                if payload.step >= self.n_steps:
-                    break
-            elif kind == "can":
-                msg = payload
-                if msg.arbitration_id == 0x080:
-                    self._sync_wall = msg.timestamp
-                    self.faulty.advance(s.step, s.t)
-                    self.node.tick(t)
-                self.node.handle(msg, t)
-                if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
-                    self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
-                    self._sync_wall = None
+        self.last_torque = None
+        self.finished = False
+
+        def watchdog() -> None:
+            # The monitors must run even when nothing arrives: a drive whose master
+            # and plant have gone quiet must still see its RPDO watchdog expire.
+            with s.exclusive():
+                t = time.monotonic() - self.wall0
+                self.node.tick(t)
+                self._publish_if_changed(t)
+
+        s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
+
+    def on_realtime_event(self, kind: str, key: str, payload) -> None:
+        s = self.service
+        t = time.monotonic() - self.wall0
+        if kind == "truth":
+            self.feedback(payload)
+            s.step, s.t = payload.step, payload.t
+            if payload.step >= self.n_steps:
+                self.finished = True
+                s.wake.set()
+                return
             # The monitors run on the plant's steps too: a drive whose master has
             # gone quiet (no SYNC, no RPDO) must still see its watchdog expire.
-            if kind != "can":
+            self.node.tick(t)
+        elif kind == "can":
+            msg = payload
+            if msg.arbitration_id == 0x080:
+                self._sync_wall = msg.timestamp
+                self.faulty.advance(s.step, s.t)
                 self.node.tick(t)
-            if self.node.torque_nm != last_torque:
-                last_torque = self.node.torque_nm
-                self.publish_torque(s.step, t)
-            s.health()
+            self.node.handle(msg, t)
+            if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
+                self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
+                self._sync_wall = None
+        self._publish_if_changed(t)
+        s.health()
+
+    def _publish_if_changed(self, t: float) -> None:
+        if self.node.torque_nm != self.last_torque:
+            self.last_torque = self.node.torque_nm
+            self.publish_torque(self.service.step, t)
 
     def latency_report(self) -> dict:
         lat = np.array(self.latencies_us)

@@ -1,9 +1,10 @@
 """The plant service: the ISP's dynamics on the moving base; it owns simulated time.
 
 Lockstep: for each step it publishes its truth (and every 100 steps its clock
-tick), waits for the torque of every drive for that step, then integrates. Real time: it integrates
-at the wall-clock rate with the latest torque of each drive (zero-order hold),
-and counts the steps it could not finish in time.
+tick), waits for the torque of every drive for that step, then integrates, on
+the thread the last torque came on. Real time: it integrates at the wall-clock
+rate with the latest torque of each drive (zero-order hold), and counts the
+steps it could not finish in time.
 """
 
 from __future__ import annotations
@@ -45,108 +46,166 @@ def wait_until_ready(service: Service, names) -> None:
             service.events.put(event)  # keep torques for later
 
 
+class PlantRun:
+    """One run of the plant: publishes the truth of a step, then integrates it under
+    the drives' torques."""
+
+    def __init__(self, service: Service):
+        self.service = service
+        cfg = service.config
+        scenario = cfg.scenario()
+        self.h = 1.0 / scenario.controller.rate_hz
+        self.n_steps = int(round(scenario.duration_s / self.h))
+        self.feed = VesselFeedClient(service.session, scenario.controller.rate_hz)
+        self.plant = Plant(
+            initial_joints(scenario, self.feed.at(0, 0)),
+            scenario.plant.friction,
+            scenario.plant.torque_limit_nm,
+            scenario.plant.friction_enabled,
+        )
+        self.truth_errors = TrueErrors(scenario)
+        # A drive saturates at its maximum torque; 1 % above it, for the per-mille rounding.
+        self.limit_nm = 1.01 * scenario.plant.torque_limit_nm
+        self.series = {
+            name: np.zeros((self.n_steps, 3)) for name in ("q", "dq", "tau", "rpy_err", "s_y")
+        }
+        self.series["t"] = np.arange(self.n_steps) * self.h
+        self.k = 0
+        self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
+        self.wall0 = time.perf_counter()
+        self.next_progress = 5.0
+
+    def publish_truth(self) -> None:
+        """The truth of step k (and every 100 steps the clock tick)."""
+        k, t, s = self.k, self.k * self.h, self.plant.state
+        rpy_err, s_y = self.truth_errors.evaluate(t, s.q, s.dq, self.feed.at(k, 0))
+        self.service.step, self.service.t = k, t
+        self.service.publish(
+            keys.plant_truth(), messages.PlantTruthMsg(k, t, s.q, s.dq, self.tau, rpy_err).encode()
+        )
+        if k % messages.TICK_EVERY_STEPS == 0:
+            self.service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
+        if k < self.n_steps:
+            for name, value in (("q", s.q), ("dq", s.dq), ("rpy_err", rpy_err), ("s_y", s_y)):
+                self.series[name][k] = value
+
+    def integrate(self, tau: np.ndarray) -> None:
+        """Step k -> k+1 under tau."""
+        k, feed = self.k, self.feed
+        self.series["tau"][k] = tau
+        self.tau = tau
+        self.plant.step(self.h, tau, feed.at(k, 0), feed.at(k, 1), feed.at(k + 1, 0))
+        self.k = k + 1
+        self.service.health()
+        t = self.k * self.h
+        if t >= self.next_progress:
+            self.service.info(
+                "progress",
+                t=round(t, 3),
+                real_time_factor=round(t / (time.perf_counter() - self.wall0), 3),
+            )
+            self.next_progress += 5.0
+
+    # -- lockstep: the last torque of a step integrates it, on the thread it came on
+    def run_lockstep(self) -> None:
+        self.pending: dict[int, dict[int, float]] = {}  # step -> node -> torque
+        self.scratch = np.zeros(3)
+        self.publish_truth()
+        s = self.service
+
+        def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
+            if self.k < self.n_steps:
+                self.feed.at(self.k + 1, 0)
+                with s.exclusive():
+                    self._advance()
+
+        s.run_inline(
+            self.on_lockstep_event,
+            lambda: self.k >= self.n_steps,
+            on_wake=fetch_motion,
+            stall_timeout=lambda: s.config.run.step_timeout_s,
+            describe=lambda: (
+                "no torque from drive(s) "
+                + str(sorted(set(NODES) - set(self.pending.get(self.k, {}))))
+            ),
+        )
+
+    def on_lockstep_event(self, kind: str, key: str, msg) -> None:
+        got = _take_torque(self.service, (kind, key, msg), self.scratch, self.limit_nm)
+        if got is not None:
+            node, step, value = got
+            self.pending.setdefault(step, {})[node] = value
+            self._advance()
+
+    def _advance(self) -> None:
+        while self.k < self.n_steps and len(self.pending.get(self.k, {})) == len(NODES):
+            if not self.feed.ready(self.k + 1):
+                self.service.wake.set()  # the waiting thread fetches it
+                return
+            values = self.pending.pop(self.k)
+            self.integrate(np.array([values[n] for n in NODES]))
+            self.publish_truth()
+
+    # -- real time: physics keeps the wall clock, torques are held as they come
+    def run_realtime(self) -> None:
+        s = self.service
+        latest = np.zeros(3)
+        s.handle_inline(lambda *event: _take_torque(s, event, latest, self.limit_nm))
+        self.wall0 = time.perf_counter()
+        late_steps = 0
+        while not s.stop.is_set():
+            self.publish_truth()
+            if self.k >= self.n_steps:
+                break
+            deadline = self.wall0 + (self.k + 1) * self.h
+            time.sleep(max(0.0, deadline - time.perf_counter()))
+            lag = time.perf_counter() - deadline
+            if lag > self.h:  # a step that starts late is counted
+                late_steps += 1
+                if lag > MAX_LAG_S:  # hopelessly behind: let time slip, do not burst
+                    self.wall0 += lag
+            with s.exclusive():
+                tau = latest.copy()
+            self.integrate(tau)
+        s.counters["late_steps"] = late_steps
+
+    def save(self) -> int:
+        wall = time.perf_counter() - self.wall0
+        done = min(self.k, self.n_steps)
+        run_dir = self.service.config.run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            run_dir / "plant_series.npz",
+            wall_s=wall,
+            steps=done,
+            **{k_: v[:done] if v.ndim else v for k_, v in self.series.items()},
+        )
+        self.service.info(
+            "finished",
+            steps=done,
+            wall_s=round(wall, 3),
+            real_time_factor=round(done * self.h / wall, 3) if wall > 0 else None,
+            late_steps=self.service.counters.get("late_steps", 0),
+        )
+        return 0 if done == self.n_steps else 1
+
+
 def run(service: Service) -> int:
     cfg = service.config
-    scenario = cfg.scenario()
-    c = scenario.controller
-    h = 1.0 / c.rate_hz
-    n_steps = int(round(scenario.duration_s / h))
-    feed = VesselFeedClient(service.session, c.rate_hz)
-    plant = Plant(
-        initial_joints(scenario, feed.at(0, 0)),
-        scenario.plant.friction,
-        scenario.plant.torque_limit_nm,
-        scenario.plant.friction_enabled,
-    )
-    truth_errors = TrueErrors(scenario)
-    # A drive saturates at its maximum torque; 1 % above it, for the per-mille rounding.
-    limit_nm = 1.01 * scenario.plant.torque_limit_nm
+    plant = PlantRun(service)
     service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
     service.subscribe(keys.health_all(), "health", messages.decode_health)
     service.health("ready")
     wait_until_ready(
         service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
     )
-    lockstep = cfg.run.clock == "lockstep"
-    service.info("running", clock=cfg.run.clock, steps=n_steps, rate_hz=c.rate_hz)
+    service.info("running", clock=cfg.run.clock, steps=plant.n_steps, rate_hz=1.0 / plant.h)
     service.health("running")
-
-    series = {name: np.zeros((n_steps, 3)) for name in ("q", "dq", "tau", "rpy_err", "s_y")}
-    series["t"] = np.arange(n_steps) * h
-    pending: dict[int, dict[int, float]] = {}  # lockstep: step -> node -> torque
-    latest = np.zeros(3)
-    tau = np.zeros(3)
-    wall0 = time.perf_counter()
-    late_steps = 0
-    next_progress = 5.0
-    for k in range(n_steps + 1):
-        if service.stop.is_set():
-            break
-        t = k * h
-        base = feed.at(k, 0)
-        s = plant.state
-        rpy_err, s_y = truth_errors.evaluate(t, s.q, s.dq, base)
-        service.step, service.t = k, t
-        service.publish(
-            keys.plant_truth(), messages.PlantTruthMsg(k, t, s.q, s.dq, tau, rpy_err).encode()
-        )
-        if k % messages.TICK_EVERY_STEPS == 0:
-            service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
-        if k == n_steps:
-            break
-        if lockstep:
-            tau = _wait_torques(service, pending, k, cfg.run.step_timeout_s, limit_nm)
-        else:
-            # Real time: physics keeps the wall clock; a step that starts late is counted.
-            deadline = wall0 + (k + 1) * h
-            while True:
-                event = service.next_event(max(0.0, deadline - time.perf_counter()))
-                if event is None:
-                    break
-                _take_torque(service, event, latest, limit_nm)
-                if time.perf_counter() >= deadline:
-                    break
-            lag = time.perf_counter() - deadline
-            if lag > h:
-                late_steps += 1
-                if lag > MAX_LAG_S:  # hopelessly behind: let time slip, do not burst
-                    wall0 += lag
-            tau = latest.copy()
-        for name, value in (
-            ("q", s.q),
-            ("dq", s.dq),
-            ("tau", tau),
-            ("rpy_err", rpy_err),
-            ("s_y", s_y),
-        ):
-            series[name][k] = value
-        plant.step(h, tau, base, feed.at(k, 1), feed.at(k + 1, 0))
-        service.health()
-        if t >= next_progress:
-            service.info(
-                "progress",
-                t=round(t, 3),
-                real_time_factor=round(t / (time.perf_counter() - wall0), 3),
-            )
-            next_progress += 5.0
-    wall = time.perf_counter() - wall0
-    service.counters["late_steps"] = late_steps
-    done = min(k, n_steps)
-    cfg.run_dir.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        cfg.run_dir / "plant_series.npz",
-        wall_s=wall,
-        steps=done,
-        **{k_: v[:done] if v.ndim else v for k_, v in series.items()},
-    )
-    service.info(
-        "finished",
-        steps=done,
-        wall_s=round(wall, 3),
-        real_time_factor=round(done * h / wall, 3) if wall > 0 else None,
-        late_steps=late_steps,
-    )
-    return 0 if done == n_steps else 1
+    if cfg.run.clock == "lockstep":
+        plant.run_lockstep()
+    else:
+        plant.run_realtime()
+    return plant.save()
 
 
 def _take_torque(
@@ -168,28 +227,6 @@ def _take_torque(
         return None
     latest[node - 1] = msg.tau_nm
     return node, msg.step, msg.tau_nm
-
-
-def _wait_torques(
-    service: Service, pending: dict, k: int, timeout: float, limit_nm: float
-) -> np.ndarray:
-    scratch = np.zeros(3)
-    while len(pending.get(k, {})) < len(NODES):
-        event = service.next_event(timeout)
-        if event is None:
-            missing = sorted(set(NODES) - set(pending.get(k, {})))
-            raise ServiceError(
-                f"lockstep stalled at step {k}: no torque from drive(s) "
-                f"{missing} within {timeout:g} s"
-            )
-        if event[0] == "stop":
-            raise ServiceError("stopped")
-        got = _take_torque(service, event, scratch, limit_nm)
-        if got is not None:
-            node, step, value = got
-            pending.setdefault(step, {})[node] = value
-    values = pending.pop(k)
-    return np.array([values[n] for n in NODES])
 
 
 def main(argv=None) -> int:

@@ -3,7 +3,8 @@ and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
 
 Lockstep: for each plant step it sends what is due at that step, then says how
 many bytes it sent (the controller waits for them). Real time: it sends as the
-plant's steps come.
+plant's steps come. Either way on the thread the plant's truth arrives on
+(``Service.run_inline``).
 """
 
 from __future__ import annotations
@@ -41,39 +42,57 @@ def run(service: Service) -> int:
         else cfg.mavlink.ins_url
     )
     lockstep = cfg.run.clock == "lockstep"
+    backlog: list[messages.PlantTruthMsg] = []  # steps waiting for the vessel's motion
+
+    def on_step(tick: messages.PlantTruthMsg) -> None:
+        service.step, service.t = tick.step, tick.t
+        model.extra_gyro_bias = faults.gyro_bias(tick.t)
+        model.attitude_bias = base_attitude_bias + faults.attitude_bias(tick.t)
+        sample = model.sample(feed.at(tick.step, 0)) if model.due(tick.t) else None
+        sent = 0
+        if sample is not None and not faults.mavlink_sample(sample.t):
+            sample = None
+        for event in faults.take_events():
+            service.publish(keys.fault_event(), fault_event_payload(service.name, event))
+        if sample is not None:
+            data = encoder.encode(sample)
+            link.write(data)
+            sent = len(data)
+            writes = service.published.get(link_key, 0) + 1
+            service.published[link_key] = writes
+            service.count("samples")
+        if lockstep:
+            service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())
+        service.health()
+
+    def work_through() -> None:
+        while backlog and backlog[0].step < n_steps:
+            tick = backlog[0]
+            if model.due(tick.t) and not feed.ready(tick.step):
+                service.wake.set()  # the waiting thread fetches it
+                return
+            on_step(backlog.pop(0))
+
+    def on_truth(kind: str, key: str, tick) -> None:
+        if kind == "truth":
+            backlog.append(tick)
+            work_through()
+
+    def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
+        if backlog:
+            feed.at(backlog[0].step, 0)
+            with service.exclusive():
+                work_through()
+
     service.health("ready")
     try:
-        while not service.stop.is_set():
-            event = service.next_event(service.step_timeout() if lockstep else 1.0)
-            if event is None:
-                if lockstep:
-                    raise ServiceError(f"lockstep stalled after step {service.step}")
-                service.health()
-                continue
-            kind, _, tick = event
-            if kind != "truth":
-                continue
-            service.step, service.t = tick.step, tick.t
-            if tick.step >= n_steps:
-                break
-            model.extra_gyro_bias = faults.gyro_bias(tick.t)
-            model.attitude_bias = base_attitude_bias + faults.attitude_bias(tick.t)
-            sample = model.sample(feed.at(tick.step, 0))
-            sent = 0
-            if sample is not None and not faults.mavlink_sample(sample.t):
-                sample = None
-            for event in faults.take_events():
-                service.publish(keys.fault_event(), fault_event_payload(service.name, event))
-            if sample is not None:
-                data = encoder.encode(sample)
-                link.write(data)
-                sent = len(data)
-                writes = service.published.get(link_key, 0) + 1
-                service.published[link_key] = writes
-                service.count("samples")
-            if lockstep:
-                service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())
-            service.health()
+        service.run_inline(
+            on_truth,
+            lambda: bool(backlog) and backlog[0].step >= n_steps,
+            on_wake=fetch_motion,
+            stall_timeout=service.step_timeout if lockstep else None,
+            describe=lambda: f"after step {service.step}",
+        )
     finally:
         link.close()
     return 0

@@ -102,6 +102,21 @@ class VesselFeedClient:
                 self._ask(n + 1)
             return self._chunks[n]
 
+    def ready(self, k: int, half: int = 0) -> bool:
+        """Whether ``at(k, half)`` would answer without waiting (if not, the chunk
+        is asked for): a Zenoh callback must never wait for the vessel's reply,
+        which arrives on the same thread."""
+        i = 2 * k + half
+        n = i // self.per
+        with self._lock:
+            rows = self._chunks.get(n)
+            if rows is not None and i - n * self.per >= len(rows):
+                n += 1
+                rows = self._chunks.get(n)
+            if rows is None:
+                self._ask(n)
+            return rows is not None
+
     def at(self, k: int, half: int):
         i = 2 * k + half
         n = i // self.per
