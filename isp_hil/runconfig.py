@@ -27,8 +27,9 @@ class RunSettings:
     run_dir: str = "runs/latest"
     faults: str = ""  # fault plan TOML (isp_hil.faults); empty: none
     record: str = ""  # MCAP file a recorder service writes; empty: no recording
-    #: Real time: the controller sends its RPDOs at the latest this long after SYNC.
-    cycle_deadline_ms: float = 0.9
+    #: Real time: the controller sends its RPDOs at the latest this long after SYNC;
+    #: 0: 90 % of the control period (0.9 ms at 1 kHz).
+    cycle_deadline_ms: float = 0.0
     #: The emulated drives' RPDO watchdog (0x1400 sub5), ms; 0 keeps the EDS's 3 ms.
     rpdo_timeout_ms: int = 0
     #: Give up when a lockstep step waits longer than this (a service died).
@@ -69,9 +70,10 @@ class RunConfig:
             raise ScenarioError(f"run.clock must be one of {', '.join(CLOCKS)}, got {r.clock!r}")
         if not r.duration_s > 0:
             raise ScenarioError(f"run.duration_s must be > 0, got {r.duration_s}")
-        if not 0.05 <= r.cycle_deadline_ms <= 100:
+        if not (r.cycle_deadline_ms == 0 or 0.05 <= r.cycle_deadline_ms <= 100):
             raise ScenarioError(
-                f"run.cycle_deadline_ms must be within 0.05..100, got {r.cycle_deadline_ms}"
+                f"run.cycle_deadline_ms must be 0 (90 % of the period) or within 0.05..100, "
+                f"got {r.cycle_deadline_ms}"
             )
         if not 0 <= r.rpdo_timeout_ms <= 65535:
             raise ScenarioError(

@@ -314,7 +314,7 @@ class ControllerService:
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
         s = self.service
-        deadline_s = s.config.run.cycle_deadline_ms / 1000.0
+        deadline_s = s.config.run.cycle_deadline_ms / 1000.0 or 0.9 * self.h
         self.offset = None  # plant time - wall time, from the plant's clock ticks
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
         tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
