@@ -72,7 +72,7 @@ class PlantRun:
         self.series["t"] = np.arange(self.n_steps) * self.h
         self.k = 0
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
-        self.wall0 = time.perf_counter()
+        self.wall0 = time.perf_counter()  # reset when the run starts
         self.next_progress = 5.0
 
     def publish_truth(self) -> None:
@@ -151,7 +151,6 @@ class PlantRun:
         s = self.service
         latest = np.zeros(3)
         s.handle_inline(lambda *event: _take_torque(s, event, latest, self.limit_nm))
-        self.wall0 = time.perf_counter()
         late_steps = 0
         while not s.stop.is_set():
             self.publish_truth()
@@ -201,6 +200,7 @@ def run(service: Service) -> int:
     )
     service.info("running", clock=cfg.run.clock, steps=plant.n_steps, rate_hz=1.0 / plant.h)
     service.health("running")
+    plant.wall0 = time.perf_counter()  # the loop's wall time starts once all are ready
     if cfg.run.clock == "lockstep":
         plant.run_lockstep()
     else:
