@@ -56,7 +56,9 @@ class PlantRun:
         scenario = cfg.scenario()
         self.h = 1.0 / scenario.controller.rate_hz
         self.n_steps = int(round(scenario.duration_s / self.h))
-        self.feed = VesselFeedClient(service.session, scenario.controller.rate_hz)
+        self.feed = VesselFeedClient(
+            service.session, scenario.controller.rate_hz, stop=service.stop
+        )
         self.plant = Plant(
             initial_joints(scenario, self.feed.at(0, 0)),
             scenario.plant.friction,

@@ -30,7 +30,7 @@ def run(service: Service) -> int:
     base_attitude_bias = model.attitude_bias.copy()
     faults = FaultInjector(load_fault_plan(cfg.run.faults), scenario.seed, "ins")
     encoder = InsEncoder()
-    feed = VesselFeedClient(service.session, rate)
+    feed = VesselFeedClient(service.session, rate, stop=service.stop)
     try:
         link = open_link(cfg.mavlink.ins_url, session=service.session)
     except (ValueError, LinkError) as exc:

@@ -44,8 +44,9 @@ class VesselFeedClient:
     next chunk is asked for as soon as a chunk is first used, so a real-time loop
     does not wait for it."""
 
-    def __init__(self, session, rate_hz: float, timeout_s: float = 60.0):
+    def __init__(self, session, rate_hz: float, timeout_s: float = 60.0, stop=None):
         self.session = session
+        self.stop = stop or threading.Event()  # set: a wait for a chunk gives up
         self.h = 1.0 / rate_hz
         self.per = chunk_half_steps(rate_hz)
         self.timeout = timeout_s
@@ -91,14 +92,20 @@ class VesselFeedClient:
                 # A query that fails or times out un-asks itself (on_reply), no re-ask here:
                 # a slow vessel service must not be flooded with duplicate queries.
                 self._lock.wait(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
+                if self.stop.is_set():
+                    raise ServiceError(f"stopped while waiting for vessel motion chunk {n}")
                 if time.monotonic() >= deadline:
                     raise ServiceError(
                         f"no vessel service answered for chunk {n} within {self.timeout:g} s"
                     )
             if n != self._current:
                 self._current = n
-                for old in [c for c in self._chunks if c < n]:
+                # Keep the chunk before: another thread may still be on its last step
+                # (the plant's main thread fetches k + 1 while a callback integrates k).
+                # A chunk dropped here and needed again is asked for again.
+                for old in [c for c in self._chunks if c < n - 1]:
                     del self._chunks[old]
+                    self._asked.discard(old)
                 self._ask(n + 1)
             return self._chunks[n]
 
