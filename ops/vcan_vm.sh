@@ -18,7 +18,8 @@
 # and PyPI's virtme-ng into <repo>/.venv.
 #
 # Environment:
-#   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 900)
+#   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: the
+#                    emulated guest ran the closed loop in 250-480 s on this machine)
 #   VCAN_VM_MEMORY   guest memory (default 2G)
 #   VCAN_VM_CPUS     guest CPUs (default 2)
 #   VCAN_VM_KERNEL   kernel image to boot (default: newest /boot/vmlinuz-* with vcan.ko)
@@ -36,7 +37,7 @@ die() {
 
 SCRIPT_DIR=$(cd -- "$(dirname -- "${BASH_SOURCE[0]}")" && pwd -P)
 REPO=$(cd -- "$SCRIPT_DIR/.." && pwd -P)
-TIMEOUT=${VCAN_VM_TIMEOUT:-900}
+TIMEOUT=${VCAN_VM_TIMEOUT:-1800}
 MEMORY=${VCAN_VM_MEMORY:-2G}
 CPUS=${VCAN_VM_CPUS:-2}
 [[ $TIMEOUT =~ ^[0-9]+$ ]] || die "VCAN_VM_TIMEOUT must be a whole number of seconds, not '$TIMEOUT'"

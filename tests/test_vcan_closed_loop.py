@@ -46,9 +46,11 @@ def test_drives_and_controller_on_vcan0_bridged_to_zenoh(tmp_path):
         )
         with bridge, logger:
             time.sleep(5.0)
+            # Past 1 s: the run crosses the vessel's first motion chunk, where a race
+            # once hung the plant in this VM; an emulated guest does ~3-6 steps a second.
             metrics, _ = start_all(
                 "--duration",
-                "1.5",
+                "1.2",
                 "--zenoh",
                 endpoint,
                 "--no-router",
