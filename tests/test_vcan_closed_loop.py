@@ -46,11 +46,11 @@ def test_drives_and_controller_on_vcan0_bridged_to_zenoh(tmp_path):
         )
         with bridge, logger:
             time.sleep(5.0)
-            # Past 1 s: the run crosses the vessel's first motion chunk, where a race
-            # once hung the plant in this VM; an emulated guest does ~3-6 steps a second.
+            # 1.5 s: second-order sliding sets in at 1.4 s (seed 1), and the run crosses
+            # the vessel's first motion chunk (1 s), where a race once hung the plant.
             metrics, _ = start_all(
                 "--duration",
-                "1.2",
+                "1.5",
                 "--zenoh",
                 endpoint,
                 "--no-router",
