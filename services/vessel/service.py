@@ -46,7 +46,7 @@ class VesselFeedClient:
 
     def __init__(self, session, rate_hz: float, timeout_s: float = 60.0, stop=None):
         self.session = session
-        self.stop = stop or threading.Event()  # set: a wait for a chunk gives up
+        self.stop = stop if stop is not None else threading.Event()  # set: waits give up
         self.h = 1.0 / rate_hz
         self.per = chunk_half_steps(rate_hz)
         self.timeout = timeout_s
@@ -89,7 +89,7 @@ class VesselFeedClient:
         with self._lock:
             while n not in self._chunks:
                 self._ask(n)  # the vessel service may still be starting
-                # A query that fails or times out un-asks itself (on_reply), no re-ask here:
+                # A query that fails or times out un-asks itself (on_done), no re-ask here:
                 # a slow vessel service must not be flooded with duplicate queries.
                 self._lock.wait(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
                 if self.stop.is_set():
