@@ -1,5 +1,10 @@
 """The vessel service and its client, as the plant and the INS use them: a real
-router, the real vessel service process, and a VesselFeedClient in this process."""
+router, the real vessel service process, and a VesselFeedClient in this process.
+
+All three open Zenoh through isp_hil.transport.zenoh_session (the router by
+``isp-hil router``, the service by service_main, the client by open_session),
+whose every config disables multicast scouting and lists its endpoints: here one
+loopback TCP endpoint on a free port."""
 
 import sys
 import threading
