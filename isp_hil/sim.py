@@ -19,12 +19,12 @@ from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
 from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
+from isp_hil.truth import TrueErrors
 from services.controller.controllers import make_controller
-from services.controller.nominal import camera_in_base, camera_kinematics, joints_for_orientation
+from services.controller.nominal import camera_in_base, joints_for_orientation
 from services.controller.reference import reference_at
-from services.controller.stc import tracking_error
 from services.controller.supervisor import ControlSupervisor
-from services.plant.model import Plant, camera_jacobian
+from services.plant.model import Plant
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel
 from services.vessel.model import VesselModel
@@ -233,33 +233,6 @@ class RunResult:
     series: dict[str, np.ndarray]
     metrics: dict
     wall_s: float
-
-
-@dataclass(frozen=True)
-class _CameraState:
-    """What the tracking error reads of a camera: orientation and rate."""
-
-    q_c: np.ndarray
-    w_c: np.ndarray
-
-
-class TrueErrors:
-    """The errors a user cares about, from the plant's truth."""
-
-    def __init__(self, scenario: Scenario):
-        self.target = scenario.controller.target
-        self.k_c = scenario.controller.stc.k_c
-
-    def evaluate(self, t: float, q: np.ndarray, dq: np.ndarray, base: BaseMotion):
-        R_0c, p_0c, Jv = camera_kinematics(q)
-        R_c = base.R @ R_0c
-        w_0c = R_0c.T @ base.w
-        w_c = camera_jacobian(q) @ dq + w_0c
-        v_c = base.v + base.R @ (quat.cross(base.w, p_0c) + Jv @ dq)
-        ref = reference_at(t, self.target, base.p + base.R @ p_0c, v_c, base.a)
-        tr = tracking_error(ref, _CameraState(quat.from_matrix(R_c), w_c))
-        s_y = tr.e_w + self.k_c * tr.e[1:]
-        return quat.to_rpy(tr.e), s_y
 
 
 def run(

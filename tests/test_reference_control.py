@@ -11,7 +11,7 @@ from services.controller.reference import (
     reference_at,
     target_state,
 )
-from services.controller.stc import psi
+from services.controller.kernels import psi
 
 P_C = np.array([0.6, -0.2, 10.4])
 

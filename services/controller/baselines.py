@@ -14,49 +14,27 @@ import math
 
 import numpy as np
 
-from isp_hil import quaternion as quat
-from services.controller.config import ControllerConfig
-from services.controller.stc import ControllerBase, ControlOutput, tracking_error
+from services.controller import kernels as K
+from services.controller.stc import ControllerBase, ControlOutput
 from services.sensors.ins import InsSample
 
 
 class PpiController(ControllerBase):
-    def __init__(self, config: ControllerConfig):
-        super().__init__(config)
-        g = config.ppi
-        self.kp = 2 * math.pi * g.orientation_bandwidth_hz
-        self.kv = 2 * math.pi * g.rate_bandwidth_hz
-        self.ki = self.kv**2 / 4
-        self.integral = np.zeros(3)
+    def gains(self) -> tuple[float, ...]:
+        g = self.config.ppi
+        kv = 2 * math.pi * g.rate_bandwidth_hz
+        return (2 * math.pi * g.orientation_bandwidth_hz, kv, kv**2 / 4)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
-        cam = self.camera(t, q, dq, ins)
-        tr = tracking_error(self.reference(t, cam), cam)
-        rate_error = tr.e_w + self.kp * 2 * tr.e[1:]
-        joint_rate_error = quat.solve3(cam.J_hat, rate_error)
-        u = self.nominal.mass_matrix(q) @ (self.kv * joint_rate_error + self.ki * self.integral)
-        tau = self.clip(u)
-        if np.array_equal(tau, u):  # no integration while saturated (anti-windup)
-            self.integral += self.h * joint_rate_error
-        return ControlOutput(tau, e=tr.e)
+        v = K.ppi_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
+        return ControlOutput(v[0:3], e=v[12:16])
 
 
 class CtpidController(ControllerBase):
-    def __init__(self, config: ControllerConfig):
-        super().__init__(config)
-        p = config.ctpid.pole_rad_s
-        self.kd, self.kp, self.ki = 3 * p, 3 * p * p, p**3
-        self.integral = np.zeros(3)
+    def gains(self) -> tuple[float, ...]:
+        p = self.config.ctpid.pole_rad_s
+        return (3 * p, 3 * p * p, p**3)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
-        cam = self.camera(t, q, dq, ins)
-        tr = tracking_error(self.reference(t, cam), cam)
-        rot_error = 2 * tr.e[1:]
-        accel = tr.dw_ff + self.kd * tr.e_w + self.kp * rot_error + self.ki * self.integral
-        ddq = quat.solve3(cam.J_hat, accel)
-        M, tau_d = self.nominal.dynamics.terms(q, dq, cam.base)
-        u = M @ ddq + tau_d
-        tau = self.clip(u)
-        if np.array_equal(tau, u):
-            self.integral += self.h * rot_error
-        return ControlOutput(tau, e=tr.e)
+        v = K.ctpid_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
+        return ControlOutput(v[0:3], e=v[12:16])

@@ -2,19 +2,17 @@
 orientation from the pointing and zero-roll conditions, w_cd and dw_cd.
 
 w_cd and dw_cd come out in the desired frame (eq. 24); rotate them by R(e)
-before comparing with the camera's rate (shared paper notes, errata).
+before comparing with the camera's rate (shared paper notes, errata). The
+arithmetic is in services/controller/kernels.py; these are its Python faces.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from isp_hil import quaternion as quat
-
-UP = np.array([0.0, 0.0, 1.0])
+from services.controller import kernels as K
 
 
 @dataclass
@@ -34,26 +32,15 @@ class TargetConfig:
         if len(self.center_m) != 2 or not np.all(np.isfinite(self.center_m)):
             raise ValueError(f"target.center_m must be 2 finite numbers, got {self.center_m}")
 
+    def vector(self) -> np.ndarray:
+        """The kernels' form: radius, omega, centre x, centre y, z."""
+        c = self.center_m
+        return np.array([self.radius_m, self.omega, c[0], c[1], self.z_m], dtype=float)
+
 
 def target_state(t: float, c: TargetConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position, velocity and acceleration of the target (eq. 56), world frame."""
-    w, r = c.omega, c.radius_m
-    s1, c1, s4, c4 = math.sin(w * t), math.cos(w * t), math.sin(4 * w * t), math.cos(4 * w * t)
-    p = np.array([c.center_m[0] + r * (s1 + s4), c.center_m[1] + r * (c1 + c4), c.z_m])
-    v = np.array([r * w * (c1 + 4 * c4), -r * w * (s1 + 4 * s4), 0.0])
-    a = np.array([-r * w * w * (s1 + 16 * s4), -r * w * w * (c1 + 16 * c4), 0.0])
-    return p, v, a
-
-
-def _unit_derivatives(u, du, ddu):
-    """n = u/|u| and its first two time derivatives."""
-    r = math.sqrt(u @ u)
-    n = u / r
-    dr = n @ du
-    dn = (du - n * dr) / r
-    ddr = dn @ du + n @ ddu
-    ddn = (ddu - 2 * dn * dr - n * ddr) / r
-    return n, dn, ddn
+    return K.target_state(float(t), c.vector())
 
 
 @dataclass(frozen=True)
@@ -66,23 +53,14 @@ class Reference:
 
 def desired_orientation(p_ct: np.ndarray, dp_ct: np.ndarray, ddp_ct: np.ndarray) -> Reference:
     """Eqs. (23)-(25) for the line of sight p_ct = p_t - p_c and its derivatives."""
-    x, dx, ddx = _unit_derivatives(p_ct, dp_ct, ddp_ct)
-    y, dy, ddy = _unit_derivatives(
-        quat.cross(UP, p_ct), quat.cross(UP, dp_ct), quat.cross(UP, ddp_ct)
-    )
-    z = quat.cross(x, y)
-    dz = quat.cross(dx, y) + quat.cross(x, dy)
-    ddz = quat.cross(ddx, y) + 2 * quat.cross(dx, dy) + quat.cross(x, ddy)
-    R = np.column_stack((x, y, z))
-    dR = np.column_stack((dx, dy, dz))
-    ddR = np.column_stack((ddx, ddy, ddz))
-    w = quat.vee(R.T @ dR)
-    dw = quat.vee(dR.T @ dR + R.T @ ddR)
-    return Reference(quat.from_matrix(R), w, dw, R)
+    f = np.asarray
+    return Reference(*K.desired_orientation(f(p_ct, float), f(dp_ct, float), f(ddp_ct, float)))
 
 
 def reference_at(
     t: float, target: TargetConfig, p_c: np.ndarray, v_c: np.ndarray, a_c: np.ndarray
 ) -> Reference:
-    p_t, v_t, a_t = target_state(t, target)
-    return desired_orientation(p_t - p_c, v_t - v_c, a_t - a_c)
+    f = np.asarray
+    return Reference(
+        *K.reference_at(float(t), target.vector(), f(p_c, float), f(v_c, float), f(a_c, float))
+    )

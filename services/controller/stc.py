@@ -1,81 +1,84 @@
 """Cascade super-twisting control with quaternion feedback (eqs. 29-32) and its
 output-feedback variant with the high-order sliding-mode observer (eqs. 44-46).
 
-Plain code: ``step(t, q, dq, ins) -> ControlOutput``; integrals by explicit
-Euler at the control rate (shared paper notes: it reaches ~1e-5 sliding accuracy).
+``step(t, q, dq, ins) -> ControlOutput``: one call of a compiled kernel
+(services/controller/kernels.py) per step, on state vectors this object owns;
+integrals by explicit Euler at the control rate (shared paper notes: it reaches
+~1e-5 sliding accuracy).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from isp_hil import quaternion as quat
+from services.controller import kernels as K
 from services.controller.config import ControllerConfig
-from services.controller.nominal import (
-    BaseEstimator,
-    CameraEstimate,
-    NominalModel,
-    estimate_camera,
-)
-from services.controller.reference import Reference, reference_at
+from services.controller.nominal import NominalModel
 from services.sensors.ins import InsSample
 
 
-def sig(s: np.ndarray, alpha: float) -> np.ndarray:
-    """|s|^alpha sgn(s), elementwise."""
-    return np.abs(s) ** alpha * np.sign(s)
-
-
-@dataclass(frozen=True)
 class ControlOutput:
-    tau: np.ndarray  # commanded joint torque, N m (within the torque limit)
-    s_x: np.ndarray | None = None
-    s_y: np.ndarray | None = None
-    dq_hat: np.ndarray | None = None  # observer's joint-rate estimate
-    e: np.ndarray | None = None  # quaternion error as the controller sees it
-    w_int: np.ndarray | None = None  # int w dt (the inner surface's reference rate)
+    """One step of a law. ``tau`` is within the torque limit; the other fields are
+    None where a law has no such quantity."""
 
+    __slots__ = ("tau", "s_x", "s_y", "dq_hat", "e", "w_int")
 
-@dataclass(frozen=True)
-class Tracking:
-    e: np.ndarray  # r_c* o r_cd
-    R_e: np.ndarray
-    e_w: np.ndarray  # R(e) w_cd - w_c, camera frame
-    dw_ff: np.ndarray  # d/dt of R(e) w_cd in the camera frame
-    ref: Reference
-
-
-def tracking_error(ref: Reference, cam: CameraEstimate) -> Tracking:
-    q_d = ref.q if ref.q @ cam.q_c >= 0 else -ref.q  # the shorter rotation
-    e = quat.multiply(quat.conjugate(cam.q_c), q_d)
-    R_e = quat.to_matrix(e)
-    w_d = R_e @ ref.w
-    return Tracking(e, R_e, w_d - cam.w_c, R_e @ ref.dw - quat.cross(cam.w_c, w_d), ref)
-
-
-def psi(e: np.ndarray, e_w: np.ndarray) -> np.ndarray:
-    """d/dt Im(e) = 1/2 (eta_e I - S(eps_e)) e_w: eq. (39) as corrected."""
-    return 0.5 * (e[0] * e_w - quat.cross(e[1:], e_w))
+    def __init__(self, tau, s_x=None, s_y=None, dq_hat=None, e=None, w_int=None):
+        self.tau = tau  # commanded joint torque, N m
+        self.s_x = s_x
+        self.s_y = s_y
+        self.dq_hat = dq_hat  # observer's joint-rate estimate
+        self.e = e  # quaternion error as the controller sees it
+        self.w_int = w_int  # int w dt (the inner surface's reference rate)
 
 
 class ControllerBase:
-    """Shared plumbing: config, nominal model, INS hold and the camera estimate."""
+    """Shared plumbing: configuration and state vectors of the kernels, nominal model,
+    the latest INS sample packed for the kernels."""
 
     def __init__(self, config: ControllerConfig):
         config.validate()
         self.config = config
         self.h = 1.0 / config.rate_hz
-        self.nominal = NominalModel(config.parametric_error_pct, config.misalignment_deg)
         self.limit = config.torque_limit_nm
-        self.base_estimator = BaseEstimator(config.attitude_filter_tau_s)
+        self.nominal = NominalModel(config.parametric_error_pct, config.misalignment_deg)
+        cfg = np.zeros(K.CFG_SIZE)
+        cfg[K.CFG_H] = self.h
+        cfg[K.CFG_LIMIT] = self.limit
+        cfg[K.CFG_TAU_ATT] = config.attitude_filter_tau_s
+        tg = config.target
+        cfg[K.CFG_TARGET : K.CFG_TARGET + 5] = (
+            tg.radius_m,
+            tg.omega,
+            tg.center_m[0],
+            tg.center_m[1],
+            tg.z_m,
+        )
+        cfg[K.CFG_AXES : K.CFG_AXES + 9] = self.nominal.axes.ravel()
+        gains = self.gains()
+        cfg[K.CFG_GAINS : K.CFG_GAINS + len(gains)] = gains
+        cfg[K.CFG_DELAY] = config.actuation_delay_steps
+        self.cfg = cfg
+        self.body = self.nominal.body
+        self.state = np.zeros(K.ST_SIZE)
+        self._ins: InsSample | None = None
+        self._ins_vec = np.zeros(K.INS_SIZE)
 
-    def camera(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> CameraEstimate:
-        return estimate_camera(self.nominal, q, dq, self.base_estimator.update(t, ins))
+    def gains(self) -> tuple[float, ...]:
+        raise NotImplementedError
 
-    def reference(self, t: float, cam: CameraEstimate) -> Reference:
-        return reference_at(t, self.config.target, cam.p_c, cam.v_c, cam.a_c)
+    def ins_vector(self, ins: InsSample) -> np.ndarray:
+        """The INS sample packed for the kernels, repacked only when a new one comes."""
+        if ins is not self._ins:
+            v = self._ins_vec
+            v[K.INS_T] = ins.t
+            v[K.INS_Q : K.INS_Q + 4] = ins.q
+            v[K.INS_GYRO : K.INS_GYRO + 3] = ins.gyro
+            v[K.INS_ACCEL : K.INS_ACCEL + 3] = ins.accel
+            v[K.INS_POS : K.INS_POS + 3] = ins.position
+            v[K.INS_VEL : K.INS_VEL + 3] = ins.velocity
+            self._ins = ins
+        return self._ins_vec
 
     def clip(self, tau: np.ndarray) -> np.ndarray:
         return np.clip(tau, -self.limit, self.limit)
@@ -84,34 +87,13 @@ class ControllerBase:
 class StcController(ControllerBase):
     """Cascade STC with full state feedback (Theorem 1)."""
 
-    def __init__(self, config: ControllerConfig):
-        super().__init__(config)
-        self.z_y = np.zeros(3)  # int sgn(s_y)
-        self.z_x = np.zeros(3)  # int sgn(s_x)
-        self.w_int = np.zeros(3)  # int w
-
-    def outer(self, t, q, dq, ins) -> tuple[np.ndarray, np.ndarray, Tracking]:
-        """Eqs. (29)-(30): the joint acceleration w the outer loop asks for."""
+    def gains(self) -> tuple[float, ...]:
         g = self.config.stc
-        cam = self.camera(t, q, dq, ins)
-        tr = tracking_error(self.reference(t, cam), cam)
-        s_y = tr.e_w + g.k_c * tr.e[1:]
-        rhs = (
-            tr.dw_ff + g.k_c * psi(tr.e, tr.e_w) + g.lambda3 * sig(s_y, 0.5) + g.lambda4 * self.z_y
-        )
-        w = quat.solve3(cam.J_hat, rhs)
-        self.z_y += self.h * np.sign(s_y)
-        return w, s_y, tr
+        return (g.lambda1, g.lambda2, g.lambda3, g.lambda4, g.k_c, g.k1, g.k2, g.k3)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
-        g = self.config.stc
-        w, s_y, tr = self.outer(t, q, dq, ins)
-        s_x = dq - self.w_int
-        u = self.nominal.mass_matrix(q) @ (w - g.lambda1 * sig(s_x, 0.5) - g.lambda2 * self.z_x)
-        self.z_x += self.h * np.sign(s_x)
-        w_int = self.w_int.copy()
-        self.w_int += self.h * w
-        return ControlOutput(self.clip(u), s_x, s_y, None, tr.e, w_int)
+        v = K.stc_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
+        return ControlOutput(v[0:3], v[3:6], v[6:9], None, v[12:16], v[16:19])
 
 
 class StcHosmoController(StcController):
@@ -119,31 +101,9 @@ class StcHosmoController(StcController):
 
     def __init__(self, config: ControllerConfig, q0: np.ndarray | None = None):
         super().__init__(config)
-        self.x1 = None if q0 is None else np.array(q0, dtype=float)
-        self.x2 = np.zeros(3)
-        self.x3 = np.zeros(3)
-        # Torques already commanded but not yet applied by the drives.
-        self._pending = [np.zeros(3)] * config.actuation_delay_steps
+        # The observer starts at (q0, 0, x3_0), q0 the first measured q unless given.
+        self.state[K.ST_X1 : K.ST_X1 + 3] = np.nan if q0 is None else q0
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray | None, ins: InsSample) -> ControlOutput:
-        g = self.config.stc
-        if self.x1 is None:
-            self.x1 = np.array(q, dtype=float)  # observer starts at (q, 0, 0)
-        e1 = q - self.x1
-        x2 = self.x2
-        w, s_y, tr = self.outer(t, q, x2, ins)
-        s_x = x2 - self.w_int
-        M = self.nominal.mass_matrix(q)
-        k2_term = g.k2 * sig(e1, 1.0 / 3.0)
-        u = self.clip(M @ (w - k2_term - g.lambda1 * sig(s_x, 0.5) - g.lambda2 * self.z_x))
-        self.z_x += self.h * np.sign(s_x)
-        w_int = self.w_int.copy()
-        self.w_int += self.h * w
-        # Eq. (44) with the torque that acts during this step.
-        self._pending.append(u)
-        u_applied = self._pending.pop(0)
-        h = self.h
-        self.x1 = self.x1 + h * (g.k1 * sig(e1, 2.0 / 3.0) + x2)
-        self.x2 = x2 + h * (k2_term + self.x3 + quat.solve3(M, u_applied))
-        self.x3 = self.x3 + h * g.k3 * np.sign(e1)
-        return ControlOutput(u, s_x, s_y, x2.copy(), tr.e, w_int)
+        v = K.stc_hosmo_step(float(t), q, self.ins_vector(ins), self.cfg, self.body, self.state)
+        return ControlOutput(v[0:3], v[3:6], v[6:9], v[9:12], v[12:16], v[16:19])

@@ -12,11 +12,12 @@ reaches the drives: that step's torque is zero and the law starts afresh.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
+from services.controller.kernels import joint_hold
 from services.controller.stc import ControlOutput
 from services.sensors.ins import InsSample
 
@@ -26,11 +27,13 @@ JOINT_STALE_S = 0.02  # 20 SYNC periods
 HOLD_POLE = 10.0
 
 
-@dataclass(frozen=True)
 class SupervisedOutput:
-    tau: np.ndarray
-    out: ControlOutput | None  # None while holding
-    event: str | None  # "on", "hold", "resume", "law_fault" when the mode changed at this step
+    __slots__ = ("tau", "out", "event")
+
+    def __init__(self, tau: np.ndarray, out: ControlOutput | None, event: str | None):
+        self.tau = tau
+        self.out = out  # None while holding
+        self.event = event  # "on", "hold", "resume", "law_fault" when the mode changed here
 
 
 class ControlSupervisor:
@@ -42,9 +45,12 @@ class ControlSupervisor:
         self.holding = False
         self.holds = 0
         self.law_faults = 0
+        self._hold = np.zeros(6)  # joint hold: q held, int (q held - q) dt
 
     def joints_ok(self, t: float, enabled: bool, joint_times: list[float | None]) -> bool:
-        return enabled and all(jt is not None and t - jt <= JOINT_STALE_S for jt in joint_times)
+        if not enabled:
+            return False
+        return all(not (jt is None or t - jt > JOINT_STALE_S) for jt in joint_times)
 
     def ok(
         self, t: float, enabled: bool, joint_times: list[float | None], ins: InsSample | None
@@ -67,10 +73,13 @@ class ControlSupervisor:
             if self.active_since is not None and not self.holding:
                 self.holding = True
                 self.holds += 1
-                self._hold_q, self._hold_i = q.copy(), np.zeros(3)
+                self._hold[:3] = q
+                self._hold[3:] = 0.0
                 event = "hold"
             if self.holding and joints_ok:
-                return SupervisedOutput(self._joint_hold(q, dq), None, event)
+                law = self.law
+                tau = joint_hold(q, dq, self._hold, law.nominal.body, law.h, law.limit, HOLD_POLE)
+                return SupervisedOutput(tau, None, event)
             return SupervisedOutput(np.zeros(3), None, event)
         if self.active_since is None:
             self.active_since = t
@@ -80,15 +89,9 @@ class ControlSupervisor:
             self.holding = False
             event = "resume"
         out = self.law.step(t, q, None if self.observer else dq, ins)
-        if not np.all(np.isfinite(out.tau)):
+        t0, t1, t2 = out.tau.tolist()
+        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
             self.law_faults += 1
             self.law = self.make_law()
             return SupervisedOutput(np.zeros(3), None, "law_fault")
         return SupervisedOutput(out.tau, out, event)
-
-    def _joint_hold(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        p = HOLD_POLE
-        err = self._hold_q - q
-        self._hold_i += self.law.h * err
-        accel = 3 * p * p * err + p**3 * self._hold_i - 3 * p * dq
-        return self.law.clip(self.law.nominal.mass_matrix(q) @ accel)

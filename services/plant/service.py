@@ -17,7 +17,8 @@ import numpy as np
 from bus_schemas import keys, messages
 from isp_hil.runconfig import SERVICES
 from isp_hil.service import Service, ServiceError, service_main
-from isp_hil.sim import TrueErrors, initial_joints
+from isp_hil.sim import initial_joints
+from isp_hil.truth import TrueErrors
 from services.plant.model import Plant
 from services.vessel.service import VesselFeedClient
 

@@ -1,0 +1,608 @@
+"""The controller's numeric core: numba kernels for one whole control step.
+
+Calling a small compiled function from Python costs 1.5-3 us (argument typing),
+more than its arithmetic, so each control law is one fused kernel per step
+(``stc_step``, ``stc_hosmo_step``, ``ppi_step``, ``ctpid_step``, ``joint_hold``):
+the law's state lives in one float64 vector owned by the controller object
+(offsets below), its configuration in another, and the kernel returns one fresh
+output vector (offsets ``OUT_*``). The small kernels they are built from are
+callable from Python too, for the tests and the embedded run.
+
+Equation numbers are those of Reis, Costa and Leite; psi is eq. (39) as
+corrected in the shared paper notes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from isp_hil import quaternion as quat
+
+GRAVITY_Z = -9.81  # world z is up
+# Joint placements and camera offset of the paper (Table 1 and p_3c).
+P01 = np.array([0.3, 0.0, 0.0])
+P12 = np.array([0.0, 0.0, 0.436])
+P23 = np.array([-0.254, 0.0, 0.0])
+P3C = np.array([0.555, 0.0, 0.014])
+
+# The INS sample packed for the kernels (InsSample fields, in order).
+INS_T, INS_Q, INS_GYRO, INS_ACCEL, INS_POS, INS_VEL, INS_SIZE = 0, 1, 5, 8, 11, 14, 17
+
+# A law's configuration vector.
+CFG_H = 0  # control period, s
+CFG_LIMIT = 1  # torque limit, N m
+CFG_TAU_ATT = 2  # attitude complementary filter time constant, s (0: INS attitude as is)
+CFG_TARGET = 3  # 5: eq. (56) radius, omega, centre x, centre y, z
+CFG_AXES = 8  # 9: the misaligned nominal joint axes (3 x 3, columns), row-major
+CFG_GAINS = 17  # 8: STC lambda1..4, k_c, k1..k3; P-PI kp, kv, ki; CTPID kd, kp, ki
+CFG_DELAY = 25  # actuation delay, control periods (0 or 1)
+CFG_SIZE = 26
+
+# A law's state vector.
+ST_BASE_Q = 0  # 4: attitude estimate, world <- base
+ST_BASE_T = 4  # time of that estimate
+ST_INS_T = 5  # time of the INS sample last used (nan: none yet)
+ST_STARTED = 6  # 1 once the estimator (and the observer) have their first values
+ST_Z_Y = 7  # 3: int sgn(s_y)
+ST_Z_X = 10  # 3: int sgn(s_x)
+ST_W_INT = 13  # 3: int w dt
+ST_X1 = 16  # 3: HOSMO x1, x2, x3 (eq. 44)
+ST_X2 = 19
+ST_X3 = 22
+ST_PENDING = 25  # 3: torque commanded but not yet applied (actuation delay 1)
+ST_INTEGRAL = 28  # 3: the baselines' integral
+ST_SIZE = 31
+
+# A step's output vector.
+OUT_TAU, OUT_S_X, OUT_S_Y, OUT_DQ_HAT, OUT_E, OUT_W_INT, OUT_SIZE = 0, 3, 6, 9, 12, 16, 19
+
+# A body of the nominal chain: joint placement in the parent (translation,
+# rotation row-major), joint axis, mass, centre of mass and inertia about it (row-major).
+BODY_P, BODY_R, BODY_AXIS, BODY_M, BODY_C, BODY_I, BODY_SIZE = 0, 3, 12, 15, 16, 19, 28
+
+
+# ---------------------------------------------------------------- small linear algebra
+
+
+@njit(cache=True)
+def _mv(A, x):
+    """A x for 3 x 3 A."""
+    out = np.empty(3)
+    for r in range(3):
+        out[r] = A[r, 0] * x[0] + A[r, 1] * x[1] + A[r, 2] * x[2]
+    return out
+
+
+@njit(cache=True)
+def _mtv(A, x):
+    """A^T x for 3 x 3 A."""
+    out = np.empty(3)
+    for r in range(3):
+        out[r] = A[0, r] * x[0] + A[1, r] * x[1] + A[2, r] * x[2]
+    return out
+
+
+@njit(cache=True)
+def _mm(A, B):
+    out = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+    return out
+
+
+@njit(cache=True)
+def _mtm(A, B):
+    """A^T B."""
+    out = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
+    return out
+
+
+@njit(cache=True)
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@njit(cache=True)
+def _solve3(A, b):
+    """A x = b by Cramer's rule; nan where A is singular (J_0c^c at q2 = +/-90 deg),
+    so the supervisor sees a non-finite torque instead of an exception."""
+    det = (
+        A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+        + A[0, 1] * (A[1, 2] * A[2, 0] - A[1, 0] * A[2, 2])
+        + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0])
+    )
+    if det == 0.0:
+        return np.full(3, np.nan)
+    return quat.solve3(A, b)
+
+
+@njit(cache=True)
+def _sig(s, alpha):
+    """|s|^alpha sgn(s), elementwise."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = abs(s[i]) ** alpha * np.sign(s[i])
+    return out
+
+
+@njit(cache=True)
+def _clip_into(out, u, limit):
+    """out[:3] = u clipped to +/-limit (nan stays nan); True when nothing was clipped."""
+    unclipped = True
+    for i in range(3):
+        x = u[i]
+        if x > limit:
+            x = limit
+            unclipped = False
+        elif x < -limit:
+            x = -limit
+            unclipped = False
+        out[i] = x
+    return unclipped
+
+
+# ---------------------------------------------------------------- kinematics
+
+
+@njit(cache=True)
+def camera_kinematics(q):
+    """(R_0c, p_0c, Jv): the camera pose in the base frame and the Jacobian of its
+    position, d p_0c / dt = Jv dq. The joints move the camera by several cm/s when
+    panning, which matters for the line of sight's rate (~1e-3 rad/s at 100 m)."""
+    R1 = quat.rot_z(q[0])
+    R2 = _mm(R1, quat.rot_y(q[1]))
+    R3 = _mm(R2, quat.rot_x(q[2]))
+    o2 = P01 + _mv(R1, P12)
+    o3 = o2 + _mv(R2, P23)
+    p_c = o3 + _mv(R3, P3C)
+    Jv = np.empty((3, 3))
+    z1 = np.array([R1[0, 2], R1[1, 2], R1[2, 2]])
+    y2 = np.array([R2[0, 1], R2[1, 1], R2[2, 1]])
+    x3 = np.array([R3[0, 0], R3[1, 0], R3[2, 0]])
+    Jv[:, 0] = quat.cross(z1, p_c - P01)
+    Jv[:, 1] = quat.cross(y2, p_c - o2)
+    Jv[:, 2] = quat.cross(x3, p_c - o3)
+    return R3, p_c, Jv
+
+
+@njit(cache=True)
+def camera_jacobian(q, axes):
+    """J_0c^c: joint rates to the camera's angular velocity relative to the base, in
+    the camera frame, for joint axes ``axes`` (columns; z, y, x when ideal). The
+    joint rotations stay ideal: the misalignment acts only in this Jacobian."""
+    R3 = quat.rot_x(q[2])
+    R23 = _mm(quat.rot_y(q[1]), R3)
+    J = np.empty((3, 3))
+    J[:, 0] = _mtv(R23, np.ascontiguousarray(axes[:, 0]))
+    J[:, 1] = _mtv(R3, np.ascontiguousarray(axes[:, 1]))
+    J[:, 2] = axes[:, 2]
+    return J
+
+
+IDEAL_AXES = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # z, y, x columns
+
+
+@njit(cache=True)
+def camera_state(q, dq, axes, R0, p0, v0, a0, w0):
+    """The camera's state from joint angles and rates and the base motion (R0 world <-
+    base, p0, v0, a0 in the world, w0 in the base frame): (R_c, w_c in the camera
+    frame, p_c, v_c, a_c, J with ``axes``)."""
+    R_0c, p_0c, Jv = camera_kinematics(q)
+    w_c = _mv(camera_jacobian(q, IDEAL_AXES), dq) + _mtv(R_0c, w0)
+    R_c = _mm(R0, R_0c)
+    v_c = v0 + _mv(R0, quat.cross(w0, p_0c) + _mv(Jv, dq))
+    p_c = p0 + _mv(R0, p_0c)
+    # The joints' share of the camera acceleration (~1e-2 m/s^2) only perturbs the
+    # feed-forward dw_cd, which the super-twisting integral absorbs.
+    return R_c, w_c, p_c, v_c, a0.copy(), camera_jacobian(q, axes)
+
+
+# ---------------------------------------------------------------- reference, eqs. (23)-(25), (56)
+
+
+@njit(cache=True)
+def target_state(t, target):
+    """Position, velocity and acceleration of the target (eq. 56), world frame;
+    target = (radius, omega, centre x, centre y, z)."""
+    r, w = target[0], target[1]
+    s1, c1 = math.sin(w * t), math.cos(w * t)
+    s4, c4 = math.sin(4 * w * t), math.cos(4 * w * t)
+    p = np.array([target[2] + r * (s1 + s4), target[3] + r * (c1 + c4), target[4]])
+    v = np.array([r * w * (c1 + 4 * c4), -r * w * (s1 + 4 * s4), 0.0])
+    a = np.array([-r * w * w * (s1 + 16 * s4), -r * w * w * (c1 + 16 * c4), 0.0])
+    return p, v, a
+
+
+@njit(cache=True)
+def _unit_derivatives(u, du, ddu):
+    """n = u/|u| and its first two time derivatives."""
+    r = math.sqrt(_dot(u, u))
+    n = u / r
+    dr = _dot(n, du)
+    dn = (du - n * dr) / r
+    ddr = _dot(dn, du) + _dot(n, ddu)
+    ddn = (ddu - 2 * dn * dr - n * ddr) / r
+    return n, dn, ddn
+
+
+@njit(cache=True)
+def _up_cross(v):
+    """z x v, z = (0, 0, 1) up."""
+    return np.array([-v[1], v[0], 0.0])
+
+
+@njit(cache=True)
+def _columns(a, b, c):
+    M = np.empty((3, 3))
+    M[:, 0], M[:, 1], M[:, 2] = a, b, c
+    return M
+
+
+@njit(cache=True)
+def desired_orientation(p_ct, dp_ct, ddp_ct):
+    """Eqs. (23)-(25) for the line of sight p_ct = p_t - p_c and its derivatives:
+    (r_cd world <- desired camera, w_cd and dw_cd in the desired frame, R(r_cd)).
+    Camera x on the line of sight (pointing), camera y horizontal (zero roll)."""
+    x, dx, ddx = _unit_derivatives(p_ct, dp_ct, ddp_ct)
+    y, dy, ddy = _unit_derivatives(_up_cross(p_ct), _up_cross(dp_ct), _up_cross(ddp_ct))
+    z = quat.cross(x, y)
+    dz = quat.cross(dx, y) + quat.cross(x, dy)
+    ddz = quat.cross(ddx, y) + 2 * quat.cross(dx, dy) + quat.cross(x, ddy)
+    R = _columns(x, y, z)
+    dR = _columns(dx, dy, dz)
+    ddR = _columns(ddx, ddy, ddz)
+    w = quat.vee(_mtm(R, dR))
+    dw = quat.vee(_mtm(dR, dR) + _mtm(R, ddR))
+    return quat.from_matrix(R), w, dw, R
+
+
+@njit(cache=True)
+def reference_at(t, target, p_c, v_c, a_c):
+    p_t, v_t, a_t = target_state(t, target)
+    return desired_orientation(p_t - p_c, v_t - v_c, a_t - a_c)
+
+
+# ---------------------------------------------------------------- tracking error, eq. (39)
+
+
+@njit(cache=True)
+def tracking_error(q_d, w_d_des, dw_d_des, q_c, w_c):
+    """(e, e_w, dw_ff): e = r_c* o r_cd (the shorter rotation), e_w = R(e) w_cd - w_c
+    and the feed-forward d/dt (R(e) w_cd) = R(e) dw_cd - w_c x R(e) w_cd, all in the
+    camera frame (w_cd of eq. 24 is in the desired frame: rotate it by R(e))."""
+    if q_d[0] * q_c[0] + q_d[1] * q_c[1] + q_d[2] * q_c[2] + q_d[3] * q_c[3] < 0:
+        q_d = -q_d
+    e = quat.multiply(quat.conjugate(q_c), q_d)
+    R_e = quat.to_matrix(e)
+    w_d = _mv(R_e, w_d_des)
+    return e, w_d - w_c, _mv(R_e, dw_d_des) - quat.cross(w_c, w_d)
+
+
+@njit(cache=True)
+def psi(e, e_w):
+    """d/dt Im(e) = 1/2 (eta_e I - S(eps_e)) e_w: eq. (39) as corrected."""
+    return 0.5 * (e[0] * e_w - quat.cross(e[1:], e_w))
+
+
+# ---------------------------------------------------------------- nominal dynamics
+
+
+@njit(cache=True)
+def _chain(q, body):
+    """Per body i: rotation R_i (base <- body i), joint origin o_i, joint axis z_i and
+    centre of mass c_i, in the base frame."""
+    Rs = np.empty((3, 3, 3))
+    os = np.empty((3, 3))
+    zs = np.empty((3, 3))
+    cs = np.empty((3, 3))
+    R = np.eye(3)
+    o = np.zeros(3)
+    for i in range(3):
+        b = body[i]
+        o = o + _mv(R, b[BODY_P : BODY_P + 3])
+        R = _mm(R, b[BODY_R : BODY_R + 9].reshape(3, 3))
+        axis = b[BODY_AXIS : BODY_AXIS + 3]
+        z = _mv(R, axis)
+        R = _mm(R, _axis_rotation(axis, q[i]))
+        Rs[i], os[i], zs[i] = R, o, z
+        cs[i] = o + _mv(R, b[BODY_C : BODY_C + 3])
+    return Rs, os, zs, cs
+
+
+@njit(cache=True)
+def _axis_rotation(axis, angle):
+    """Rodrigues' rotation about a unit axis."""
+    c, s = math.cos(angle), math.sin(angle)
+    K = quat.skew(axis)
+    return np.eye(3) + s * K + (1 - c) * _mm(K, K)
+
+
+@njit(cache=True)
+def mass_matrix(q, body):
+    """M_qq(q) of the fixed 3-joint chain: sum over bodies of
+    m Jv^T Jv + Jw^T (R I R^T) Jw, the composite-rigid-body result of Pinocchio's crba."""
+    Rs, os, zs, cs = _chain(q, body)
+    M = np.zeros((3, 3))
+    for k in range(3):
+        m = body[k, BODY_M]
+        I_w = _mm(_mm(Rs[k], body[k, BODY_I : BODY_I + 9].reshape(3, 3)), Rs[k].T)
+        Jv = np.zeros((3, 3))
+        Jw = np.zeros((3, 3))
+        for i in range(k + 1):
+            Jv[:, i] = quat.cross(zs[i], cs[k] - os[i])
+            Jw[:, i] = zs[i]
+        for r in range(k + 1):
+            for c in range(k + 1):
+                M[r, c] += m * _dot(Jv[:, r], Jv[:, c]) + _dot(Jw[:, r], _mv(I_w, Jw[:, c]))
+    return M
+
+
+@njit(cache=True)
+def disturbance_torque(q, dq, body, R0, a0, w0, dw0):
+    """tau_d of eq. (20): the joint torques with ddq = 0 on the moving base (R0 world
+    <- base, a0 the classical acceleration of the base origin in the world, w0 and dw0
+    in the base frame), gravity included. Newton-Euler in the base frame, where the
+    base's acceleration and gravity act as an acceleration a0 - g of the origin."""
+    Rs, os, zs, cs = _chain(q, body)
+    g = np.array([0.0, 0.0, GRAVITY_Z])
+    a_o = _mtv(R0, a0 - g)  # base origin, base frame
+    w = w0.copy()
+    dw = dw0.copy()
+    o_prev = np.zeros(3)
+    forces = np.empty((3, 3))
+    moments = np.empty((3, 3))  # about each body's centre of mass
+    for i in range(3):
+        r = os[i] - o_prev
+        a_o = a_o + quat.cross(dw, r) + quat.cross(w, quat.cross(w, r))
+        wz = zs[i] * dq[i]
+        dw = dw + quat.cross(w, wz)  # + z ddq, ddq = 0
+        w = w + wz
+        rc = cs[i] - os[i]
+        a_c = a_o + quat.cross(dw, rc) + quat.cross(w, quat.cross(w, rc))
+        I_w = _mm(_mm(Rs[i], body[i, BODY_I : BODY_I + 9].reshape(3, 3)), Rs[i].T)
+        forces[i] = body[i, BODY_M] * a_c
+        moments[i] = _mv(I_w, dw) + quat.cross(w, _mv(I_w, w))
+        o_prev = os[i]
+    tau = np.empty(3)
+    f = np.zeros(3)
+    n = np.zeros(3)  # about the current joint origin
+    for i in range(2, -1, -1):
+        if i < 2:
+            n = n + quat.cross(os[i + 1] - os[i], f)
+        n = n + moments[i] + quat.cross(cs[i] - os[i], forces[i])
+        f = f + forces[i]
+        tau[i] = _dot(zs[i], n)
+    return tau
+
+
+# ---------------------------------------------------------------- base estimator
+
+
+@njit(cache=True)
+def _estimate_base(t, ins, cfg, state):
+    """The base motion at control time from the latest INS sample: (R0, p0, v0, a0, w0).
+
+    INS samples come at 200 Hz and control runs at 1 kHz: between samples the
+    attitude is propagated with the gyro rate and the position with the velocity.
+    The attitude is a complementary filter: gyro-propagated, pulled towards each
+    INS attitude with time constant tau, which rejects the INS's white attitude
+    noise while the gyro keeps the fast motion.
+    """
+    ins_t = ins[INS_T]
+    q_ins = ins[INS_Q : INS_Q + 4]
+    gyro = ins[INS_GYRO : INS_GYRO + 3]
+    tau = cfg[CFG_TAU_ATT]
+    bq = state[ST_BASE_Q : ST_BASE_Q + 4]
+    if state[ST_STARTED] == 0.0:
+        bq[:] = q_ins
+        state[ST_BASE_T] = ins_t
+        state[ST_INS_T] = np.nan
+    if t > state[ST_BASE_T]:  # gyro propagation, held rate between samples
+        bq[:] = quat.multiply(bq, quat.from_rotvec(gyro * (t - state[ST_BASE_T])))
+        state[ST_BASE_T] = t
+    if ins_t != state[ST_INS_T]:
+        if not math.isnan(state[ST_INS_T]) and tau > 0:
+            gain = min(1.0, (ins_t - state[ST_INS_T]) / tau)
+            # Correct towards the INS attitude, carried forward to t by the gyro.
+            q_fwd = quat.multiply(q_ins, quat.from_rotvec(gyro * (t - ins_t)))
+            if q_fwd[0] * bq[0] + q_fwd[1] * bq[1] + q_fwd[2] * bq[2] + q_fwd[3] * bq[3] < 0:
+                q_fwd = -q_fwd
+            err = quat.multiply(quat.conjugate(bq), q_fwd)
+            bq[:] = quat.normalize(quat.multiply(bq, quat.from_rotvec(2 * gain * err[1:])))
+        elif tau == 0:
+            bq[:] = quat.multiply(q_ins, quat.from_rotvec(gyro * (t - ins_t)))
+        state[ST_INS_T] = ins_t
+    R0 = quat.to_matrix(bq)
+    dt = t - ins_t
+    vel = ins[INS_VEL : INS_VEL + 3]
+    p0 = ins[INS_POS : INS_POS + 3] + vel * dt
+    a0 = _mv(R0, ins[INS_ACCEL : INS_ACCEL + 3])
+    a0[2] += GRAVITY_Z  # specific force back to acceleration
+    return R0, p0, vel.copy(), a0, gyro.copy()
+
+
+@njit(cache=True)
+def _tracking(t, q, dq, ins, cfg, state):
+    """Base estimate, camera estimate, reference and tracking error of one step:
+    (e, e_w, dw_ff, J_hat, R0, a0, w0)."""
+    R0, p0, v0, a0, w0 = _estimate_base(t, ins, cfg, state)
+    axes = cfg[CFG_AXES : CFG_AXES + 9].reshape(3, 3)
+    R_c, w_c, p_c, v_c, a_c, J_hat = camera_state(q, dq, axes, R0, p0, v0, a0, w0)
+    q_d, w_d, dw_d, _ = reference_at(t, cfg[CFG_TARGET : CFG_TARGET + 5], p_c, v_c, a_c)
+    e, e_w, dw_ff = tracking_error(q_d, w_d, dw_d, quat.from_matrix(R_c), w_c)
+    return e, e_w, dw_ff, J_hat, R0, a0, w0
+
+
+# ---------------------------------------------------------------- the control laws
+
+
+@njit(cache=True)
+def _stc_outer(t, q, dq, ins, cfg, state, out):
+    """Eqs. (29)-(30): the joint acceleration w the outer loop asks for; writes s_y, e."""
+    g = cfg[CFG_GAINS : CFG_GAINS + 8]
+    lambda3, lambda4, k_c = g[2], g[3], g[4]
+    e, e_w, dw_ff, J_hat, R0, a0, w0 = _tracking(t, q, dq, ins, cfg, state)
+    z_y = state[ST_Z_Y : ST_Z_Y + 3]
+    s_y = e_w + k_c * e[1:]
+    rhs = dw_ff + k_c * psi(e, e_w) + lambda3 * _sig(s_y, 0.5) + lambda4 * z_y
+    w = _solve3(J_hat, rhs)
+    z_y += cfg[CFG_H] * np.sign(s_y)
+    out[OUT_S_Y : OUT_S_Y + 3] = s_y
+    out[OUT_E : OUT_E + 4] = e
+    return w, R0, a0, w0
+
+
+@njit(cache=True)
+def stc_step(t, q, dq, ins, cfg, body, state):
+    """Cascade STC with full state feedback (Theorem 1), one step: eqs. (29)-(32)."""
+    out = np.full(OUT_SIZE, np.nan)
+    w, _, _, _ = _stc_outer(t, q, dq, ins, cfg, state, out)
+    state[ST_STARTED] = 1.0
+    g = cfg[CFG_GAINS : CFG_GAINS + 8]
+    lambda1, lambda2 = g[0], g[1]
+    h = cfg[CFG_H]
+    z_x = state[ST_Z_X : ST_Z_X + 3]
+    w_int = state[ST_W_INT : ST_W_INT + 3]
+    s_x = dq - w_int  # eq. (31)
+    u = _mv(mass_matrix(q, body), w - lambda1 * _sig(s_x, 0.5) - lambda2 * z_x)  # eq. (32)
+    _clip_into(out, u, cfg[CFG_LIMIT])
+    z_x += h * np.sign(s_x)
+    out[OUT_S_X : OUT_S_X + 3] = s_x
+    out[OUT_W_INT : OUT_W_INT + 3] = w_int
+    w_int += h * w
+    return out
+
+
+@njit(cache=True)
+def stc_hosmo_step(t, q, ins, cfg, body, state):
+    """Cascade STC with the HOSM observer of joint rates (Theorem 2), one step from the
+    encoders alone: the observer of eq. (44) gives x2 for dq in eqs. (29)-(32), with
+    the observer's correction term in the inner loop (eqs. 45-46)."""
+    out = np.full(OUT_SIZE, np.nan)
+    g = cfg[CFG_GAINS : CFG_GAINS + 8]
+    lambda1, lambda2, k1, k2, k3 = g[0], g[1], g[5], g[6], g[7]
+    h = cfg[CFG_H]
+    x1 = state[ST_X1 : ST_X1 + 3]
+    x2 = state[ST_X2 : ST_X2 + 3]
+    x3 = state[ST_X3 : ST_X3 + 3]
+    first = state[ST_STARTED] == 0.0
+    if math.isnan(x1[0]):
+        x1[:] = q  # the observer starts at (q, 0, x3_0) unless given its q0
+    e1 = q - x1
+    w, R0, a0, w0 = _stc_outer(t, q, x2, ins, cfg, state, out)
+    state[ST_STARTED] = 1.0
+    M = mass_matrix(q, body)
+    if first:
+        # x3 estimates the drift ddq - M^-1 u. Starting it at the nominal model's
+        # -M^-1 tau_d (gravity and base acceleration for the INS-measured base, at
+        # rest) saves the observer learning gravity, a sag of several seconds. The
+        # parametric error cancels here: M and tau_d scale with the same masses.
+        x3[:] = -_solve3(M, disturbance_torque(q, x2, body, R0, a0, w0, np.zeros(3)))
+    z_x = state[ST_Z_X : ST_Z_X + 3]
+    w_int = state[ST_W_INT : ST_W_INT + 3]
+    s_x = x2 - w_int
+    k2_term = k2 * _sig(e1, 1.0 / 3.0)
+    u = _mv(M, w - k2_term - lambda1 * _sig(s_x, 0.5) - lambda2 * z_x)
+    _clip_into(out, u, cfg[CFG_LIMIT])
+    z_x += h * np.sign(s_x)
+    out[OUT_S_X : OUT_S_X + 3] = s_x
+    out[OUT_W_INT : OUT_W_INT + 3] = w_int
+    out[OUT_DQ_HAT : OUT_DQ_HAT + 3] = x2
+    w_int += h * w
+    # Eq. (44) with the torque that acts during this step.
+    pending = state[ST_PENDING : ST_PENDING + 3]
+    if cfg[CFG_DELAY] > 0:
+        u_applied = pending.copy()
+        pending[:] = out[OUT_TAU : OUT_TAU + 3]
+    else:
+        u_applied = out[OUT_TAU : OUT_TAU + 3].copy()
+    dx2 = k2_term + x3 + _solve3(M, u_applied)
+    x1 += h * (k1 * _sig(e1, 2.0 / 3.0) + x2)
+    x2 += h * dx2
+    x3 += h * k3 * np.sign(e1)
+    return out
+
+
+@njit(cache=True)
+def ppi_step(t, q, dq, ins, cfg, body, state):
+    """P-PI: a proportional orientation loop under a PI camera-rate loop, gain-scheduled
+    by the nominal M_qq; the integral stops while the torque saturates (anti-windup)."""
+    out = np.full(OUT_SIZE, np.nan)
+    g = cfg[CFG_GAINS : CFG_GAINS + 8]
+    kp, kv, ki = g[0], g[1], g[2]
+    e, e_w, _, J_hat, _, _, _ = _tracking(t, q, dq, ins, cfg, state)
+    state[ST_STARTED] = 1.0
+    integral = state[ST_INTEGRAL : ST_INTEGRAL + 3]
+    rate_error = e_w + kp * 2 * e[1:]
+    joint_rate_error = _solve3(J_hat, rate_error)
+    u = _mv(mass_matrix(q, body), kv * joint_rate_error + ki * integral)
+    if _clip_into(out, u, cfg[CFG_LIMIT]):
+        integral += cfg[CFG_H] * joint_rate_error
+    out[OUT_E : OUT_E + 4] = e
+    return out
+
+
+@njit(cache=True)
+def ctpid_step(t, q, dq, ins, cfg, body, state):
+    """Computed torque + PID on the camera orientation error, compensating the nominal
+    tau_d (eq. 20) for the INS-measured base motion."""
+    out = np.full(OUT_SIZE, np.nan)
+    g = cfg[CFG_GAINS : CFG_GAINS + 8]
+    kd, kp, ki = g[0], g[1], g[2]
+    e, e_w, dw_ff, J_hat, R0, a0, w0 = _tracking(t, q, dq, ins, cfg, state)
+    state[ST_STARTED] = 1.0
+    integral = state[ST_INTEGRAL : ST_INTEGRAL + 3]
+    rot_error = 2 * e[1:]
+    accel = dw_ff + kd * e_w + kp * rot_error + ki * integral
+    ddq = _solve3(J_hat, accel)
+    tau_d = disturbance_torque(q, dq, body, R0, a0, w0, np.zeros(3))
+    u = _mv(mass_matrix(q, body), ddq) + tau_d
+    if _clip_into(out, u, cfg[CFG_LIMIT]):
+        integral += cfg[CFG_H] * rot_error
+    out[OUT_E : OUT_E + 4] = e
+    return out
+
+
+@njit(cache=True)
+def joint_hold(q, dq, hold, body, h, limit, pole):
+    """The supervisor's hold: a triple pole at -pole rad/s on each joint, scaled by the
+    nominal M_qq; hold = (q held, int (q held - q) dt), the integral updated here."""
+    tau = np.empty(3)
+    accel = np.empty(3)
+    for i in range(3):
+        err = hold[i] - q[i]
+        hold[3 + i] += h * err
+        accel[i] = 3 * pole * pole * err + pole**3 * hold[3 + i] - 3 * pole * dq[i]
+    _clip_into(tau, _mv(mass_matrix(q, body), accel), limit)
+    return tau
+
+
+# ---------------------------------------------------------------- warm-up
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel the controller uses, with the
+    argument types of the services and the embedded run, so the first control
+    step does not pay for it."""
+    from services.controller.config import ControllerConfig
+    from services.controller.controllers import make_controller
+    from services.controller.supervisor import ControlSupervisor
+    from services.sensors.ins import InsSample
+
+    ins = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), *np.zeros((4, 3)))
+    q = np.array([0.1, 0.2, 0.3])
+    for kind in ("stc", "stc-hosmo", "ppi", "ctpid"):
+        config = ControllerConfig(kind=kind)
+        sup = ControlSupervisor(lambda config=config: make_controller(config), kind == "stc-hosmo")
+        sup.step(0.0, True, q, np.zeros(3), ins, True)
+        sup.step(0.001, False, q, np.zeros(3), ins, True)  # the joint hold
+    from isp_hil.truth import warm_up as warm_up_truth
+
+    warm_up_truth()
