@@ -95,16 +95,6 @@ def _mm(A, B):
 
 
 @njit(cache=True)
-def _mtm(A, B):
-    """A^T B."""
-    out = np.empty((3, 3))
-    for r in range(3):
-        for c in range(3):
-            out[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
-    return out
-
-
-@njit(cache=True)
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
@@ -152,24 +142,67 @@ def _clip_into(out, u, limit):
 
 
 @njit(cache=True)
+def _rotate_into(out, R, v, base):
+    """out = base + R v."""
+    for r in range(3):
+        out[r] = base[r] + (R[r, 0] * v[0] + R[r, 1] * v[1] + R[r, 2] * v[2])
+
+
+@njit(cache=True)
+def _cross_column(out, col, a0, a1, a2, b):
+    """out[:, col] = a x b."""
+    out[0, col] = a1 * b[2] - a2 * b[1]
+    out[1, col] = a2 * b[0] - a0 * b[2]
+    out[2, col] = a0 * b[1] - a1 * b[0]
+
+
+@njit(cache=True)
 def camera_kinematics(q):
     """(R_0c, p_0c, Jv): the camera pose in the base frame and the Jacobian of its
     position, d p_0c / dt = Jv dq. The joints move the camera by several cm/s when
-    panning, which matters for the line of sight's rate (~1e-3 rad/s at 100 m)."""
-    R1 = quat.rot_z(q[0])
-    R2 = _mm(R1, quat.rot_y(q[1]))
-    R3 = _mm(R2, quat.rot_x(q[2]))
-    o2 = P01 + _mv(R1, P12)
-    o3 = o2 + _mv(R2, P23)
-    p_c = o3 + _mv(R3, P3C)
+    panning, which matters for the line of sight's rate (~1e-3 rad/s at 100 m).
+    R_0c = Rz(q1) Ry(q2) Rx(q3), written out."""
+    c1, s1 = math.cos(q[0]), math.sin(q[0])
+    c2, s2 = math.cos(q[1]), math.sin(q[1])
+    c3, s3 = math.cos(q[2]), math.sin(q[2])
+    R1 = np.zeros((3, 3))
+    R1[0, 0], R1[0, 1], R1[1, 0], R1[1, 1], R1[2, 2] = c1, -s1, s1, c1, 1.0
+    R2 = np.empty((3, 3))  # R1 Ry(q2)
+    R2[0, 0], R2[0, 1], R2[0, 2] = c1 * c2, -s1, c1 * s2
+    R2[1, 0], R2[1, 1], R2[1, 2] = s1 * c2, c1, s1 * s2
+    R2[2, 0], R2[2, 1], R2[2, 2] = -s2, 0.0, c2
+    R3 = np.empty((3, 3))  # R2 Rx(q3)
+    for r in range(3):
+        R3[r, 0] = R2[r, 0]
+        R3[r, 1] = R2[r, 1] * c3 + R2[r, 2] * s3
+        R3[r, 2] = R2[r, 2] * c3 - R2[r, 1] * s3
+    o2 = np.empty(3)
+    o3 = np.empty(3)
+    p_c = np.empty(3)
+    _rotate_into(o2, R1, P12, P01)
+    _rotate_into(o3, R2, P23, o2)
+    _rotate_into(p_c, R3, P3C, o3)
     Jv = np.empty((3, 3))
-    z1 = np.array([R1[0, 2], R1[1, 2], R1[2, 2]])
-    y2 = np.array([R2[0, 1], R2[1, 1], R2[2, 1]])
-    x3 = np.array([R3[0, 0], R3[1, 0], R3[2, 0]])
-    Jv[:, 0] = quat.cross(z1, p_c - P01)
-    Jv[:, 1] = quat.cross(y2, p_c - o2)
-    Jv[:, 2] = quat.cross(x3, p_c - o3)
+    _cross_column(Jv, 0, R1[0, 2], R1[1, 2], R1[2, 2], p_c - P01)
+    _cross_column(Jv, 1, R2[0, 1], R2[1, 1], R2[2, 1], p_c - o2)
+    _cross_column(Jv, 2, R3[0, 0], R3[1, 0], R3[2, 0], p_c - o3)
     return R3, p_c, Jv
+
+
+@njit(cache=True)
+def _jacobian_into(J, c2, s2, c3, s3, axes):
+    """J_0c^c for the joint axes ``axes`` (columns): column 1 is R23^T a1, column 2
+    R3^T a2, column 3 a3, with R3 = Rx(q3) and R23 = Ry(q2) Rx(q3)."""
+    ax, ay, az = axes[0, 0], axes[1, 0], axes[2, 0]
+    J[0, 0] = c2 * ax - s2 * az
+    J[1, 0] = s2 * s3 * ax + c3 * ay + c2 * s3 * az
+    J[2, 0] = s2 * c3 * ax - s3 * ay + c2 * c3 * az
+    ax, ay, az = axes[0, 1], axes[1, 1], axes[2, 1]
+    J[0, 1] = ax
+    J[1, 1] = c3 * ay + s3 * az
+    J[2, 1] = c3 * az - s3 * ay
+    for r in range(3):
+        J[r, 2] = axes[r, 2]
 
 
 @njit(cache=True)
@@ -177,12 +210,8 @@ def camera_jacobian(q, axes):
     """J_0c^c: joint rates to the camera's angular velocity relative to the base, in
     the camera frame, for joint axes ``axes`` (columns; z, y, x when ideal). The
     joint rotations stay ideal: the misalignment acts only in this Jacobian."""
-    R3 = quat.rot_x(q[2])
-    R23 = _mm(quat.rot_y(q[1]), R3)
     J = np.empty((3, 3))
-    J[:, 0] = _mtv(R23, np.ascontiguousarray(axes[:, 0]))
-    J[:, 1] = _mtv(R3, np.ascontiguousarray(axes[:, 1]))
-    J[:, 2] = axes[:, 2]
+    _jacobian_into(J, math.cos(q[1]), math.sin(q[1]), math.cos(q[2]), math.sin(q[2]), axes)
     return J
 
 
@@ -195,13 +224,18 @@ def camera_state(q, dq, axes, R0, p0, v0, a0, w0):
     base, p0, v0, a0 in the world, w0 in the base frame): (R_c, w_c in the camera
     frame, p_c, v_c, a_c, J with ``axes``)."""
     R_0c, p_0c, Jv = camera_kinematics(q)
-    w_c = _mv(camera_jacobian(q, IDEAL_AXES), dq) + _mtv(R_0c, w0)
+    c2, s2, c3, s3 = math.cos(q[1]), math.sin(q[1]), math.cos(q[2]), math.sin(q[2])
+    J = np.empty((3, 3))
+    _jacobian_into(J, c2, s2, c3, s3, IDEAL_AXES)
+    w_c = _mv(J, dq) + _mtv(R_0c, w0)
     R_c = _mm(R0, R_0c)
     v_c = v0 + _mv(R0, quat.cross(w0, p_0c) + _mv(Jv, dq))
-    p_c = p0 + _mv(R0, p_0c)
+    p_c = np.empty(3)
+    _rotate_into(p_c, R0, p_0c, p0)
+    _jacobian_into(J, c2, s2, c3, s3, axes)
     # The joints' share of the camera acceleration (~1e-2 m/s^2) only perturbs the
     # feed-forward dw_cd, which the super-twisting integral absorbs.
-    return R_c, w_c, p_c, v_c, a0.copy(), camera_jacobian(q, axes)
+    return R_c, w_c, p_c, v_c, a0, J
 
 
 # ---------------------------------------------------------------- reference, eqs. (23)-(25), (56)
@@ -221,45 +255,66 @@ def target_state(t, target):
 
 
 @njit(cache=True)
-def _unit_derivatives(u, du, ddu):
-    """n = u/|u| and its first two time derivatives."""
+def _unit_into(col, u, du, ddu, R, dR, ddR):
+    """Column ``col`` of R, dR, ddR: n = u/|u| and its first two time derivatives."""
     r = math.sqrt(_dot(u, u))
-    n = u / r
-    dr = _dot(n, du)
-    dn = (du - n * dr) / r
-    ddr = _dot(dn, du) + _dot(n, ddu)
-    ddn = (ddu - 2 * dn * dr - n * ddr) / r
-    return n, dn, ddn
+    for i in range(3):
+        R[i, col] = u[i] / r
+    dr = R[0, col] * du[0] + R[1, col] * du[1] + R[2, col] * du[2]
+    for i in range(3):
+        dR[i, col] = (du[i] - R[i, col] * dr) / r
+    ddr = (dR[0, col] * du[0] + dR[1, col] * du[1] + dR[2, col] * du[2]) + (
+        R[0, col] * ddu[0] + R[1, col] * ddu[1] + R[2, col] * ddu[2]
+    )
+    for i in range(3):
+        ddR[i, col] = (ddu[i] - 2 * dR[i, col] * dr - R[i, col] * ddr) / r
 
 
 @njit(cache=True)
-def _up_cross(v):
-    """z x v, z = (0, 0, 1) up."""
-    return np.array([-v[1], v[0], 0.0])
+def _col_cross(A, i, B, j, k):
+    """Component k of A[:, i] x B[:, j]."""
+    k1, k2 = (k + 1) % 3, (k + 2) % 3
+    return A[k1, i] * B[k2, j] - A[k2, i] * B[k1, j]
 
 
 @njit(cache=True)
-def _columns(a, b, c):
-    M = np.empty((3, 3))
-    M[:, 0], M[:, 1], M[:, 2] = a, b, c
-    return M
+def _col_dot(A, i, B, j):
+    """A[:, i] . B[:, j], the (i, j) element of A^T B."""
+    return A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
 
 
 @njit(cache=True)
 def desired_orientation(p_ct, dp_ct, ddp_ct):
     """Eqs. (23)-(25) for the line of sight p_ct = p_t - p_c and its derivatives:
     (r_cd world <- desired camera, w_cd and dw_cd in the desired frame, R(r_cd)).
-    Camera x on the line of sight (pointing), camera y horizontal (zero roll)."""
-    x, dx, ddx = _unit_derivatives(p_ct, dp_ct, ddp_ct)
-    y, dy, ddy = _unit_derivatives(_up_cross(p_ct), _up_cross(dp_ct), _up_cross(ddp_ct))
-    z = quat.cross(x, y)
-    dz = quat.cross(dx, y) + quat.cross(x, dy)
-    ddz = quat.cross(ddx, y) + 2 * quat.cross(dx, dy) + quat.cross(x, ddy)
-    R = _columns(x, y, z)
-    dR = _columns(dx, dy, dz)
-    ddR = _columns(ddx, ddy, ddz)
-    w = quat.vee(_mtm(R, dR))
-    dw = quat.vee(_mtm(dR, dR) + _mtm(R, ddR))
+    Camera x on the line of sight (pointing), camera y = z_up x p_ct horizontal
+    (zero roll), camera z = x x y; w_cd = vee(R^T dR), dw_cd = vee(dR^T dR + R^T ddR)."""
+    R = np.empty((3, 3))
+    dR = np.empty((3, 3))
+    ddR = np.empty((3, 3))
+    _unit_into(0, p_ct, dp_ct, ddp_ct, R, dR, ddR)
+    up = np.empty((3, 3))  # rows: z_up x p_ct and its derivatives
+    up[0, 0], up[0, 1], up[0, 2] = -p_ct[1], p_ct[0], 0.0
+    up[1, 0], up[1, 1], up[1, 2] = -dp_ct[1], dp_ct[0], 0.0
+    up[2, 0], up[2, 1], up[2, 2] = -ddp_ct[1], ddp_ct[0], 0.0
+    _unit_into(1, up[0], up[1], up[2], R, dR, ddR)
+    for k in range(3):
+        R[k, 2] = _col_cross(R, 0, R, 1, k)
+        dR[k, 2] = _col_cross(dR, 0, R, 1, k) + _col_cross(R, 0, dR, 1, k)
+        ddR[k, 2] = (
+            _col_cross(ddR, 0, R, 1, k)
+            + 2 * _col_cross(dR, 0, dR, 1, k)
+            + _col_cross(R, 0, ddR, 1, k)
+        )
+    w = np.empty(3)
+    dw = np.empty(3)
+    for k in range(3):
+        i, j = (k + 2) % 3, (k + 1) % 3  # vee: element k is 1/2 (A[i, j] - A[j, i])
+        w[k] = 0.5 * (_col_dot(R, i, dR, j) - _col_dot(R, j, dR, i))
+        dw[k] = 0.5 * (
+            (_col_dot(dR, i, dR, j) + _col_dot(R, i, ddR, j))
+            - (_col_dot(dR, j, dR, i) + _col_dot(R, j, ddR, i))
+        )
     return quat.from_matrix(R), w, dw, R
 
 
@@ -295,52 +350,91 @@ def psi(e, e_w):
 
 
 @njit(cache=True)
+def _parent_rotation(Rs, i, r, c):
+    """Element (r, c) of the rotation of body i's parent (the base: identity)."""
+    if i == 0:
+        return 1.0 if r == c else 0.0
+    return Rs[i - 1, r, c]
+
+
+@njit(cache=True)
 def _chain(q, body):
     """Per body i: rotation R_i (base <- body i), joint origin o_i, joint axis z_i and
-    centre of mass c_i, in the base frame."""
+    centre of mass c_i, in the base frame. Scalar code: the step's hot path."""
     Rs = np.empty((3, 3, 3))
     os = np.empty((3, 3))
     zs = np.empty((3, 3))
     cs = np.empty((3, 3))
-    R = np.eye(3)
-    o = np.zeros(3)
+    Rj = np.empty((3, 3))  # the parent's rotation times the joint placement's
     for i in range(3):
         b = body[i]
-        o = o + _mv(R, b[BODY_P : BODY_P + 3])
-        R = _mm(R, b[BODY_R : BODY_R + 9].reshape(3, 3))
-        axis = b[BODY_AXIS : BODY_AXIS + 3]
-        z = _mv(R, axis)
-        R = _mm(R, _axis_rotation(axis, q[i]))
-        Rs[i], os[i], zs[i] = R, o, z
-        cs[i] = o + _mv(R, b[BODY_C : BODY_C + 3])
+        for r in range(3):
+            o = 0.0 if i == 0 else os[i - 1, r]
+            for k in range(3):
+                o += _parent_rotation(Rs, i, r, k) * b[BODY_P + k]
+            os[i, r] = o
+            for c in range(3):
+                x = 0.0
+                for k in range(3):
+                    x += _parent_rotation(Rs, i, r, k) * b[BODY_R + 3 * k + c]
+                Rj[r, c] = x
+        ax, ay, az = b[BODY_AXIS], b[BODY_AXIS + 1], b[BODY_AXIS + 2]
+        cq, sq = math.cos(q[i]), math.sin(q[i])
+        v = 1.0 - cq
+        # Rodrigues: rotation by q_i about the unit axis a, c I + s S(a) + (1 - c) a a^T.
+        r00, r01, r02 = cq + v * ax * ax, v * ax * ay - sq * az, v * ax * az + sq * ay
+        r10, r11, r12 = v * ay * ax + sq * az, cq + v * ay * ay, v * ay * az - sq * ax
+        r20, r21, r22 = v * az * ax - sq * ay, v * az * ay + sq * ax, cq + v * az * az
+        for r in range(3):
+            a0, a1, a2 = Rj[r, 0], Rj[r, 1], Rj[r, 2]
+            zs[i, r] = a0 * ax + a1 * ay + a2 * az
+            Rs[i, r, 0] = a0 * r00 + a1 * r10 + a2 * r20
+            Rs[i, r, 1] = a0 * r01 + a1 * r11 + a2 * r21
+            Rs[i, r, 2] = a0 * r02 + a1 * r12 + a2 * r22
+        for r in range(3):
+            cs[i, r] = os[i, r] + (
+                Rs[i, r, 0] * b[BODY_C] + Rs[i, r, 1] * b[BODY_C + 1] + Rs[i, r, 2] * b[BODY_C + 2]
+            )
     return Rs, os, zs, cs
 
 
 @njit(cache=True)
-def _axis_rotation(axis, angle):
-    """Rodrigues' rotation about a unit axis."""
-    c, s = math.cos(angle), math.sin(angle)
-    K = quat.skew(axis)
-    return np.eye(3) + s * K + (1 - c) * _mm(K, K)
+def _world_inertia(Rs, body, k, out):
+    """out = R_k I_k R_k^T, body k's inertia about its centre of mass, base axes."""
+    for r in range(3):
+        for c in range(3):
+            x = 0.0
+            for a in range(3):
+                for d in range(3):
+                    x += Rs[k, r, a] * body[k, BODY_I + 3 * a + d] * Rs[k, c, d]
+            out[r, c] = x
 
 
 @njit(cache=True)
 def mass_matrix(q, body):
-    """M_qq(q) of the fixed 3-joint chain: sum over bodies of
-    m Jv^T Jv + Jw^T (R I R^T) Jw, the composite-rigid-body result of Pinocchio's crba."""
+    """M_qq(q) of the fixed 3-joint chain: sum over bodies k of
+    m_k Jv_k^T Jv_k + Jw_k^T (R_k I_k R_k^T) Jw_k, Jv_k[:, i] = z_i x (c_k - o_i) and
+    Jw_k[:, i] = z_i for i <= k: what Pinocchio's crba computes."""
     Rs, os, zs, cs = _chain(q, body)
     M = np.zeros((3, 3))
+    jv = np.empty((3, 3))  # row i: z_i x (c_k - o_i)
+    Iz = np.empty((3, 3))  # row i: I_w z_i
+    I_w = np.empty((3, 3))
     for k in range(3):
         m = body[k, BODY_M]
-        I_w = _mm(_mm(Rs[k], body[k, BODY_I : BODY_I + 9].reshape(3, 3)), Rs[k].T)
-        Jv = np.zeros((3, 3))
-        Jw = np.zeros((3, 3))
+        _world_inertia(Rs, body, k, I_w)
         for i in range(k + 1):
-            Jv[:, i] = quat.cross(zs[i], cs[k] - os[i])
-            Jw[:, i] = zs[i]
+            dx, dy, dz = cs[k, 0] - os[i, 0], cs[k, 1] - os[i, 1], cs[k, 2] - os[i, 2]
+            zx, zy, zz = zs[i, 0], zs[i, 1], zs[i, 2]
+            jv[i, 0] = zy * dz - zz * dy
+            jv[i, 1] = zz * dx - zx * dz
+            jv[i, 2] = zx * dy - zy * dx
+            for r in range(3):
+                Iz[i, r] = I_w[r, 0] * zx + I_w[r, 1] * zy + I_w[r, 2] * zz
         for r in range(k + 1):
             for c in range(k + 1):
-                M[r, c] += m * _dot(Jv[:, r], Jv[:, c]) + _dot(Jw[:, r], _mv(I_w, Jw[:, c]))
+                M[r, c] += m * (jv[r, 0] * jv[c, 0] + jv[r, 1] * jv[c, 1] + jv[r, 2] * jv[c, 2])
+                M[r, c] += zs[r, 0] * Iz[c, 0] + zs[r, 1] * Iz[c, 1] + zs[r, 2] * Iz[c, 2]
     return M
 
 
@@ -358,6 +452,7 @@ def disturbance_torque(q, dq, body, R0, a0, w0, dw0):
     o_prev = np.zeros(3)
     forces = np.empty((3, 3))
     moments = np.empty((3, 3))  # about each body's centre of mass
+    I_w = np.empty((3, 3))
     for i in range(3):
         r = os[i] - o_prev
         a_o = a_o + quat.cross(dw, r) + quat.cross(w, quat.cross(w, r))
@@ -366,7 +461,7 @@ def disturbance_torque(q, dq, body, R0, a0, w0, dw0):
         w = w + wz
         rc = cs[i] - os[i]
         a_c = a_o + quat.cross(dw, rc) + quat.cross(w, quat.cross(w, rc))
-        I_w = _mm(_mm(Rs[i], body[i, BODY_I : BODY_I + 9].reshape(3, 3)), Rs[i].T)
+        _world_inertia(Rs, body, i, I_w)
         forces[i] = body[i, BODY_M] * a_c
         moments[i] = _mv(I_w, dw) + quat.cross(w, _mv(I_w, w))
         o_prev = os[i]
