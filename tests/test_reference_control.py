@@ -98,6 +98,8 @@ def test_hosmo_converges_within_one_and_a_half_seconds():
     r = short("stc-hosmo")
     assert r.metrics["hosmo_conv_time_s"] is not None
     assert r.metrics["hosmo_conv_time_s"] <= 1.5
+    # x3 starts at the nominal gravity term: no start-up sag (it was 5 s with x3 = 0).
+    assert r.metrics["sosm_time_s"] is not None and r.metrics["sosm_time_s"] <= 2.0
 
 
 @pytest.mark.parametrize("kind", ["ppi", "ctpid"])

@@ -15,6 +15,9 @@ corrected in the shared paper notes.
 from __future__ import annotations
 
 import math
+import threading
+import time
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
@@ -439,41 +442,79 @@ def mass_matrix(q, body):
 
 
 @njit(cache=True)
+def _cross_t(a, b):
+    """a x b on 3-tuples (no allocation)."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+@njit(cache=True)
+def _add_t(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+@njit(cache=True)
+def _row_t(A, i):
+    return (A[i, 0], A[i, 1], A[i, 2])
+
+
+@njit(cache=True)
+def _mv_t(A, x):
+    """A x for 3 x 3 A and a 3-tuple x."""
+    return (
+        A[0, 0] * x[0] + A[0, 1] * x[1] + A[0, 2] * x[2],
+        A[1, 0] * x[0] + A[1, 1] * x[1] + A[1, 2] * x[2],
+        A[2, 0] * x[0] + A[2, 1] * x[1] + A[2, 2] * x[2],
+    )
+
+
+@njit(cache=True)
 def disturbance_torque(q, dq, body, R0, a0, w0, dw0):
     """tau_d of eq. (20): the joint torques with ddq = 0 on the moving base (R0 world
     <- base, a0 the classical acceleration of the base origin in the world, w0 and dw0
     in the base frame), gravity included. Newton-Euler in the base frame, where the
     base's acceleration and gravity act as an acceleration a0 - g of the origin."""
     Rs, os, zs, cs = _chain(q, body)
-    g = np.array([0.0, 0.0, GRAVITY_Z])
-    a_o = _mtv(R0, a0 - g)  # base origin, base frame
-    w = w0.copy()
-    dw = dw0.copy()
-    o_prev = np.zeros(3)
+    a_g = (a0[0], a0[1], a0[2] - GRAVITY_Z)
+    a_o = (  # base origin, base frame: R0^T (a0 - g)
+        R0[0, 0] * a_g[0] + R0[1, 0] * a_g[1] + R0[2, 0] * a_g[2],
+        R0[0, 1] * a_g[0] + R0[1, 1] * a_g[1] + R0[2, 1] * a_g[2],
+        R0[0, 2] * a_g[0] + R0[1, 2] * a_g[1] + R0[2, 2] * a_g[2],
+    )
+    w = (w0[0], w0[1], w0[2])
+    dw = (dw0[0], dw0[1], dw0[2])
+    o_prev = (0.0, 0.0, 0.0)
     forces = np.empty((3, 3))
     moments = np.empty((3, 3))  # about each body's centre of mass
     I_w = np.empty((3, 3))
     for i in range(3):
-        r = os[i] - o_prev
-        a_o = a_o + quat.cross(dw, r) + quat.cross(w, quat.cross(w, r))
-        wz = zs[i] * dq[i]
-        dw = dw + quat.cross(w, wz)  # + z ddq, ddq = 0
-        w = w + wz
-        rc = cs[i] - os[i]
-        a_c = a_o + quat.cross(dw, rc) + quat.cross(w, quat.cross(w, rc))
+        o = _row_t(os, i)
+        r = (o[0] - o_prev[0], o[1] - o_prev[1], o[2] - o_prev[2])
+        a_o = _add_t(_add_t(a_o, _cross_t(dw, r)), _cross_t(w, _cross_t(w, r)))
+        wz = (zs[i, 0] * dq[i], zs[i, 1] * dq[i], zs[i, 2] * dq[i])
+        dw = _add_t(dw, _cross_t(w, wz))  # + z ddq, ddq = 0
+        w = _add_t(w, wz)
+        rc = (cs[i, 0] - o[0], cs[i, 1] - o[1], cs[i, 2] - o[2])
+        a_c = _add_t(_add_t(a_o, _cross_t(dw, rc)), _cross_t(w, _cross_t(w, rc)))
         _world_inertia(Rs, body, i, I_w)
-        forces[i] = body[i, BODY_M] * a_c
-        moments[i] = _mv(I_w, dw) + quat.cross(w, _mv(I_w, w))
-        o_prev = os[i]
+        n_c = _add_t(_mv_t(I_w, dw), _cross_t(w, _mv_t(I_w, w)))
+        m = body[i, BODY_M]
+        for k in range(3):
+            forces[i, k] = m * a_c[k]
+            moments[i, k] = n_c[k]
+        o_prev = o
     tau = np.empty(3)
-    f = np.zeros(3)
-    n = np.zeros(3)  # about the current joint origin
+    f = (0.0, 0.0, 0.0)
+    n = (0.0, 0.0, 0.0)  # about the current joint origin
     for i in range(2, -1, -1):
+        o = _row_t(os, i)
         if i < 2:
-            n = n + quat.cross(os[i + 1] - os[i], f)
-        n = n + moments[i] + quat.cross(cs[i] - os[i], forces[i])
-        f = f + forces[i]
-        tau[i] = _dot(zs[i], n)
+            d = (os[i + 1, 0] - o[0], os[i + 1, 1] - o[1], os[i + 1, 2] - o[2])
+            n = _add_t(n, _cross_t(d, f))
+        rc = (cs[i, 0] - o[0], cs[i, 1] - o[1], cs[i, 2] - o[2])
+        fi = _row_t(forces, i)
+        n = _add_t(_add_t(n, _row_t(moments, i)), _cross_t(rc, fi))
+        f = _add_t(f, fi)
+        tau[i] = zs[i, 0] * n[0] + zs[i, 1] * n[1] + zs[i, 2] * n[2]
     return tau
 
 
@@ -682,22 +723,35 @@ def joint_hold(q, dq, hold, body, h, limit, pole):
 # ---------------------------------------------------------------- warm-up
 
 
-def warm_up() -> None:
-    """Compile (or load from the cache) every kernel the controller uses, with the
-    argument types of the services and the embedded run, so the first control
-    step does not pay for it."""
+def warm_up(announce: Callable[[str], None] | None = None) -> float:
+    """Compile (or load from numba's cache) every kernel the controller and the truth
+    errors use, with the argument types of the services and the embedded run, so the
+    first control step does not pay for it. ``announce`` gets one line if this takes
+    more than a second (a first run on this machine compiles, ~1 CPU minute).
+    Returns the seconds it took."""
+    from isp_hil.truth import warm_up as warm_up_truth
     from services.controller.config import ControllerConfig
     from services.controller.controllers import make_controller
     from services.controller.supervisor import ControlSupervisor
     from services.sensors.ins import InsSample
 
-    ins = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), *np.zeros((4, 3)))
-    q = np.array([0.1, 0.2, 0.3])
-    for kind in ("stc", "stc-hosmo", "ppi", "ctpid"):
-        config = ControllerConfig(kind=kind)
-        sup = ControlSupervisor(lambda config=config: make_controller(config), kind == "stc-hosmo")
-        sup.step(0.0, True, q, np.zeros(3), ins, True)
-        sup.step(0.001, False, q, np.zeros(3), ins, True)  # the joint hold
-    from isp_hil.truth import warm_up as warm_up_truth
-
-    warm_up_truth()
+    t0 = time.perf_counter()
+    timer = None
+    if announce is not None:
+        message = "compiling the controller's numba kernels (first run only; then cached)"
+        timer = threading.Timer(1.0, announce, (message,))
+        timer.daemon = True
+        timer.start()
+    try:
+        ins = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), *np.zeros((4, 3)))
+        q = np.array([0.1, 0.2, 0.3])
+        for kind in ("stc", "stc-hosmo", "ppi", "ctpid"):
+            config = ControllerConfig(kind=kind)
+            sup = ControlSupervisor(lambda c=config: make_controller(c), kind == "stc-hosmo")
+            sup.step(0.0, True, q, np.zeros(3), ins, True)
+            sup.step(0.001, False, q, np.zeros(3), ins, True)  # the joint hold
+        warm_up_truth()
+    finally:
+        if timer is not None:
+            timer.cancel()
+    return time.perf_counter() - t0
