@@ -5,13 +5,13 @@ from isp_hil import quaternion as quat
 from isp_hil.scenario import Scenario
 from isp_hil.sim import run
 from services.controller.config import ControllerConfig
+from services.controller.kernels import psi
 from services.controller.reference import (
     TargetConfig,
     desired_orientation,
     reference_at,
     target_state,
 )
-from services.controller.kernels import psi
 
 P_C = np.array([0.6, -0.2, 10.4])
 

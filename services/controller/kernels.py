@@ -15,12 +15,12 @@ corrected in the shared paper notes.
 from __future__ import annotations
 
 import math
-import threading
 import time
 from collections.abc import Callable
 
 import numpy as np
 from numba import njit
+from numba.core import event as numba_event
 
 from isp_hil import quaternion as quat
 
@@ -723,11 +723,27 @@ def joint_hold(q, dq, hold, body, h, limit, pole):
 # ---------------------------------------------------------------- warm-up
 
 
+class _FirstCompile(numba_event.Listener):
+    """Calls ``announce`` once, when numba starts compiling (a cache miss)."""
+
+    def __init__(self, announce: Callable[[str], None]):
+        self.announce = announce
+        self.announced = False
+
+    def on_start(self, event) -> None:
+        if not self.announced:
+            self.announced = True
+            self.announce("compiling the controller's numba kernels (first run only; then cached)")
+
+    def on_end(self, event) -> None:
+        pass
+
+
 def warm_up(announce: Callable[[str], None] | None = None) -> float:
     """Compile (or load from numba's cache) every kernel the controller and the truth
     errors use, with the argument types of the services and the embedded run, so the
-    first control step does not pay for it. ``announce`` gets one line if this takes
-    more than a second (a first run on this machine compiles, ~1 CPU minute).
+    first control step does not pay for it. ``announce`` gets one line when a kernel
+    is not in the cache and compiles (a first run on this machine: ~1-2 CPU minutes).
     Returns the seconds it took."""
     from isp_hil.truth import warm_up as warm_up_truth
     from services.controller.config import ControllerConfig
@@ -736,13 +752,8 @@ def warm_up(announce: Callable[[str], None] | None = None) -> float:
     from services.sensors.ins import InsSample
 
     t0 = time.perf_counter()
-    timer = None
-    if announce is not None:
-        message = "compiling the controller's numba kernels (first run only; then cached)"
-        timer = threading.Timer(1.0, announce, (message,))
-        timer.daemon = True
-        timer.start()
-    try:
+    listener = _FirstCompile(announce or (lambda message: None))
+    with numba_event.install_listener("numba:compile", listener):
         ins = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), *np.zeros((4, 3)))
         q = np.array([0.1, 0.2, 0.3])
         for kind in ("stc", "stc-hosmo", "ppi", "ctpid"):
@@ -751,7 +762,4 @@ def warm_up(announce: Callable[[str], None] | None = None) -> float:
             sup.step(0.0, True, q, np.zeros(3), ins, True)
             sup.step(0.001, False, q, np.zeros(3), ins, True)  # the joint hold
         warm_up_truth()
-    finally:
-        if timer is not None:
-            timer.cancel()
     return time.perf_counter() - t0
