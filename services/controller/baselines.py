@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from services.controller import kernels as K
-from services.controller.stc import ControllerBase, ControlOutput
+from services.controller.stc import TAU, ControllerBase, ControlOutput, E
 from services.sensors.ins import InsSample
 
 
@@ -27,7 +27,7 @@ class PpiController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ppi_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[0:3], e=v[12:16])
+        return ControlOutput(v[TAU], e=v[E])
 
 
 class CtpidController(ControllerBase):
@@ -37,4 +37,4 @@ class CtpidController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ctpid_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[0:3], e=v[12:16])
+        return ControlOutput(v[TAU], e=v[E])

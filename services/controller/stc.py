@@ -16,6 +16,14 @@ from services.controller.config import ControllerConfig
 from services.controller.nominal import NominalModel
 from services.sensors.ins import InsSample
 
+# Fields of a kernel's output vector.
+TAU = slice(K.OUT_TAU, K.OUT_TAU + 3)
+S_X = slice(K.OUT_S_X, K.OUT_S_X + 3)
+S_Y = slice(K.OUT_S_Y, K.OUT_S_Y + 3)
+DQ_HAT = slice(K.OUT_DQ_HAT, K.OUT_DQ_HAT + 3)
+E = slice(K.OUT_E, K.OUT_E + 4)
+W_INT = slice(K.OUT_W_INT, K.OUT_W_INT + 3)
+
 
 class ControlOutput:
     """One step of a law. ``tau`` is within the torque limit; the other fields are
@@ -93,7 +101,7 @@ class StcController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.stc_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[0:3], v[3:6], v[6:9], None, v[12:16], v[16:19])
+        return ControlOutput(v[TAU], v[S_X], v[S_Y], None, v[E], v[W_INT])
 
 
 class StcHosmoController(StcController):
@@ -106,4 +114,4 @@ class StcHosmoController(StcController):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray | None, ins: InsSample) -> ControlOutput:
         v = K.stc_hosmo_step(float(t), q, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[0:3], v[3:6], v[6:9], v[9:12], v[12:16], v[16:19])
+        return ControlOutput(v[TAU], v[S_X], v[S_Y], v[DQ_HAT], v[E], v[W_INT])
