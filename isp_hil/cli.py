@@ -49,21 +49,16 @@ def format_table(results: dict[str, dict]) -> str:
 def _scenario_from_args(args):
     from isp_hil.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    c = scenario.controller
-    for attr, value in (("duration_s", args.duration), ("seed", args.seed)):
-        if value is not None:
-            setattr(scenario, attr, value)
-    for attr, value in (
-        ("kind", args.controller),
-        ("parametric_error_pct", args.param_error),
-        ("misalignment_deg", args.misalignment),
-        ("rate_hz", args.rate),
-    ):
-        if value is not None:
-            setattr(c, attr, value)
-    scenario.validate()
-    return scenario
+    top = {"duration_s": args.duration, "seed": args.seed}
+    controller = {
+        "kind": args.controller,
+        "parametric_error_pct": args.param_error,
+        "misalignment_deg": args.misalignment,
+        "rate_hz": args.rate,
+    }
+    overrides = {k: v for k, v in top.items() if v is not None}
+    overrides["controller"] = {k: v for k, v in controller.items() if v is not None}
+    return load_scenario(args.scenario, preset=args.preset, overrides=overrides)
 
 
 def cmd_sim(args) -> int:
@@ -174,6 +169,8 @@ def cmd_summary(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from isp_hil.scenario import PRESETS
+
     parser = argparse.ArgumentParser(prog="isp-hil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sim = sub.add_parser("sim", help="run a scenario embedded in one process")
@@ -194,6 +191,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--rate", type=float, metavar="HZ", help="control rate (default 1000)")
     sim.add_argument("--scenario", metavar="FILE", help="scenario TOML for everything else")
+    sim.add_argument(
+        "--preset",
+        choices=PRESETS,
+        help="paper: ideal sensors, INS at the control rate, torque applied on reception; "
+        "hardware: realistic sensors, synchronous PDOs (default: the scenario file's "
+        "preset key, else hardware)",
+    )
     sim.add_argument("--compare", action="store_true", help="run all four controllers")
     sim.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
     sim.add_argument(

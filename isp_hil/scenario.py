@@ -1,7 +1,9 @@
 """A scenario: every parameter of a run, with the paper's scenario as default.
 
 Loaded from TOML; unknown keys, wrong types and out-of-range values are
-rejected with the offending key named.
+rejected with the offending key named. A preset (``hardware``, the default, or
+``paper``) sets the sensors and the drives' PDO timing; a file's own values
+apply on top of it.
 """
 
 from __future__ import annotations
@@ -37,12 +39,26 @@ class PlantConfig:
     friction: FrictionConfig = field(default_factory=FrictionConfig)
 
 
+#: CiA 301 RPDO transmission types: 0..240 synchronous (the received data act at
+#: the next SYNC), 254 and 255 event-driven (they act on reception).
+SYNCHRONOUS_RPDO_TYPES = range(0, 241)
+EVENT_DRIVEN_RPDO_TYPES = (254, 255)
+
+
 @dataclass
 class DriveConfig:
     """The drives' torque interface (CiA 402 target torque 0x6071, per mille of
-    the rated torque 0x6076)."""
+    the rated torque 0x6076) and how they apply it (RPDO1 0x1400 sub2)."""
 
     rated_torque_nm: float = 6.1
+    #: 1: synchronous (a torque received after SYNC k is applied at SYNC k+1);
+    #: 255: applied on reception.
+    rpdo_transmission_type: int = 1
+
+    @property
+    def actuation_delay_steps(self) -> int:
+        """Control periods between a torque command and its application."""
+        return 1 if self.rpdo_transmission_type in SYNCHRONOUS_RPDO_TYPES else 0
 
 
 @dataclass
@@ -50,8 +66,48 @@ class InitialConfig:
     pointing_offset_deg: float = 5.0  # split equally over pan and tilt
 
 
+PRESETS = ("hardware", "paper")
+DEFAULT_PRESET = "hardware"
+
+
+def preset_data(name: str, rate_hz: float) -> dict:
+    """The scenario values a preset sets, as a scenario file would write them.
+
+    ``hardware``: the realistic sensors of the defaults and synchronous PDOs.
+    ``paper``: the paper's idealized conditions: encoders and INS without noise,
+    bias or quantization to speak of, the INS at the control rate ``rate_hz``,
+    torque applied on reception."""
+    if name == "hardware":
+        return {"drive": {"rpdo_transmission_type": 1}}
+    if name == "paper":
+        return {
+            "drive": {"rpdo_transmission_type": 255},
+            # 2**28 counts per revolution: 2.3e-8 rad, and int32 counts still span
+            # +/-8 revolutions of position and of velocity per second.
+            "encoder": {
+                "counts_per_rev": 2**28,
+                "noise_counts": 0.0,
+                "bias_counts": 0.0,
+                "velocity_noise_cps": 0.0,
+            },
+            "ins": {
+                "rate_hz": rate_hz,
+                "attitude_noise_deg": 0.0,
+                "gyro_noise_dps": 0.0,
+                "gyro_bias_dph": 0.0,
+                "accel_noise": 0.0,
+                "position_noise": 0.0,
+                "velocity_noise": 0.0,
+                "gyro_resolution": 0.0,
+            },
+        }
+    raise ScenarioError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
+
+
 @dataclass
 class Scenario:
+    #: The preset the values started from (informative: the values are resolved).
+    preset: str = DEFAULT_PRESET
     duration_s: float = 60.0
     seed: int = 1
     controller: ControllerConfig = field(default_factory=ControllerConfig)
@@ -63,6 +119,17 @@ class Scenario:
     initial: InitialConfig = field(default_factory=InitialConfig)
 
     def validate(self) -> None:
+        """Check every value; also sets what follows from others: the controller's
+        actuation delay is the drives' RPDO transmission type, one fact."""
+        tt = self.drive.rpdo_transmission_type
+        if tt not in SYNCHRONOUS_RPDO_TYPES and tt not in EVENT_DRIVEN_RPDO_TYPES:
+            raise ScenarioError(
+                "scenario value drive.rpdo_transmission_type must be 0..240 (synchronous) "
+                f"or 254/255 (on reception), got {tt}"
+            )
+        if self.preset not in PRESETS:
+            raise ScenarioError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        self.controller.actuation_delay_steps = self.drive.actuation_delay_steps
         checks = [
             ("duration_s", self.duration_s > 0 and self.duration_s < 1e6),
             ("drive.rated_torque_nm", self.drive.rated_torque_nm > 0),
@@ -135,24 +202,56 @@ def rng_streams(seed: int) -> dict[str, np.random.Generator]:
     return {n: np.random.default_rng(s) for n, s in zip(names, children, strict=True)}
 
 
-def scenario_from_dict(data: dict) -> Scenario:
-    scenario = _build(Scenario, data, "")
+def merge(base: dict, top: dict) -> dict:
+    """``base`` with ``top``'s values on top, table by table."""
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def scenario_from_dict(data: dict, preset: str | None = None) -> Scenario:
+    """The scenario of ``data`` (a scenario file's tables) on top of a preset: the
+    ``preset`` argument, else the file's top-level ``preset``, else hardware."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"scenario must be a table, got {type(data).__name__}")
+    controller = data.get("controller")
+    if isinstance(controller, dict) and "actuation_delay_steps" in controller:
+        raise ScenarioError(
+            "controller.actuation_delay_steps follows the drives: set "
+            "drive.rpdo_transmission_type (1: next SYNC, 255: on reception) instead"
+        )
+    name = preset if preset is not None else data.get("preset", DEFAULT_PRESET)
+    if not isinstance(name, str):
+        raise ScenarioError(f"preset must be a string, got {name!r}")
+    rate = ControllerConfig().rate_hz
+    if isinstance(controller, dict) and "rate_hz" in controller:
+        rate = _convert(float, controller["rate_hz"], "controller.rate_hz")
+    resolved = merge(preset_data(name, rate), data)
+    resolved["preset"] = name
+    scenario = _build(Scenario, resolved, "")
     scenario.validate()
     return scenario
 
 
-def load_scenario(path: str | Path | None) -> Scenario:
-    if path is None:
-        scenario = Scenario()
-        scenario.validate()
-        return scenario
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ScenarioError(f"cannot read scenario {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {path} is not valid TOML: {exc}") from exc
-    return scenario_from_dict(data)
+def load_scenario(
+    path: str | Path | None = None, preset: str | None = None, overrides: dict | None = None
+) -> Scenario:
+    """The scenario of a TOML file (None: the defaults) on top of ``preset`` (None:
+    the file's top-level ``preset`` key, else hardware), with ``overrides`` (tables
+    as in a file, e.g. from command-line options) on top of the file."""
+    data: dict = {}
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except OSError as exc:
+            raise ScenarioError(f"cannot read scenario {path}: {exc.strerror}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(f"scenario {path} is not valid TOML: {exc}") from exc
+    return scenario_from_dict(merge(data, overrides or {}), preset)
 
 
 def to_dict(scenario: Scenario) -> dict:

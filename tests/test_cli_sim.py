@@ -75,3 +75,14 @@ def test_scenario_file_and_bad_values_get_clear_errors(tmp_path):
     assert p.returncode == 2 and "not valid TOML" in p.stderr
     p = isp_hil("sim", "--scenario", str(tmp_path / "missing.toml"))
     assert p.returncode == 2 and "cannot read" in p.stderr
+
+
+def test_preset_paper_runs_and_is_saved_with_the_scenario(tmp_path):
+    p = isp_hil("sim", "--preset", "paper", "--duration", "0.2", "--quiet", "--out", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    saved = json.loads((tmp_path / "scenario.json").read_text())
+    assert saved["preset"] == "paper"
+    assert saved["drive"]["rpdo_transmission_type"] == 255
+    assert saved["ins"]["rate_hz"] == saved["controller"]["rate_hz"] == 1000.0
+    p = isp_hil("sim", "--preset", "ideal")
+    assert p.returncode == 2 and "--preset" in p.stderr

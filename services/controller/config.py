@@ -48,8 +48,9 @@ class ControllerConfig:
     misalignment_deg: float = 5.0
     torque_limit_nm: float = 12.2
     #: Control periods between a torque command and its application: 0 for drives
-    #: that actuate the RPDO on reception (transmission type 255, the default here),
-    #: 1 for drives that actuate a synchronous RPDO at the next SYNC.
+    #: that actuate the RPDO on reception (transmission type 255), 1 for drives that
+    #: actuate a synchronous RPDO at the next SYNC. In a scenario, Scenario.validate
+    #: sets it from drive.rpdo_transmission_type.
     actuation_delay_steps: int = 0
     #: Complementary filter on the INS attitude (0: use the INS attitude as it is).
     attitude_filter_tau_s: float = 1.0
