@@ -5,6 +5,7 @@ import pytest
 
 from isp_hil import quaternion as quat
 from services.controller.nominal import P01, P12, P23, camera_kinematics
+from services.plant import chain
 from services.plant.model import (
     FrictionConfig,
     IspDynamics,
@@ -225,3 +226,77 @@ def test_bad_inputs_are_rejected():
         plant.step(1e-3, np.array([np.nan, 0.0, 0.0]), base, base, base)
     with pytest.raises(ValueError, match="friction"):
         Plant(np.zeros(3), FrictionConfig(coulomb_nm=-1.0))
+
+
+def random_base(rng):
+    """A base in any attitude, moving and accelerating every way."""
+    R = quat.to_matrix(quat.normalize(rng.normal(size=4)))
+    return BaseMotion(
+        0.0,
+        R,
+        rng.normal(size=3),
+        rng.normal(size=3),
+        rng.normal(0.0, 3.0, 3),
+        rng.normal(size=3),
+        rng.normal(size=3),
+    )
+
+
+def test_kernel_dynamics_match_pinocchio_at_random_states_and_base_motions():
+    """The compiled RNEA/CRBA against Pinocchio's rnea/crba: M_qq, tau_d, ddq."""
+    rng = np.random.default_rng(11)
+    plant = Plant(np.zeros(3), FrictionConfig())
+    dyn = IspDynamics()
+    row = np.empty(chain.BASE_COLUMNS)
+    friction = plant._friction
+    for _ in range(50):
+        q, dq, tau = rng.uniform(-3, 3, 3), rng.normal(0, 2, 3), rng.normal(0, 5, 3)
+        base = random_base(rng)
+        plant.base_input(base, row)
+        M_ref, tau_d_ref = dyn.terms(q, dq, base)
+        np.testing.assert_allclose(chain.mass_matrix(plant.body, q), M_ref, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(
+            chain.bias_torque(plant.body, q, dq, row), tau_d_ref, rtol=0, atol=1e-10
+        )
+        tau_net = tau - friction_torque(dq, plant.friction)
+        np.testing.assert_allclose(
+            chain.joint_acceleration(plant.body, friction, True, q, dq, row, tau),
+            dyn.accel(q, dq, base, tau_net),
+            rtol=0,
+            atol=1e-10,
+        )
+        np.testing.assert_allclose(
+            chain.friction_torque(dq, friction), friction_torque(dq, plant.friction), atol=1e-14
+        )
+
+
+def test_plant_step_is_rk4_of_the_pinocchio_dynamics_under_zero_order_hold():
+    rng = np.random.default_rng(12)
+    c = FrictionConfig()
+    dyn = IspDynamics()
+
+    def f(q, dq, base, tau):
+        return dyn.accel(q, dq, base, tau - friction_torque(dq, c))
+
+    for _ in range(10):
+        q, dq = rng.uniform(-2, 2, 3), rng.normal(0, 1, 3)
+        b0, bm, b1 = random_base(rng), random_base(rng), random_base(rng)
+        tau_cmd = rng.normal(0, 10, 3)
+        plant = Plant(q, c)
+        plant.state.dq = dq.copy()
+        h = 1e-3
+        tau = np.clip(tau_cmd, -12.2, 12.2)
+        a1 = f(q, dq, b0, tau)
+        q2, dq2 = q + 0.5 * h * dq, dq + 0.5 * h * a1
+        a2 = f(q2, dq2, bm, tau)
+        q3, dq3 = q + 0.5 * h * dq2, dq + 0.5 * h * a2
+        a3 = f(q3, dq3, bm, tau)
+        q4, dq4 = q + h * dq3, dq + h * a3
+        a4 = f(q4, dq4, b1, tau)
+        s = plant.step(h, tau_cmd, b0, bm, b1)
+        assert s.t == h
+        np.testing.assert_allclose(s.q, q + h / 6 * (dq + 2 * dq2 + 2 * dq3 + dq4), atol=1e-12)
+        np.testing.assert_allclose(s.dq, dq + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4), atol=1e-10)
+        truth = plant.truth(b1)
+        np.testing.assert_allclose(truth.ddq, a1, atol=1e-10)
+        np.testing.assert_array_equal(truth.tau_applied, tau)

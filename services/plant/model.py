@@ -1,8 +1,10 @@
 """The ISP plant: rigid-body dynamics on a moving base, joint friction, motor saturation.
 
 Model/data split as in Pinocchio: ``IspDynamics`` holds one Pinocchio model
-and its data; ``Plant`` owns the state and integrates it with RK4 under a
-zero-order hold on torque. No transport, no clock: time and inputs are handed in.
+and its data, the dynamics engine of record; ``Plant`` owns the state and
+integrates it with RK4 under a zero-order hold on torque, one compiled kernel
+call a step (``services.plant.chain``, parameters read from the same Pinocchio
+model and tested against it). No transport, no clock: time and inputs are handed in.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from isp_hil import quaternion as quat
+from services.plant import chain
 from services.vessel.motion import BaseMotion
 
 URDF_NAME = "isp3dof.urdf"
@@ -157,45 +160,58 @@ class Plant:
         if not np.isfinite(torque_limit) or torque_limit <= 0:
             raise ValueError(f"torque limit must be > 0, got {torque_limit}")
         self.dynamics = IspDynamics()
+        self.body = chain.chain_parameters(self.dynamics.model)
+        self.gravity = self.dynamics.model.gravity.linear.copy()
         self.friction = friction
-        self.torque_limit = torque_limit
-        self.enable_friction = enable_friction
+        self._friction = np.array(
+            [
+                friction.breakaway_nm,
+                friction.coulomb_nm,
+                friction.viscous_nms,
+                friction.breakaway_velocity,
+            ]
+        )
+        self.torque_limit = float(torque_limit)
+        self.enable_friction = bool(enable_friction)
         self.state = PlantState(0.0, np.array(q0, dtype=float), np.zeros(NQ))
-        self._ddq = np.zeros(NQ)
-        self._tau = np.zeros(NQ)
+        self._x = np.zeros(4 * NQ)  # the kernel's state: q, dq, ddq, tau
+        self._base3 = np.empty((3, chain.BASE_COLUMNS))
 
     def saturate(self, tau: np.ndarray) -> np.ndarray:
         return np.clip(tau, -self.torque_limit, self.torque_limit)
 
-    def _f(self, q, dq, base, tau):
-        tau_net = tau - friction_torque(dq, self.friction) if self.enable_friction else tau
-        return self.dynamics.accel(q, dq, base, tau_net)
+    def base_input(self, base: BaseMotion, out: np.ndarray) -> None:
+        """The kernel's input row of a base motion (twist and spatial acceleration)."""
+        chain.base_input(base.R, base.v, base.a, base.w, base.dw, self.gravity, out)
 
     def step(
         self, h: float, tau: np.ndarray, base0: BaseMotion, base_mid: BaseMotion, base1: BaseMotion
     ) -> PlantState:
         """Advance by h under torque tau (saturated here), given the base motion at
         the start, middle and end of the step."""
+        for i, base in enumerate((base0, base_mid, base1)):
+            self.base_input(base, self._base3[i])
+        return self.step_inputs(h, tau, self._base3)
+
+    def step_inputs(self, h: float, tau: np.ndarray, base3: np.ndarray) -> PlantState:
+        """``step`` with the base motion as kernel input rows (3 x chain.BASE_COLUMNS)."""
         tau = np.asarray(tau, dtype=float)
-        if not np.all(np.isfinite(tau)):
-            raise ValueError(f"non-finite torque {tau}")
-        tau = self.saturate(tau)
         s = self.state
-        q, dq = s.q, s.dq
-        a1 = self._f(q, dq, base0, tau)
-        q2, dq2 = q + 0.5 * h * dq, dq + 0.5 * h * a1
-        a2 = self._f(q2, dq2, base_mid, tau)
-        q3, dq3 = q + 0.5 * h * dq2, dq + 0.5 * h * a2
-        a3 = self._f(q3, dq3, base_mid, tau)
-        q4, dq4 = q + h * dq3, dq + h * a3
-        a4 = self._f(q4, dq4, base1, tau)
-        self._ddq = a1
-        self._tau = tau
-        self.state = PlantState(
-            s.t + h,
-            q + h / 6.0 * (dq + 2 * dq2 + 2 * dq3 + dq4),
-            dq + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4),
-        )
+        x = self._x
+        x[0:3] = s.q
+        x[3:6] = s.dq
+        if not chain.rk4_step(
+            self.body,
+            self._friction,
+            self.enable_friction,
+            self.torque_limit,
+            h,
+            tau,
+            base3,
+            x,
+        ):
+            raise ValueError(f"non-finite torque {tau}")
+        self.state = PlantState(s.t + h, x[0:3].copy(), x[3:6].copy())
         return self.state
 
     def truth(self, base: BaseMotion) -> PlantTruth:
@@ -203,9 +219,8 @@ class Plant:
         R, p = self.dynamics.camera_pose(s.q, base)
         R0c = base.R.T @ R
         w_cam = camera_jacobian(s.q) @ s.dq + R0c.T @ base.w
-        return PlantTruth(
-            s.t, s.q.copy(), s.dq.copy(), self._ddq.copy(), self._tau.copy(), R, p, w_cam
-        )
+        x = self._x
+        return PlantTruth(s.t, s.q.copy(), s.dq.copy(), x[6:9].copy(), x[9:12].copy(), R, p, w_cam)
 
 
 def camera_jacobian(q: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:
