@@ -57,3 +57,62 @@ def test_ins_config_rejects_bad_values():
         InsModel(InsConfig(rate_hz=0), np.random.default_rng(0))
     with pytest.raises(ValueError, match="gyro_noise_dps"):
         InsModel(InsConfig(gyro_noise_dps=float("nan")), np.random.default_rng(0))
+
+
+def legacy_encoder_read(enc, rng, q, dq):
+    """The encoder model as it drew its noise before: one normal call per quantity."""
+    c = enc.config
+    pos = q / enc.rad_per_count + enc.bias + enc.offset_counts
+    pos = pos + rng.normal(0.0, c.noise_counts, len(q))
+    vel = dq / enc.rad_per_count + rng.normal(0.0, c.velocity_noise_cps, len(q))
+    return np.rint(pos).astype(np.int64), np.rint(vel).astype(np.int64)
+
+
+@pytest.mark.parametrize("joints", [1, 3])
+def test_encoder_draws_are_the_same_stream_as_one_normal_call_per_reading(joints):
+    """Drawn in blocks, the noise is bit for bit what per-reading draws give: the
+    drive services and the embedded run read the same counts."""
+    config = EncoderConfig(noise_counts=0.7, bias_counts=2.0, velocity_noise_cps=1.3)
+    enc = EncoderModel(config, np.random.default_rng(9), joints=joints)
+    ref_rng = np.random.default_rng(9)
+    ref_rng.uniform(-2.0, 2.0, joints)  # the bias, drawn first
+    rng = np.random.default_rng(1)
+    for k in range(2500):  # more than two blocks
+        q, dq = rng.uniform(-3, 3, joints), rng.normal(0, 1, joints)
+        if k == 1500:  # a block taken by the embedded run in between
+            block = enc.noise_block(7)
+            np.testing.assert_array_equal(block, ref_rng.standard_normal((7, 2 * joints)))
+        r = enc.read(q, dq)
+        pos, vel = legacy_encoder_read(enc, ref_rng, q, dq)
+        np.testing.assert_array_equal(r.position_counts, pos)
+        np.testing.assert_array_equal(r.velocity_cps, vel)
+
+
+def legacy_ins_sample(ins, rng, m):
+    """The INS model as it drew its noise before: one normal call per quantity."""
+    c = ins.config
+    tilt = ins.attitude_bias + rng.normal(0.0, np.deg2rad(c.attitude_noise_deg), 3)
+    q = quat.multiply(quat.from_matrix(m.R), quat.from_rotvec(tilt))
+    gyro = m.w + ins.gyro_bias + ins.extra_gyro_bias
+    gyro = gyro + rng.normal(0.0, np.deg2rad(c.gyro_noise_dps), 3)
+    gyro = np.round(gyro / c.gyro_resolution) * c.gyro_resolution
+    accel = m.R.T @ (m.a - np.array([0.0, 0.0, -9.81])) + rng.normal(0.0, c.accel_noise, 3)
+    position = m.p + rng.normal(0.0, c.position_noise, 3)
+    velocity = m.v + rng.normal(0.0, c.velocity_noise, 3)
+    return q, gyro, accel, position, velocity
+
+
+def test_ins_draws_are_the_same_stream_as_one_normal_call_per_quantity():
+    vessel = VesselModel(VesselConfig(), np.random.default_rng(0))
+    config = InsConfig(gyro_noise_dps=0.01, attitude_bias_deg=[0.1, -0.2, 0.05])
+    ins = InsModel(config, np.random.default_rng(4))
+    ref_rng = np.random.default_rng(4)
+    ref_rng.choice([-1.0, 1.0], size=3)  # the gyro bias signs, drawn first
+    for k in range(0, 3000, 5):  # 600 samples, more than two blocks
+        m = vessel.evaluate(k * 1e-3)
+        ins.extra_gyro_bias = np.array([0.0, 1e-4 * k, 0.0])
+        s = ins.sample(m)
+        ref = legacy_ins_sample(ins, ref_rng, m)
+        for got, want in zip((s.q, s.gyro, s.accel, s.position, s.velocity), ref, strict=True):
+            # the same draws; the kernel's R^T (a - g) may round differently in the last bit
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)

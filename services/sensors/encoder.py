@@ -1,7 +1,11 @@
 """Joint encoders as a drive reports them: integer counts and counts per second.
 
-Plain code. The same quantization is applied in the embedded run and by the
-drive emulators, so both agree (bus_schemas.canopen uses the same units).
+Plain code around one compiled kernel (``counts``). The same quantization is
+applied in the embedded run and by the drive emulators, so both agree
+(bus_schemas.canopen uses the same units). The noise is drawn from the
+encoder's own stream in blocks: the same numbers, in the same order, as one
+``normal`` call per reading would give (numpy's Generator fills arrays with the
+draws of successive calls), so every process reading one encoder agrees.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from bus_schemas.canopen import COUNTS_PER_REV
 
@@ -31,6 +36,32 @@ class EncoderConfig:
                 raise ValueError(f"encoder.{name} must be a finite value >= 0, got {value}")
 
 
+#: Readings' worth of noise drawn at a time.
+NOISE_BLOCK = 1024
+
+
+@njit(cache=True)
+def counts(
+    angle, rate, rad_per_count, bias, offset, noise_counts, velocity_noise_cps, z_pos, z_vel
+):
+    """(position counts, velocity counts/s) of one joint: resolution, constant bias,
+    injected offset and white noise (z_pos, z_vel: standard normal draws)."""
+    position = angle / rad_per_count + bias + offset
+    position = position + noise_counts * z_pos
+    velocity = rate / rad_per_count + velocity_noise_cps * z_vel
+    return int(np.rint(position)), int(np.rint(velocity))
+
+
+@njit(cache=True)
+def _read(q, dq, rad_per_count, bias, offset, noise_counts, velocity_noise_cps, z, pos, vel):
+    n = len(q)
+    for j in range(n):
+        pos[j], vel[j] = counts(
+            q[j], dq[j], rad_per_count, bias[j], offset[j], noise_counts, velocity_noise_cps,
+            z[j], z[n + j],
+        )  # fmt: skip
+
+
 @dataclass(frozen=True)
 class EncoderReading:
     position_counts: np.ndarray  # int64, one per joint
@@ -45,16 +76,39 @@ class EncoderModel:
         self.config = config
         self._rng = rng
         self.rad_per_count = 2 * np.pi / config.counts_per_rev
+        self.joints = joints
         self.bias = rng.uniform(-config.bias_counts, config.bias_counts, joints)
         self.offset_counts = np.zeros(joints)  # injected faults add here
+        # A reading's draws, one row: position noise per joint, then velocity noise.
+        self._noise = np.empty((0, 2 * joints))
+        self._next = 0
+
+    def noise_block(self, rows: int) -> np.ndarray:
+        """The standard normal draws of the next ``rows`` readings, (rows, 2 joints),
+        taken from this encoder's stream: a reading then uses the row after them."""
+        have = self._noise[self._next : self._next + rows]
+        self._next += len(have)
+        if len(have) == rows:
+            return have
+        fresh = self._rng.standard_normal((rows - len(have), 2 * self.joints))
+        return np.concatenate((have, fresh)) if len(have) else fresh
 
     def read(self, q: np.ndarray, dq: np.ndarray) -> EncoderReading:
         c = self.config
-        n = len(q)
-        pos = q / self.rad_per_count + self.bias + self.offset_counts
-        pos = pos + self._rng.normal(0.0, c.noise_counts, n)
-        vel = dq / self.rad_per_count + self._rng.normal(0.0, c.velocity_noise_cps, n)
-        return EncoderReading(np.rint(pos).astype(np.int64), np.rint(vel).astype(np.int64))
+        if len(q) != self.joints or len(dq) != self.joints:
+            raise ValueError(f"expected {self.joints} joint angles and rates")
+        if self._next == len(self._noise):
+            self._noise = self._rng.standard_normal((NOISE_BLOCK, 2 * self.joints))
+            self._next = 0
+        z = self._noise[self._next]
+        self._next += 1
+        pos = np.empty(self.joints, dtype=np.int64)
+        vel = np.empty(self.joints, dtype=np.int64)
+        _read(
+            np.asarray(q, dtype=float), np.asarray(dq, dtype=float), self.rad_per_count,
+            self.bias, self.offset_counts, c.noise_counts, c.velocity_noise_cps, z, pos, vel,
+        )  # fmt: skip
+        return EncoderReading(pos, vel)
 
     def to_joint(self, reading: EncoderReading) -> tuple[np.ndarray, np.ndarray]:
         """(q, dq) in rad and rad/s, as a controller converts the counts."""
