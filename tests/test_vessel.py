@@ -67,3 +67,13 @@ def test_bad_config_is_rejected_with_the_key():
     cfg.sea.hs_m = float("nan")
     with pytest.raises(ValueError, match="sea.hs_m"):
         VesselModel(cfg, np.random.default_rng(0))
+
+
+def test_motion_rows_kernel_matches_the_per_sample_motion():
+    model = VesselModel(VesselConfig(), np.random.default_rng(3))
+    times = np.arange(40) * 0.0137
+    for t, m in zip(times, model.evaluate_many(times), strict=True):
+        ref = model.evaluate(t)
+        assert m.t == ref.t
+        for name in ("R", "p", "v", "a", "w", "dw"):
+            np.testing.assert_allclose(getattr(m, name), getattr(ref, name), rtol=0, atol=1e-12)

@@ -234,6 +234,18 @@ def base_input(R, v, a, w, dw, gravity, out) -> None:
 
 
 @njit(cache=True)
+def base_inputs(motions, gravity, out) -> None:
+    """``base_input`` of every motion row (services.vessel.motion layout: t, R, p, v,
+    a, w, dw) into the rows of ``out``."""
+    R = np.empty((3, 3))
+    for n in range(motions.shape[0]):
+        m = motions[n]
+        for i in range(9):
+            R[i // 3, i % 3] = m[1 + i]
+        base_input(R, m[13:16], m[16:19], m[19:22], m[22:25], gravity, out[n])
+
+
+@njit(cache=True)
 def joint_rotation(body, i, angle):
     """Body i's rotation in its parent's frame: placement rotation times the
     rotation about the joint axis by ``angle`` (Rodrigues)."""

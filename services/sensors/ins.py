@@ -15,31 +15,33 @@ import numpy as np
 from numba import njit
 
 from isp_hil import quaternion as quat
-from services.vessel.motion import BaseMotion
+from services.vessel.motion import (
+    MOTION_A,
+    MOTION_P,
+    MOTION_R,
+    MOTION_V,
+    MOTION_W,
+    BaseMotion,
+    motion_row,
+)
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 #: Samples' worth of noise drawn at a time.
 NOISE_BLOCK = 256
 #: Standard normal draws per sample: attitude tilt, gyro, accel, position, velocity.
 DRAWS = 15
-#: One motion row, as ``measure`` reads it: R (world <- base, row-major), p, v, a, w, dw.
-MOTION_R, MOTION_P, MOTION_V, MOTION_A, MOTION_W, MOTION_DW = 0, 9, 12, 15, 18, 21
-MOTION_COLUMNS = 24
 #: One measurement row, as ``measure`` writes it: q (w, x, y, z), gyro, accel, position, velocity.
 OUT_Q, OUT_GYRO, OUT_ACCEL, OUT_POSITION, OUT_VELOCITY = 0, 4, 7, 10, 13
 OUT_COLUMNS = 16
 
 
-def motion_row(motion: BaseMotion) -> np.ndarray:
-    return np.concatenate((motion.R.ravel(), motion.p, motion.v, motion.a, motion.w, motion.dw))
-
-
 @njit(cache=True)
 def measure(motion, attitude_bias, gyro_bias, extra_gyro_bias, sigma, resolution, z, out) -> None:
-    """One INS output from one motion row: attitude tilted by bias and noise, gyro
-    with bias, noise and resolution, specific force, position and velocity with
-    noise. ``sigma``: 1-sigma of tilt (rad), gyro (rad/s), accel, position, velocity;
-    ``z``: the sample's DRAWS standard normal draws, in that order."""
+    """One INS output from one motion row (services.vessel.motion): attitude
+    tilted by bias and noise, gyro with bias, noise and resolution, specific force,
+    position and velocity with noise. ``sigma``: 1-sigma of tilt (rad), gyro
+    (rad/s), accel, position, velocity; ``z``: the sample's DRAWS standard normal
+    draws, in that order."""
     R = np.empty((3, 3))
     for i in range(9):
         R[i // 3, i % 3] = motion[MOTION_R + i]
@@ -144,7 +146,7 @@ class InsModel:
         return z
 
     def measure_row(self, motion: np.ndarray, out: np.ndarray) -> None:
-        """The next sample's measurement of a motion row (``MOTION_COLUMNS``) into ``out``."""
+        """The next sample's measurement of a motion row into ``out`` (OUT_COLUMNS)."""
         measure(
             motion,
             self.attitude_bias,

@@ -13,9 +13,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from isp_hil.quaternion import cross
-from services.vessel.motion import BaseMotion
+from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row
 
 G = 9.81
 
@@ -159,8 +160,15 @@ class VesselModel:
 
     def evaluate_many(self, times: np.ndarray) -> list[BaseMotion]:
         """Many times at once: the harmonic sums vectorised, for chunked publishing."""
-        d = self.dof(times).transpose(2, 0, 1).tolist()
-        return [motion_from_dof(float(t), d[i], self.mount) for i, t in enumerate(times)]
+        rows = self.motion_rows(times)
+        return [motion_from_row(row) for row in rows]
+
+    def motion_rows(self, times: np.ndarray) -> np.ndarray:
+        """The motions at many times as rows (services.vessel.motion layout)."""
+        times = np.asarray(times, dtype=float)
+        out = np.empty((len(times), MOTION_COLUMNS))
+        _motion_rows(times, np.ascontiguousarray(self.dof(times)), self.mount, out)
+        return out
 
 
 def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
@@ -176,3 +184,41 @@ def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
     v = np.array([0.0, 0.0, dz]) + R @ wr
     a = np.array([0.0, 0.0, ddz]) + R @ (cross(dw, mount) + cross(w, wr))
     return BaseMotion(t, R, p, v, a, w, dw)
+
+
+@njit(cache=True)
+def _motion_rows(times, d, mount, out) -> None:
+    """``motion_from_dof`` for every time, into motion rows (t, R, p, v, a, w, dw)."""
+    mx, my, mz = mount[0], mount[1], mount[2]
+    for n in range(len(times)):
+        phi, th, z = d[0, 0, n], d[0, 1, n], d[0, 2, n]
+        dphi, dth, dz = d[1, 0, n], d[1, 1, n], d[1, 2, n]
+        ddphi, ddth, ddz = d[2, 0, n], d[2, 1, n], d[2, 2, n]
+        cp, sp, ct, st = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+        R = (ct, st * sp, st * cp, 0.0, cp, -sp, -st, ct * sp, ct * cp)  # Ry(pitch) Rx(roll)
+        w = (dphi, cp * dth, -sp * dth)
+        dw = (ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth)
+        wr = (w[1] * mz - w[2] * my, w[2] * mx - w[0] * mz, w[0] * my - w[1] * mx)
+        dwr = (dw[1] * mz - dw[2] * my, dw[2] * mx - dw[0] * mz, dw[0] * my - dw[1] * mx)
+        wwr = (
+            w[1] * wr[2] - w[2] * wr[1],
+            w[2] * wr[0] - w[0] * wr[2],
+            w[0] * wr[1] - w[1] * wr[0],
+        )
+        row = out[n]
+        row[0] = times[n]
+        for r in range(3):
+            Rm = R[3 * r] * mx + R[3 * r + 1] * my + R[3 * r + 2] * mz
+            Rwr = R[3 * r] * wr[0] + R[3 * r + 1] * wr[1] + R[3 * r + 2] * wr[2]
+            acc = (
+                R[3 * r] * (dwr[0] + wwr[0])
+                + R[3 * r + 1] * (dwr[1] + wwr[1])
+                + R[3 * r + 2] * (dwr[2] + wwr[2])
+            )
+            row[10 + r] = Rm + (z if r == 2 else 0.0)
+            row[13 + r] = Rwr + (dz if r == 2 else 0.0)
+            row[16 + r] = acc + (ddz if r == 2 else 0.0)
+            row[19 + r] = w[r]
+            row[22 + r] = dw[r]
+        for i in range(9):
+            row[1 + i] = R[i]
