@@ -1,8 +1,14 @@
 """The embedded run: every model in one process, no bus.
 
 The same model, sensor and controller code as the services, with the drives'
-torque quantization and their one-SYNC actuation delay, so an embedded run and
-a lockstep distributed run of one scenario and seed agree.
+torque quantization and their actuation delay (one SYNC for synchronous RPDOs,
+``drive.rpdo_transmission_type``), so an embedded run and a lockstep
+distributed run of one scenario and seed agree.
+
+Without faults and without recording the buses are modelled by what they do
+to the numbers (int32 counts, per-mille torques, the INS's float32 MAVLink
+fields), in compiled kernels, and the step is a handful of calls; with either,
+every frame is encoded, offered to the fault injectors and decoded as on the wire.
 """
 
 from __future__ import annotations
@@ -14,8 +20,9 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
+from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
 from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
@@ -24,11 +31,14 @@ from services.controller.nominal import camera_in_base, camera_kinematics, joint
 from services.controller.reference import reference_at
 from services.controller.stc import tracking_error
 from services.controller.supervisor import ControlSupervisor
-from services.plant.model import Plant, camera_jacobian
+from services.plant import chain
+from services.plant.model import Plant, PlantState, camera_jacobian
+from services.sensors import encoder as encoder_model
+from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
-from services.sensors.ins import InsModel
+from services.sensors.ins import InsModel, InsSample
 from services.vessel.model import VesselModel
-from services.vessel.motion import BaseMotion
+from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
 NODES = (1, 2, 3)
@@ -51,24 +61,39 @@ def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
 
 
 class VesselFeed:
-    """The vessel motion at the step boundaries and midpoints, computed a chunk ahead."""
+    """The vessel motion at the step boundaries and midpoints, computed a chunk
+    ahead: motion rows (services.vessel.motion) and the plant's base-input rows."""
 
     def __init__(self, model: VesselModel, h: float):
         self.model = model
         self.h = h
         self._start = 0
-        self._motions: list[BaseMotion] = []
         self._per_chunk = max(1, int(round(CHUNK_S / h)))
+        self.motions = np.empty((0, MOTION_COLUMNS))
+        self.base_rows = np.empty((0, chain.BASE_COLUMNS))
+
+    def _fill(self, k: int) -> None:
+        self._start = k
+        times = (k + 0.5 * np.arange(2 * self._per_chunk + 1)) * self.h
+        self.motions = self.model.motion_rows_uniform(times)
+        self.base_rows = np.empty((len(times), chain.BASE_COLUMNS))
+        chain.base_inputs(self.motions, chain.GRAVITY, self.base_rows)
+
+    def index(self, k: int) -> int:
+        """The row of t = k h; the rows of (k + 1/2) h and (k + 1) h follow it."""
+        i = 2 * (k - self._start)
+        if i < 0 or i + 2 >= len(self.motions):
+            self._fill(k)
+            i = 0
+        return i
 
     def at(self, k: int, half: int) -> BaseMotion:
         """Motion at t = (k + half / 2) h."""
         i = 2 * (k - self._start) + half
-        if i >= len(self._motions):
-            self._start = k
-            times = (k + 0.5 * np.arange(2 * self._per_chunk + 1)) * self.h
-            self._motions = self.model.evaluate_many(times)
+        if i < 0 or i >= len(self.motions):
+            self._fill(k)
             i = half
-        return self._motions[i]
+        return motion_from_row(self.motions[i])
 
 
 class EmbeddedBuses:
@@ -262,18 +287,169 @@ class TrueErrors:
         return quat.to_rpy(tr.e), s_y
 
 
+# Columns of the run's series table (one row a step).
+SERIES_COLUMNS = {
+    "t": (0, 1),
+    "q": (1, 3),
+    "dq": (4, 3),
+    "tau": (7, 3),
+    "tau_cmd": (10, 3),
+    "rpy_err": (13, 3),
+    "rpy_err_meas": (16, 3),
+    "s_x": (19, 3),
+    "s_y": (22, 3),
+    "s_x_meas": (25, 3),
+    "s_y_meas": (28, 3),
+    "dq_err": (31, 3),
+}
+SERIES_WIDTH = 34
+PROGRESS_EVERY_S = 1.0  # wall time between progress lines
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+
+
+@njit(cache=True)
+def _joint_feedback(x, rad_per_count, bias, noise_counts, velocity_noise_cps, z, r):
+    """(q, dq) as the master decodes the drives' TPDOs: each drive's encoder counts
+    (its own draws z[drive, r]), int32 on the wire, times the resolution."""
+    q = np.empty(3)
+    dq = np.empty(3)
+    for j in range(3):
+        pos, vel = encoder_model.counts(
+            x[j], x[3 + j], rad_per_count, bias[j], 0.0, noise_counts, velocity_noise_cps,
+            z[j, r, 0], z[j, r, 1],
+        )  # fmt: skip
+        q[j] = min(max(pos, INT32_MIN), INT32_MAX) * rad_per_count
+        dq[j] = min(max(vel, INT32_MIN), INT32_MAX) * rad_per_count
+    return q, dq
+
+
+@njit(cache=True)
+def _through_mavlink(out) -> bool:
+    """An INS measurement row as the controller gets it through the MAVLink wire:
+    every field a float32 (the frame flips NWU/FLU <-> NED/FRD are exact and undo
+    each other). False when the decoder would drop it: a non-finite value or a
+    quaternion norm off by more than the decoder's tolerance."""
+    total = 0.0
+    for i in range(ins_model.OUT_COLUMNS):
+        out[i] = np.float32(out[i])
+        total += out[i]
+    if not math.isfinite(total):
+        return False
+    norm = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3])
+    return abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE
+
+
+@njit(cache=True)
+def _record_and_step(
+    table, k, tau_in, quantize, rated, drive_limit, held, delay, rpy_err, s_y_true, has_out,
+    e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
+    body, friction, use_friction, plant_limit, h, base3, x,
+) -> bool:  # fmt: skip
+    """The torque the drives apply, the step's row of the series, then the plant's step.
+
+    ``quantize``: tau_in is the law's torque, sent as RPDO1 (per mille of the rated
+    torque, int16) and limited by the drives; else it is already what they apply.
+    ``delay`` 1 (synchronous RPDO): the drives apply the torque of the cycle
+    before, ``held``, and hold this one for the next SYNC."""
+    row = table[k]
+    tau_cmd = np.empty(3)
+    for j in range(3):
+        v = tau_in[j]
+        if quantize:
+            permille = min(max(np.rint(v / rated * 1000.0), -32768.0), 32767.0)
+            v = min(max(permille * rated / 1000.0, -drive_limit), drive_limit)
+        tau_cmd[j] = v
+        row[10 + j] = v
+    for j in range(3):
+        tau = tau_cmd[j]
+        if delay:
+            tau = held[j]
+            held[j] = tau_cmd[j]
+        tau_cmd[j] = tau  # from here: the torque applied during this step
+        row[1 + j] = x[j]
+        row[4 + j] = x[3 + j]
+        row[7 + j] = tau
+        row[13 + j] = rpy_err[j]
+    if has_out:
+        row[16:19] = quat.to_rpy(e)
+        if sliding:
+            for j in range(3):
+                row[19 + j] = x[3 + j] - w_int[j]
+                row[22 + j] = s_y_true[j]
+                row[25 + j] = s_x_meas[j]
+                row[28 + j] = s_y_meas[j]
+        if observer:
+            for j in range(3):
+                row[31 + j] = x[3 + j] - dq_hat[j]
+    return chain.rk4_step(body, friction, use_friction, plant_limit, h, tau_cmd, base3, x)
+
+
+_NO_VALUE = np.zeros(3)  # stands in for an output the law does not have
+
+
+def _fresh_machine(dispatchers) -> bool:
+    """Whether the numba cache lacks any of these kernels (a first run, or changed code)."""
+    try:
+        return any(not d._cache._cache_file._load_index() for d in dispatchers)
+    except (AttributeError, OSError):  # numba's cache internals moved: assume compiled
+        return False
+
+
+def _warm_up(scenario: Scenario, plant: Plant, feed: VesselFeed, truth_errors) -> None:
+    """Compile (or load from numba's cache) every kernel the loop calls, on scratch
+    data: no stream is drawn from and no state is changed."""
+    c = scenario.controller
+    i = feed.index(0)
+    x = np.zeros(4 * chain.NQ)
+    x[:3] = plant.state.q
+    q, dq = _joint_feedback(x, 1e-6, np.zeros(3), 0.0, 0.0, np.zeros((3, 1, 2)), 0)
+    row = np.empty(ins_model.OUT_COLUMNS)
+    ins_model.measure(
+        feed.motions[i], np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(5), 1e-6,
+        np.zeros(ins_model.DRAWS), row,
+    )  # fmt: skip
+    _through_mavlink(row.copy())
+    sample = ins_model.sample_from_row(0.0, row)
+    law = ControlSupervisor(lambda: make_controller(c), c.kind == "stc-hosmo")
+    law.step(0.0, True, q, dq, sample, True)
+    base = feed.at(0, 0)
+    rpy_err, s_y = truth_errors.evaluate(0.0, q, dq, base)
+    _record_and_step(
+        np.empty((1, SERIES_WIDTH)), 0, np.zeros(3), True, 1.0, 1.0, np.zeros(3), 1, rpy_err,
+        s_y, True, quat.IDENTITY, _NO_VALUE, _NO_VALUE, _NO_VALUE, _NO_VALUE, True, True,
+        plant.body, plant.friction_params, plant.enable_friction, plant.torque_limit, 1e-3,
+        feed.base_rows[i : i + 3], x,
+    )  # fmt: skip
+    EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(q[:1], dq[:1])
+
+
+_KERNELS = (
+    chain.rk4_step,
+    chain.base_inputs,
+    ins_model.measure,
+    encoder_model._read,
+    _joint_feedback,
+    _through_mavlink,
+    _record_and_step,
+)
+
+
 def run(
     scenario: Scenario,
     progress: bool = True,
     stream=sys.stderr,
     faults: FaultPlan | None = None,
     recorder=None,
+    started_at: float | None = None,
 ) -> RunResult:
     """The embedded run. ``recorder`` (an isp_hil.recording.McapRecorder) gets the
     samples the services would publish, on the same keys: CAN frames, MAVLink
-    bytes, plant truth, clock, drive torques, controller telemetry, fault events."""
+    bytes, plant truth, clock, drive torques, controller telemetry, fault events.
+    ``started_at`` (a time.perf_counter value, default: now) is where the metric
+    ``startup_s`` counts from, to the start of the loop."""
     from isp_hil.metrics import compute_metrics
 
+    started_at = time.perf_counter() if started_at is None else started_at
     scenario.validate()
     c = scenario.controller
     h = 1.0 / c.rate_hz
@@ -293,85 +469,121 @@ def run(
     observer = c.kind == "stc-hosmo"
     supervisor = ControlSupervisor(lambda: make_controller(c), observer)
     truth_errors = TrueErrors(scenario)
-    buses = EmbeddedBuses(faults or FaultPlan(), scenario.seed)
+    plan = faults or FaultPlan()
+    buses = EmbeddedBuses(plan, scenario.seed)
     buses.rated = scenario.drive.rated_torque_nm
     buses.limit = scenario.plant.torque_limit_nm
-    base_attitude_bias = ins.attitude_bias.copy()
-    pending = [np.zeros(3)] * c.actuation_delay_steps
     rec = Recording(recorder, buses) if recorder is not None else None
-    ins_encoder, ins_decoder = InsEncoder(), InsDecoder()
+    # The fast path: nothing to inject and nothing to record, so no frame is built.
+    fast = rec is None and not plan.faults
     sliding = c.kind in ("stc", "stc-hosmo")
 
-    cols = {
-        "t": 1,
-        "q": 3,
-        "dq": 3,
-        "tau": 3,
-        "tau_cmd": 3,
-        "rpy_err": 3,
-        "rpy_err_meas": 3,
-        "s_x": 3,
-        "s_y": 3,
-        "s_x_meas": 3,
-        "s_y_meas": 3,
-        "dq_err": 3,
-    }
-    series = {k: np.full((n, w), np.nan) if w > 1 else np.zeros(n) for k, w in cols.items()}
-    latest_ins = None
+    if _fresh_machine(_KERNELS):
+        print("compiling numeric kernels (first run on this machine)...", file=stream, flush=True)
+    _warm_up(scenario, plant, vessel, truth_errors)
+
+    table = np.full((n, SERIES_WIDTH), np.nan)
+    table[:, 0] = np.arange(n) * h
+    x = np.zeros(4 * chain.NQ)  # the plant's kernel state: q, dq, ddq, tau
+    x[:3] = plant.state.q
+    held = np.zeros(3)  # synchronous RPDOs: the torques the drives apply at the next SYNC
+    delay = c.actuation_delay_steps
+    rated, drive_limit = scenario.drive.rated_torque_nm, scenario.plant.torque_limit_nm
+    body, friction = plant.body, plant.friction_params
+    use_friction, plant_limit = plant.enable_friction, plant.torque_limit
+    rad_per_count = encoders[0].rad_per_count
+    encoder_bias = np.array([enc.bias[0] for enc in encoders])
+    enc_cfg = scenario.encoder
+    block = encoder_model.NOISE_BLOCK
+    noise = np.empty((3, 0, 2))
+    ins_row = np.empty(ins_model.OUT_COLUMNS)
+    base_attitude_bias = ins.attitude_bias.copy()
+    ins_encoder, ins_decoder = InsEncoder(), InsDecoder()
+    fresh = [0.0, 0.0, 0.0]  # every drive's TPDOs of this cycle arrived (no faults)
+    latest_ins: InsSample | None = None
+    supervisor_ok, supervisor_step, evaluate = supervisor.ok, supervisor.step, truth_errors.evaluate
+
     wall0 = time.perf_counter()
-    next_report = 5.0
+    startup_s = wall0 - started_at
+    next_report = wall0 + PROGRESS_EVERY_S
     for k in range(n):
         t = k * h
-        base = vessel.at(k, 0)
-        state = plant.state
-        ins.extra_gyro_bias = buses.ins.gyro_bias(t)
-        ins.attitude_bias = base_attitude_bias + buses.ins.attitude_bias(t)
-        sample = ins.sample(base)
-        if sample is not None and buses.ins.mavlink_sample(sample.t):
-            # Through the MAVLink wire (float32 fields), as the controller service gets it.
-            data = ins_encoder.encode(sample)
-            latest_ins = ins_decoder.feed(data)[-1]
-            if rec:
-                rec.write(t, rec.keys.mavlink_bytes("ins"), data)
-        buses.cycle(k, t, encoders, state.q, state.dq)
-        ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
-        joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
-        result = supervisor.step(
-            t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins, joints_ok
-        )
-        out = result.out
-        tau_cmd = buses.command(k, t, result.tau)
-        pending.append(tau_cmd)
-        tau = pending.pop(0)
-        rpy_err, s_y_true = truth_errors.evaluate(t, state.q, state.dq, base)
-        if rec:
-            rec.step(k, t, state, tau, rpy_err, ok, result)
-        series["t"][k] = t
-        series["q"][k] = state.q
-        series["dq"][k] = state.dq
-        series["tau"][k] = tau
-        series["tau_cmd"][k] = tau_cmd
-        series["rpy_err"][k] = rpy_err
-        if out is not None:
-            series["rpy_err_meas"][k] = quat.to_rpy(out.e)
-        if sliding and out is not None:
-            series["s_x"][k] = state.dq - out.w_int
-            series["s_y"][k] = s_y_true
-            series["s_x_meas"][k] = out.s_x
-            series["s_y_meas"][k] = out.s_y
-        if observer and out is not None:
-            series["dq_err"][k] = state.dq - out.dq_hat
-        plant.step(h, tau, base, vessel.at(k, 1), vessel.at(k + 1, 0))
-        if progress and t >= next_report:
-            rate = t / (time.perf_counter() - wall0)
-            print(
-                f"  t = {t:5.1f} / {scenario.duration_s:g} s  ({rate:.1f}x real time)",
-                file=stream,
-                flush=True,
+        i = vessel.index(k)
+        motions = vessel.motions
+        if fast:
+            if ins.due(t):
+                ins.advance()
+                ins.measure_row(motions[i], ins_row)
+                if _through_mavlink(ins_row):
+                    wire_t = round(motions[i, 0] * 1e6) / 1e6  # HIGHRES_IMU.time_usec
+                    latest_ins = ins_model.sample_from_row(wire_t, ins_row)
+            r = k % block
+            if r == 0:
+                noise = np.stack([enc.noise_block(block) for enc in encoders])
+            q_meas, dq_meas = _joint_feedback(
+                x, rad_per_count, encoder_bias, enc_cfg.noise_counts,
+                enc_cfg.velocity_noise_cps, noise, r,
+            )  # fmt: skip
+            fresh[0] = fresh[1] = fresh[2] = t
+            ok = supervisor_ok(t, True, fresh, latest_ins)
+            result = supervisor_step(t, ok, q_meas, dq_meas, latest_ins, True)
+        else:
+            ins.extra_gyro_bias = buses.ins.gyro_bias(t)
+            ins.attitude_bias = base_attitude_bias + buses.ins.attitude_bias(t)
+            sample = ins.sample(motion_from_row(motions[i]))
+            if sample is not None and buses.ins.mavlink_sample(sample.t):
+                # Through the MAVLink wire (float32 fields), as the controller service gets it.
+                data = ins_encoder.encode(sample)
+                decoded = ins_decoder.feed(data)
+                latest_ins = decoded[-1] if decoded else latest_ins
+                if rec:
+                    rec.write(t, rec.keys.mavlink_bytes("ins"), data)
+            buses.cycle(k, t, encoders, x[0:3], x[3:6])
+            ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
+            joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
+            result = supervisor.step(
+                t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins, joints_ok
             )
-            next_report += 5.0
+        out = result.out
+        rpy_err, s_y_true = evaluate(t, x[0:3], x[3:6], motion_from_row(motions[i]))
+        tau_in = result.tau if fast else buses.command(k, t, result.tau)
+        if out is None:
+            e, s_x_meas, s_y_meas, w_int, dq_hat = (quat.IDENTITY,) + (_NO_VALUE,) * 4
+        else:
+            e = out.e
+            s_x_meas = _NO_VALUE if out.s_x is None else out.s_x
+            s_y_meas = _NO_VALUE if out.s_y is None else out.s_y
+            w_int = _NO_VALUE if out.w_int is None else out.w_int
+            dq_hat = _NO_VALUE if out.dq_hat is None else out.dq_hat
+        stepped = _record_and_step(
+            table, k, tau_in, fast, rated, drive_limit, held, delay, rpy_err, s_y_true,
+            out is not None, e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
+            body, friction, use_friction, plant_limit, h, vessel.base_rows[i : i + 3], x,
+        )  # fmt: skip
+        if not stepped:
+            raise ValueError(f"non-finite torque {tau_in} at t = {t}")
+        if rec:
+            row = table[k]
+            state = PlantState(t, row[1:4], row[4:7])
+            rec.step(k, t, state, row[7:10].copy(), rpy_err, ok, result)
+        if progress and k & 127 == 127:
+            now = time.perf_counter()
+            if now >= next_report:
+                rate = (t + h) / (now - wall0)
+                print(
+                    f"  t = {t + h:5.1f} / {scenario.duration_s:g} s  ({rate:.1f}x real time)",
+                    file=stream,
+                    flush=True,
+                )
+                next_report = now + PROGRESS_EVERY_S
     wall = time.perf_counter() - wall0
+    plant.state = PlantState(n * h, x[0:3].copy(), x[3:6].copy())
+    series = {
+        name: table[:, col] if width == 1 else table[:, col : col + width]
+        for name, (col, width) in SERIES_COLUMNS.items()
+    }
     metrics = compute_metrics(series, c.kind, scenario.plant.torque_limit_nm, wall)
+    metrics["startup_s"] = startup_s
     if faults is not None and faults.faults:
         metrics["faults_injected"] = buses.counts()
         metrics["holds"] = supervisor.holds

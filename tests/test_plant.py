@@ -248,7 +248,7 @@ def test_kernel_dynamics_match_pinocchio_at_random_states_and_base_motions():
     plant = Plant(np.zeros(3), FrictionConfig())
     dyn = IspDynamics()
     row = np.empty(chain.BASE_COLUMNS)
-    friction = plant._friction
+    friction = plant.friction_params
     for _ in range(50):
         q, dq, tau = rng.uniform(-3, 3, 3), rng.normal(0, 2, 3), rng.normal(0, 5, 3)
         base = random_base(rng)

@@ -77,3 +77,13 @@ def test_motion_rows_kernel_matches_the_per_sample_motion():
         assert m.t == ref.t
         for name in ("R", "p", "v", "a", "w", "dw"):
             np.testing.assert_allclose(getattr(m, name), getattr(ref, name), rtol=0, atol=1e-12)
+
+
+def test_uniform_motion_rows_stay_within_1e_12_of_the_exact_sums_over_a_chunk():
+    model = VesselModel(VesselConfig(), np.random.default_rng(4))
+    times = (123000 + 0.5 * np.arange(2001)) * 1e-3
+    np.testing.assert_allclose(
+        model.motion_rows_uniform(times), model.motion_rows(times), rtol=0, atol=1e-12
+    )
+    with pytest.raises(ValueError, match="evenly"):
+        model.motion_rows_uniform(np.array([0.0, 0.1, 0.3]))

@@ -25,6 +25,8 @@ import pinocchio as pin
 from numba import njit
 
 NQ = 3
+#: Gravity in the world frame, Pinocchio's (z up).
+GRAVITY = pin.Model().gravity.linear.copy()
 # Columns of one body's row in the parameter table.
 AXIS = 0  # joint axis, unit vector in the joint frame (3)
 ROT = 3  # joint placement rotation in the parent frame, row-major (9)

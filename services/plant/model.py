@@ -163,7 +163,8 @@ class Plant:
         self.body = chain.chain_parameters(self.dynamics.model)
         self.gravity = self.dynamics.model.gravity.linear.copy()
         self.friction = friction
-        self._friction = np.array(
+        #: The friction parameters as the kernels take them (chain.FRICTION_COLUMNS).
+        self.friction_params = np.array(
             [
                 friction.breakaway_nm,
                 friction.coulomb_nm,
@@ -202,7 +203,7 @@ class Plant:
         x[3:6] = s.dq
         if not chain.rk4_step(
             self.body,
-            self._friction,
+            self.friction_params,
             self.enable_friction,
             self.torque_limit,
             h,

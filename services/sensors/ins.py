@@ -136,6 +136,10 @@ class InsModel:
     def due(self, t: float) -> bool:
         return t + 1e-9 >= self._next_t
 
+    def advance(self) -> None:
+        """The output due is being made: the next one is a period later."""
+        self._next_t += self._period
+
     def noise(self) -> np.ndarray:
         """The standard normal draws of the next sample (DRAWS of them)."""
         if self._next == len(self._noise):
@@ -161,7 +165,7 @@ class InsModel:
     def sample(self, motion: BaseMotion) -> InsSample | None:
         if not self.due(motion.t):
             return None
-        self._next_t += self._period
+        self.advance()
         out = np.empty(OUT_COLUMNS)
         self.measure_row(motion_row(motion), out)
         return sample_from_row(motion.t, out)

@@ -170,6 +170,21 @@ class VesselModel:
         _motion_rows(times, np.ascontiguousarray(self.dof(times)), self.mount, out)
         return out
 
+    def motion_rows_uniform(self, times: np.ndarray) -> np.ndarray:
+        """``motion_rows`` at evenly spaced times, with each harmonic's phasor
+        advanced by one complex multiplication a sample instead of an exp: within
+        1e-12 of ``motion_rows`` over a chunk of a few thousand samples."""
+        times = np.asarray(times, dtype=float)
+        n = len(times)
+        dt = (times[-1] - times[0]) / (n - 1) if n > 1 else 0.0
+        if n > 2 and not np.allclose(np.diff(times), dt, rtol=1e-9, atol=0.0):
+            raise ValueError("motion_rows_uniform needs evenly spaced times")
+        d = np.zeros((3, 3, n))
+        _dof_uniform(times[0], dt, self.w, self.phase, self._c, d)
+        out = np.empty((n, MOTION_COLUMNS))
+        _motion_rows(times, d, self.mount, out)
+        return out
+
 
 def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
     """Base motion at the ISP mount from [value, rate, accel] x [roll, pitch, heave]."""
@@ -184,6 +199,23 @@ def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
     v = np.array([0.0, 0.0, dz]) + R @ wr
     a = np.array([0.0, 0.0, ddz]) + R @ (cross(dw, mount) + cross(w, wr))
     return BaseMotion(t, R, p, v, a, w, dw)
+
+
+@njit(cache=True)
+def _dof_uniform(t0, dt, w, phase, c, d) -> None:
+    """``VesselModel.dof`` at t0 + j dt into d, (3, 3, n): x = Re(c e^(i (w t + phase)))."""
+    n = d.shape[2]
+    for h in range(len(w)):
+        z = complex(math.cos(w[h] * t0 + phase[h]), math.sin(w[h] * t0 + phase[h]))
+        step = complex(math.cos(w[h] * dt), math.sin(w[h] * dt))
+        for j in range(n):
+            for k in range(3):
+                x = z * c[k, h]
+                dx = x * complex(0.0, w[h])
+                d[0, k, j] += x.real
+                d[1, k, j] += dx.real
+                d[2, k, j] -= w[h] * w[h] * x.real
+            z *= step
 
 
 @njit(cache=True)
