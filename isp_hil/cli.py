@@ -21,6 +21,7 @@ METRIC_ROWS = [
     ("torque_rms_nm", "torque RMS (N m)", "{:.3f}"),
     ("saturated_fraction", "saturated fraction", "{:.4f}"),
     ("real_time_factor", "real-time factor", "{:.1f}"),
+    ("startup_s", "start-up, launch to loop (s)", "{:.2f}"),
 ]
 
 
@@ -62,8 +63,11 @@ def _scenario_from_args(args):
 
 
 def cmd_sim(args) -> int:
+    from isp_hil.metrics import process_launch_perf_counter
     from isp_hil.scenario import ScenarioError
     from isp_hil.sim import run
+
+    launched = process_launch_perf_counter()
 
     try:
         scenario = _scenario_from_args(args)
@@ -96,7 +100,15 @@ def cmd_sim(args) -> int:
                 path = path.with_name(f"{path.stem}-{kind}{path.suffix}")
             recorder = McapRecorder(path)
         try:
-            result = run(scenario, progress=not args.quiet, faults=plan, recorder=recorder)
+            # The first run's start-up counts from the launch of the command.
+            started = launched if not results else None
+            result = run(
+                scenario,
+                progress=not args.quiet,
+                faults=plan,
+                recorder=recorder,
+                started_at=started,
+            )
         finally:
             if recorder is not None:
                 recorder.finish()

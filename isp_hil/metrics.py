@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 
 SETTLED_S = 10.0  # RPY error window starts here
@@ -56,3 +59,17 @@ def compute_metrics(series: dict, kind: str, torque_limit: float, wall_s: float)
 
 def _per_axis(values: np.ndarray) -> list[float]:
     return [float(v) for v in values]
+
+
+def process_launch_perf_counter() -> float:
+    """When this process was launched, on the time.perf_counter clock (Linux: from
+    /proc; elsewhere, now)."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        with open("/proc/uptime") as f:
+            uptime_s = float(f.read().split()[0])
+        age_s = uptime_s - int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22: starttime
+    except (OSError, ValueError, IndexError):
+        return time.perf_counter()
+    return time.perf_counter() - max(0.0, age_s)
