@@ -38,7 +38,7 @@ from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel, InsSample
 from services.vessel.model import VesselModel
-from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row
+from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row, motions_from_rows
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
 NODES = (1, 2, 3)
@@ -71,6 +71,7 @@ class VesselFeed:
         self._per_chunk = max(1, int(round(CHUNK_S / h)))
         self.motions = np.empty((0, MOTION_COLUMNS))
         self.base_rows = np.empty((0, chain.BASE_COLUMNS))
+        self.bases: list[BaseMotion] = []  # the rows of whole steps, t = k h, as BaseMotion
 
     def _fill(self, k: int) -> None:
         self._start = k
@@ -78,6 +79,7 @@ class VesselFeed:
         self.motions = self.model.motion_rows_uniform(times)
         self.base_rows = np.empty((len(times), chain.BASE_COLUMNS))
         chain.base_inputs(self.motions, chain.GRAVITY, self.base_rows)
+        self.bases = motions_from_rows(self.motions[::2])
 
     def index(self, k: int) -> int:
         """The row of t = k h; the rows of (k + 1/2) h and (k + 1) h follow it."""
@@ -93,7 +95,7 @@ class VesselFeed:
         if i < 0 or i >= len(self.motions):
             self._fill(k)
             i = half
-        return motion_from_row(self.motions[i])
+        return self.bases[i // 2] if i % 2 == 0 else motion_from_row(self.motions[i])
 
 
 class EmbeddedBuses:
@@ -343,14 +345,15 @@ def _through_mavlink(out) -> bool:
 def _record_and_step(
     table, k, tau_in, quantize, rated, drive_limit, held, delay, rpy_err, s_y_true, has_out,
     e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
-    body, friction, use_friction, plant_limit, h, base3, x,
+    body, friction, use_friction, plant_limit, h, base_rows, i, x,
 ) -> bool:  # fmt: skip
     """The torque the drives apply, the step's row of the series, then the plant's step.
 
     ``quantize``: tau_in is the law's torque, sent as RPDO1 (per mille of the rated
     torque, int16) and limited by the drives; else it is already what they apply.
     ``delay`` 1 (synchronous RPDO): the drives apply the torque of the cycle
-    before, ``held``, and hold this one for the next SYNC."""
+    before, ``held``, and hold this one for the next SYNC. The base motion of the
+    step: rows i, i + 1, i + 2 of ``base_rows``."""
     row = table[k]
     tau_cmd = np.empty(3)
     for j in range(3):
@@ -381,6 +384,7 @@ def _record_and_step(
         if observer:
             for j in range(3):
                 row[31 + j] = x[3 + j] - dq_hat[j]
+    base3 = base_rows[i : i + 3]
     return chain.rk4_step(body, friction, use_friction, plant_limit, h, tau_cmd, base3, x)
 
 
@@ -418,7 +422,7 @@ def _warm_up(scenario: Scenario, plant: Plant, feed: VesselFeed, truth_errors) -
         np.empty((1, SERIES_WIDTH)), 0, np.zeros(3), True, 1.0, 1.0, np.zeros(3), 1, rpy_err,
         s_y, True, quat.IDENTITY, _NO_VALUE, _NO_VALUE, _NO_VALUE, _NO_VALUE, True, True,
         plant.body, plant.friction_params, plant.enable_friction, plant.torque_limit, 1e-3,
-        feed.base_rows[i : i + 3], x,
+        feed.base_rows, i, x,
     )  # fmt: skip
     EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(q[:1], dq[:1])
 
@@ -486,6 +490,7 @@ def run(
     table[:, 0] = np.arange(n) * h
     x = np.zeros(4 * chain.NQ)  # the plant's kernel state: q, dq, ddq, tau
     x[:3] = plant.state.q
+    q_true, dq_true = x[0:3], x[3:6]  # views: the kernel advances x in place
     held = np.zeros(3)  # synchronous RPDOs: the torques the drives apply at the next SYNC
     delay = c.actuation_delay_steps
     rated, drive_limit = scenario.drive.rated_torque_nm, scenario.plant.torque_limit_nm
@@ -530,7 +535,7 @@ def run(
         else:
             ins.extra_gyro_bias = buses.ins.gyro_bias(t)
             ins.attitude_bias = base_attitude_bias + buses.ins.attitude_bias(t)
-            sample = ins.sample(motion_from_row(motions[i]))
+            sample = ins.sample(vessel.bases[i // 2])
             if sample is not None and buses.ins.mavlink_sample(sample.t):
                 # Through the MAVLink wire (float32 fields), as the controller service gets it.
                 data = ins_encoder.encode(sample)
@@ -538,14 +543,14 @@ def run(
                 latest_ins = decoded[-1] if decoded else latest_ins
                 if rec:
                     rec.write(t, rec.keys.mavlink_bytes("ins"), data)
-            buses.cycle(k, t, encoders, x[0:3], x[3:6])
+            buses.cycle(k, t, encoders, q_true, dq_true)
             ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
             joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
             result = supervisor.step(
                 t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins, joints_ok
             )
         out = result.out
-        rpy_err, s_y_true = evaluate(t, x[0:3], x[3:6], motion_from_row(motions[i]))
+        rpy_err, s_y_true = evaluate(t, q_true, dq_true, vessel.bases[i // 2])
         tau_in = result.tau if fast else buses.command(k, t, result.tau)
         if out is None:
             e, s_x_meas, s_y_meas, w_int, dq_hat = (quat.IDENTITY,) + (_NO_VALUE,) * 4
@@ -558,7 +563,7 @@ def run(
         stepped = _record_and_step(
             table, k, tau_in, fast, rated, drive_limit, held, delay, rpy_err, s_y_true,
             out is not None, e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
-            body, friction, use_friction, plant_limit, h, vessel.base_rows[i : i + 3], x,
+            body, friction, use_friction, plant_limit, h, vessel.base_rows, i, x,
         )  # fmt: skip
         if not stepped:
             raise ValueError(f"non-finite torque {tau_in} at t = {t}")

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from isp_hil.quaternion import cross
-from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row
+from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motions_from_rows
 
 G = 9.81
 
@@ -160,8 +160,7 @@ class VesselModel:
 
     def evaluate_many(self, times: np.ndarray) -> list[BaseMotion]:
         """Many times at once: the harmonic sums vectorised, for chunked publishing."""
-        rows = self.motion_rows(times)
-        return [motion_from_row(row) for row in rows]
+        return motions_from_rows(self.motion_rows(times))
 
     def motion_rows(self, times: np.ndarray) -> np.ndarray:
         """The motions at many times as rows (services.vessel.motion layout)."""
@@ -203,19 +202,27 @@ def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
 
 @njit(cache=True)
 def _dof_uniform(t0, dt, w, phase, c, d) -> None:
-    """``VesselModel.dof`` at t0 + j dt into d, (3, 3, n): x = Re(c e^(i (w t + phase)))."""
-    n = d.shape[2]
-    for h in range(len(w)):
-        z = complex(math.cos(w[h] * t0 + phase[h]), math.sin(w[h] * t0 + phase[h]))
-        step = complex(math.cos(w[h] * dt), math.sin(w[h] * dt))
-        for j in range(n):
-            for k in range(3):
-                x = z * c[k, h]
-                dx = x * complex(0.0, w[h])
-                d[0, k, j] += x.real
-                d[1, k, j] += dx.real
-                d[2, k, j] -= w[h] * w[h] * x.real
-            z *= step
+    """``VesselModel.dof`` at t0 + j dt into d, (3, 3, n): x = Re(c e^(i (w t + phase))),
+    dx/dt = -w Im(...), d2x/dt2 = -w^2 x, summed over the harmonics."""
+    harmonics, n = len(w), d.shape[2]
+    zr, zi = np.empty(harmonics), np.empty(harmonics)  # each harmonic's phasor at t
+    sr, si = np.empty(harmonics), np.empty(harmonics)  # its turn in dt
+    cr, ci = np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag)
+    for h in range(harmonics):
+        zr[h], zi[h] = math.cos(w[h] * t0 + phase[h]), math.sin(w[h] * t0 + phase[h])
+        sr[h], si[h] = math.cos(w[h] * dt), math.sin(w[h] * dt)
+    for j in range(n):
+        for k in range(3):
+            x = dx = ddx = 0.0
+            for h in range(harmonics):
+                re = zr[h] * cr[k, h] - zi[h] * ci[k, h]
+                im = zr[h] * ci[k, h] + zi[h] * cr[k, h]
+                x += re
+                dx -= w[h] * im
+                ddx -= w[h] * w[h] * re
+            d[0, k, j], d[1, k, j], d[2, k, j] = x, dx, ddx
+        for h in range(harmonics):  # independent across harmonics: no serial chain
+            zr[h], zi[h] = zr[h] * sr[h] - zi[h] * si[h], zr[h] * si[h] + zi[h] * sr[h]
 
 
 @njit(cache=True)

@@ -2,17 +2,17 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 
-@dataclass(frozen=True)
-class BaseMotion:
+class BaseMotion(NamedTuple):
     """Pose, twist and acceleration of the ISP base frame (body 0).
 
     World frame: x north, y west, z up (NWU); base frame: x forward, y port,
     z up (FLU). MAVLink's NED/FRD is converted at the INS wire only.
+    Immutable; a named tuple, so that a chunk of them is built in one C loop.
     """
 
     t: float
@@ -36,12 +36,21 @@ def motion_row(m: BaseMotion) -> np.ndarray:
 
 def motion_from_row(row: np.ndarray) -> BaseMotion:
     """The motion of a row; its arrays are views into the row."""
-    return BaseMotion(
-        float(row[MOTION_T]),
-        row[MOTION_R : MOTION_R + 9].reshape(3, 3),
-        row[MOTION_P : MOTION_P + 3],
-        row[MOTION_V : MOTION_V + 3],
-        row[MOTION_A : MOTION_A + 3],
-        row[MOTION_W : MOTION_W + 3],
-        row[MOTION_DW : MOTION_DW + 3],
+    return motions_from_rows(row[np.newaxis])[0]
+
+
+def motions_from_rows(rows: np.ndarray) -> list[BaseMotion]:
+    """The motions of many rows at once; their arrays are views into the rows."""
+    n = len(rows)
+    return list(
+        map(
+            BaseMotion,
+            rows[:, MOTION_T].tolist(),
+            rows[:, MOTION_R : MOTION_R + 9].reshape(n, 3, 3),
+            rows[:, MOTION_P : MOTION_P + 3],
+            rows[:, MOTION_V : MOTION_V + 3],
+            rows[:, MOTION_A : MOTION_A + 3],
+            rows[:, MOTION_W : MOTION_W + 3],
+            rows[:, MOTION_DW : MOTION_DW + 3],
+        )
     )
