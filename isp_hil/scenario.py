@@ -74,18 +74,18 @@ def preset_data(name: str, rate_hz: float) -> dict:
     """The scenario values a preset sets, as a scenario file would write them.
 
     ``hardware``: the realistic sensors of the defaults and synchronous PDOs.
-    ``paper``: the paper's idealized conditions: encoders and INS without noise,
-    bias or quantization to speak of, the INS at the control rate ``rate_hz``,
+    ``paper``: the paper's idealized conditions: encoders and INS without noise
+    or bias, the INS without resolution limits (its MAVLink fields stay float32),
+    the encoders at the drives' 22 bits, the INS at the control rate ``rate_hz``,
     torque applied on reception."""
     if name == "hardware":
         return {"drive": {"rpdo_transmission_type": 1}}
     if name == "paper":
         return {
             "drive": {"rpdo_transmission_type": 255},
-            # 2**28 counts per revolution: 2.3e-8 rad, and int32 counts still span
-            # +/-8 revolutions of position and of velocity per second.
+            # The resolution stays the drives' (0x608F, 2**22 counts a turn: 1.5e-6 rad),
+            # which the distributed drives and master take from the EDS.
             "encoder": {
-                "counts_per_rev": 2**28,
                 "noise_counts": 0.0,
                 "bias_counts": 0.0,
                 "velocity_noise_cps": 0.0,
