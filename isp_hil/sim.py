@@ -289,22 +289,24 @@ class TrueErrors:
         return quat.to_rpy(tr.e), s_y
 
 
-# Columns of the run's series table (one row a step).
-SERIES_COLUMNS = {
-    "t": (0, 1),
-    "q": (1, 3),
-    "dq": (4, 3),
-    "tau": (7, 3),
-    "tau_cmd": (10, 3),
-    "rpy_err": (13, 3),
-    "rpy_err_meas": (16, 3),
-    "s_x": (19, 3),
-    "s_y": (22, 3),
-    "s_x_meas": (25, 3),
-    "s_y_meas": (28, 3),
-    "dq_err": (31, 3),
-}
+# Columns of the run's series table (one row a step): where each 3-vector starts.
+COL_T, COL_Q, COL_DQ, COL_TAU, COL_TAU_CMD, COL_RPY_ERR = 0, 1, 4, 7, 10, 13
+COL_RPY_ERR_MEAS, COL_S_X, COL_S_Y, COL_S_X_MEAS, COL_S_Y_MEAS, COL_DQ_ERR = 16, 19, 22, 25, 28, 31
 SERIES_WIDTH = 34
+SERIES_COLUMNS = {  # name: (first column, width)
+    "t": (COL_T, 1),
+    "q": (COL_Q, 3),
+    "dq": (COL_DQ, 3),
+    "tau": (COL_TAU, 3),
+    "tau_cmd": (COL_TAU_CMD, 3),
+    "rpy_err": (COL_RPY_ERR, 3),
+    "rpy_err_meas": (COL_RPY_ERR_MEAS, 3),
+    "s_x": (COL_S_X, 3),
+    "s_y": (COL_S_Y, 3),
+    "s_x_meas": (COL_S_X_MEAS, 3),
+    "s_y_meas": (COL_S_Y_MEAS, 3),
+    "dq_err": (COL_DQ_ERR, 3),
+}
 PROGRESS_EVERY_S = 1.0  # wall time between progress lines
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
@@ -362,28 +364,28 @@ def _record_and_step(
             permille = min(max(np.rint(v / rated * 1000.0), -32768.0), 32767.0)
             v = min(max(permille * rated / 1000.0, -drive_limit), drive_limit)
         tau_cmd[j] = v
-        row[10 + j] = v
+        row[COL_TAU_CMD + j] = v
     for j in range(3):
         tau = tau_cmd[j]
         if delay:
             tau = held[j]
             held[j] = tau_cmd[j]
         tau_cmd[j] = tau  # from here: the torque applied during this step
-        row[1 + j] = x[j]
-        row[4 + j] = x[3 + j]
-        row[7 + j] = tau
-        row[13 + j] = rpy_err[j]
+        row[COL_Q + j] = x[j]
+        row[COL_DQ + j] = x[3 + j]
+        row[COL_TAU + j] = tau
+        row[COL_RPY_ERR + j] = rpy_err[j]
     if has_out:
-        row[16:19] = quat.to_rpy(e)
+        row[COL_RPY_ERR_MEAS : COL_RPY_ERR_MEAS + 3] = quat.to_rpy(e)
         if sliding:
             for j in range(3):
-                row[19 + j] = x[3 + j] - w_int[j]
-                row[22 + j] = s_y_true[j]
-                row[25 + j] = s_x_meas[j]
-                row[28 + j] = s_y_meas[j]
+                row[COL_S_X + j] = x[3 + j] - w_int[j]
+                row[COL_S_Y + j] = s_y_true[j]
+                row[COL_S_X_MEAS + j] = s_x_meas[j]
+                row[COL_S_Y_MEAS + j] = s_y_meas[j]
         if observer:
             for j in range(3):
-                row[31 + j] = x[3 + j] - dq_hat[j]
+                row[COL_DQ_ERR + j] = x[3 + j] - dq_hat[j]
     base3 = base_rows[i : i + 3]
     return chain.rk4_step(body, friction, use_friction, plant_limit, h, tau_cmd, base3, x)
 
@@ -487,7 +489,7 @@ def run(
     _warm_up(scenario, plant, vessel, truth_errors)
 
     table = np.full((n, SERIES_WIDTH), np.nan)
-    table[:, 0] = np.arange(n) * h
+    table[:, COL_T] = np.arange(n) * h
     x = np.zeros(4 * chain.NQ)  # the plant's kernel state: q, dq, ddq, tau
     x[:3] = plant.state.q
     q_true, dq_true = x[0:3], x[3:6]  # views: the kernel advances x in place
@@ -569,8 +571,8 @@ def run(
             raise ValueError(f"non-finite torque {tau_in} at t = {t}")
         if rec:
             row = table[k]
-            state = PlantState(t, row[1:4], row[4:7])
-            rec.step(k, t, state, row[7:10].copy(), rpy_err, ok, result)
+            state = PlantState(t, row[COL_Q : COL_Q + 3], row[COL_DQ : COL_DQ + 3])
+            rec.step(k, t, state, row[COL_TAU : COL_TAU + 3].copy(), rpy_err, ok, result)
         if progress and k & 127 == 127:
             now = time.perf_counter()
             if now >= next_report:

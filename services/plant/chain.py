@@ -24,6 +24,8 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
+from services.vessel.motion import MOTION_A, MOTION_DW, MOTION_R, MOTION_V, MOTION_W
+
 NQ = 3
 #: Gravity in the world frame, Pinocchio's (z up).
 GRAVITY = pin.Model().gravity.linear.copy()
@@ -243,8 +245,10 @@ def base_inputs(motions, gravity, out) -> None:
     for n in range(motions.shape[0]):
         m = motions[n]
         for i in range(9):
-            R[i // 3, i % 3] = m[1 + i]
-        base_input(R, m[13:16], m[16:19], m[19:22], m[22:25], gravity, out[n])
+            R[i // 3, i % 3] = m[MOTION_R + i]
+        v, a = m[MOTION_V : MOTION_V + 3], m[MOTION_A : MOTION_A + 3]
+        w, dw = m[MOTION_W : MOTION_W + 3], m[MOTION_DW : MOTION_DW + 3]
+        base_input(R, v, a, w, dw, gravity, out[n])
 
 
 @njit(cache=True)
