@@ -200,7 +200,9 @@ def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
     return BaseMotion(t, R, p, v, a, w, dw)
 
 
-@njit(cache=True)
+# fastmath: lets the sums over the harmonics be vectorised (reassociated); every
+# value is finite, and the test holds the result to 1e-12 of the exact sums.
+@njit(cache=True, fastmath=True)
 def _dof_uniform(t0, dt, w, phase, c, d) -> None:
     """``VesselModel.dof`` at t0 + j dt into d, (3, 3, n): x = Re(c e^(i (w t + phase))),
     dx/dt = -w Im(...), d2x/dt2 = -w^2 x, summed over the harmonics."""
