@@ -75,17 +75,20 @@ def preset_data(name: str, rate_hz: float) -> dict:
 
     ``hardware``: the realistic sensors of the defaults and synchronous PDOs.
     ``paper``: the paper's idealized conditions: encoders and INS without noise
-    or bias, the INS without resolution limits (its MAVLink fields stay float32),
-    the encoders at the drives' 22 bits, the INS at the control rate ``rate_hz``,
-    torque applied on reception."""
+    or bias, the encoders at 28 bits and the INS without resolution limits (its
+    MAVLink fields stay float32), the INS at the control rate ``rate_hz``, torque
+    applied on reception. The drives' torque keeps its resolution (per mille of
+    the rated torque 0x6076, 6.1 mN m)."""
     if name == "hardware":
         return {"drive": {"rpdo_transmission_type": 1}}
     if name == "paper":
         return {
             "drive": {"rpdo_transmission_type": 255},
-            # The resolution stays the drives' (0x608F, 2**22 counts a turn: 1.5e-6 rad),
-            # which the distributed drives and master take from the EDS.
+            # 2**28 counts a turn (0x608F, which the distributed drives and master take
+            # from the scenario): 2.3e-8 rad; int32 counts still span +/-8 turns, of
+            # position and of velocity per second.
             "encoder": {
+                "counts_per_rev": 2**28,
                 "noise_counts": 0.0,
                 "bias_counts": 0.0,
                 "velocity_noise_cps": 0.0,

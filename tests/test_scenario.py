@@ -28,12 +28,12 @@ def test_paper_preset_has_ideal_sensors_at_the_control_rate_and_torque_on_recept
     assert s.drive.rpdo_transmission_type == 255
     assert s.controller.actuation_delay_steps == 0
     assert s.ins.rate_hz == s.controller.rate_hz
-    # What the controller gets is the truth, to the encoder's resolution (1.5e-6 rad).
+    # What the controller gets is the truth, to the encoder's 2.3e-8 rad.
     rng = np.random.default_rng(3)
     enc = EncoderModel(s.encoder, rng)
     q, dq = np.array([0.3, -1.2, 2.9]), np.array([0.05, -0.7, 1.5])
     got_q, got_dq = enc.to_joint(enc.read(q, dq))
-    assert np.max(np.abs(got_q - q)) <= enc.rad_per_count / 2 < 1e-6
+    assert np.max(np.abs(got_q - q)) <= enc.rad_per_count / 2 < 1e-7
     assert np.max(np.abs(got_dq - dq)) <= enc.rad_per_count / 2
     ins = InsModel(s.ins, rng)
     motion = VesselModel(s.vessel, np.random.default_rng(4)).evaluate_many(np.array([0.0]))[0]
