@@ -142,6 +142,12 @@ SERVICE_MAINS = {
 RECORDING_MAINS = {"recover": "recover_main", "report": "report_main", "replay": "replay_main"}
 
 
+def cmd_sweep(args) -> int:
+    from isp_hil.sweep import main as sweep_main
+
+    return sweep_main(args)
+
+
 def cmd_summary(args) -> int:
     from isp_hil.summary import summarize
 
@@ -212,6 +218,25 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("recover", help="rewrite an MCAP file cut short: isp-hil recover --help")
     sub.add_parser("report", help="metrics and plots from a recording: isp-hil report --help")
     sub.add_parser("replay", help="re-publish a recording, or replay it into a controller")
+    sweep = sub.add_parser(
+        "sweep", help="Monte Carlo and parameter sweeps of the embedded run, on Dask"
+    )
+    sweep.add_argument("plan", nargs="?", metavar="PLAN.toml", help="see isp_hil/sweep.py")
+    sweep.add_argument("--out", metavar="DIR", help="results.parquet, summary.md, plots")
+    where = sweep.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=int, metavar="N", help="local cluster of N processes (default: cores)"
+    )
+    where.add_argument(
+        "--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler instead"
+    )
+    sweep.add_argument(
+        "--resume", action="store_true", help="skip the runs already in DIR/results.parquet"
+    )
+    sweep.add_argument("--report", metavar="DIR", help="summary and plots again from DIR")
+    sweep.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    sweep.add_argument("--quiet", action="store_true", help="no progress bar")
+    sweep.set_defaults(func=cmd_sweep)
     summary = sub.add_parser("summary", help="the metrics of a distributed run folder")
     summary.add_argument("run_dir")
     summary.add_argument("--json", action="store_true")
