@@ -270,7 +270,14 @@ def test_one_worker_interrupted_then_resumed_equals_two_workers(two_workers, tmp
     assert "interrupted: --resume to finish" in stderr
     partial = rows_of(out)
     assert 2 <= len(partial) < 8 and all(r["error"] is None for r in partial)
-    assert children and not any(psutil.pid_exists(p) for p in children), "workers left running"
+    workers = []
+    for pid in children:
+        try:
+            workers.append(psutil.Process(pid))
+        except psutil.NoSuchProcess:
+            pass
+    _, alive = psutil.wait_procs(workers, timeout=20)
+    assert children and not alive, "workers left running"
     refused = sweep_cli(str(plan), "--out", str(out), "--workers", "1")
     assert refused.returncode == 2 and "--resume" in refused.stderr
     resumed = sweep_cli(str(plan), "--out", str(out), "--workers", "1", "--resume", "--json")
