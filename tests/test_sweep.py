@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -272,10 +273,8 @@ def test_one_worker_interrupted_then_resumed_equals_two_workers(two_workers, tmp
     assert 2 <= len(partial) < 8 and all(r["error"] is None for r in partial)
     workers = []
     for pid in children:
-        try:
+        with contextlib.suppress(psutil.NoSuchProcess):
             workers.append(psutil.Process(pid))
-        except psutil.NoSuchProcess:
-            pass
     _, alive = psutil.wait_procs(workers, timeout=20)
     assert children and not alive, "workers left running"
     refused = sweep_cli(str(plan), "--out", str(out), "--workers", "1")
