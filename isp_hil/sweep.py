@@ -40,6 +40,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 import time
 import typing
 import zlib
@@ -242,17 +243,18 @@ def _set(data: dict, key: str, value) -> None:
     data[last] = value
 
 
-def run_id(scenario: dict, faults: FaultPlan | None) -> str:
-    """A hash of everything a run depends on: its full scenario and its fault plan."""
-    return _run_id(scenario, _faults_text(faults))
+def run_id(scenario: dict, faults: FaultPlan | None, draw: int | None = None) -> str:
+    """A hash of everything a run depends on, its full scenario and its fault plan, and of
+    its draw: two draws of a ``choice`` may give one scenario, and both are samples."""
+    return _run_id(scenario, _faults_text(faults), draw)
 
 
 def _faults_text(faults: FaultPlan | None) -> str:
     return json.dumps(dataclasses.asdict(faults) if faults else None, sort_keys=True)
 
 
-def _run_id(scenario: dict, faults_text: str) -> str:
-    text = json.dumps(scenario, sort_keys=True) + faults_text
+def _run_id(scenario: dict, faults_text: str, draw: int | None) -> str:
+    text = json.dumps(scenario, sort_keys=True) + faults_text + ("" if draw is None else f"#{draw}")
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -385,9 +387,12 @@ def parse_plan(data: dict, path: Path | None = None) -> SweepPlan:
                             _set(scenario, k, v)
                         scenario["seed"] = seed
                         scenario["controller"]["kind"] = controller
-                        rid = _run_id(scenario, fault_hash_texts[name])
-                        if rid in seen:  # pragma: no cover - repeats are refused above
-                            raise PlanError(f"runs {seen[rid]} and {len(plan.runs)} are the same")
+                        rid = _run_id(scenario, fault_hash_texts[name], j if draws else None)
+                        if rid in seen:  # repeated axis values are refused above
+                            raise PlanError(
+                                f"runs {seen[rid]} and {len(plan.runs)} are the same run:"
+                                " are two fault plans alike?"
+                            )
                         seen[rid] = len(plan.runs)
                         plan.runs.append(
                             RunSpec(
@@ -611,14 +616,22 @@ def _cluster(workers: int | None, scheduler: str | None):
 
     if scheduler:
         return Client(scheduler, timeout="30s"), None
-    cluster = LocalCluster(
-        n_workers=workers or os.cpu_count() or 1,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
+    # The workers ignore SIGINT (inherited): a Ctrl-C in a terminal reaches the whole
+    # process group, and only the sweep should stop, then close the cluster itself.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+    try:
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     return Client(cluster), cluster
 
 

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from isp_hil.scenario import load_scenario, to_dict
-from isp_hil.sweep import NONDETERMINISTIC, PlanError, parse_plan, run_sweep
+from isp_hil.sweep import NONDETERMINISTIC, PlanError, load_plan, parse_plan, run_sweep
 from isp_hil.sweep_report import to_toml
 
 SIM_METRICS = (
@@ -155,6 +155,14 @@ def test_plan_refused_before_anything_runs(data, named):
         parse_plan(data)
 
 
+def test_plan_refuses_two_fault_plans_alike(tmp_path):
+    for name in ("a.toml", "b.toml"):
+        (tmp_path / name).write_text('[[fault]]\nkind = "can_drop"\nfraction = 0.1\n')
+    (tmp_path / "plan.toml").write_text('[faults]\nplans = ["a.toml", "b.toml"]\n')
+    with pytest.raises(PlanError, match="fault plans alike"):
+        load_plan(tmp_path / "plan.toml")
+
+
 def test_scenario_toml_round_trip():
     scenario = load_scenario(None)
     scenario.ins.gyro_noise_dps = 1e-05
@@ -253,7 +261,13 @@ def test_one_worker_interrupted_then_resumed_equals_two_workers(two_workers, tmp
     folder, _, _ = two_workers
     plan, out = folder / "plan.toml", tmp_path / "out"
     cmd = [sys.executable, "-m", "isp_hil.cli", "sweep", str(plan), "--out", str(out)]
-    proc = subprocess.Popen([*cmd, "--workers", "1", "--quiet"], stderr=subprocess.PIPE, text=True)
+    # In a session of its own, so that Ctrl-C can reach the whole group, as in a terminal.
+    proc = subprocess.Popen(
+        [*cmd, "--workers", "1", "--quiet"],
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     children: set[int] = set()
     try:
         deadline = time.monotonic() + 300
@@ -262,11 +276,12 @@ def test_one_worker_interrupted_then_resumed_equals_two_workers(two_workers, tmp
             if (out / "results.parquet").exists() and len(rows_of(out)) >= 2:
                 break
             time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)
         _, stderr = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
     assert proc.returncode == 130, stderr
     assert "interrupted: --resume to finish" in stderr
     partial = rows_of(out)
