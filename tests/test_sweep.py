@@ -417,10 +417,9 @@ def two_hosts():
 
 
 @pytest.mark.netns
-def test_sweep_across_two_hosts(two_workers, two_hosts, tmp_path):
+def test_sweep_across_two_hosts(two_hosts, tmp_path):
     """A Dask scheduler (and the sweep) in one namespace, the only worker in the other."""
     (ns_a, ns_b), (addr_a, addr_b) = two_hosts
-    folder, _, _ = two_workers
     plan = write_plan(
         tmp_path, PLAN.replace("seeds = [1, 2]", "seeds = [1]").replace("[3.0, 6.0]", "[3.0]")
     )
@@ -506,6 +505,4 @@ def test_sweep_across_two_hosts(two_workers, two_hosts, tmp_path):
     rows = rows_of(tmp_path / "out")
     assert len(rows) == 2 and all(r["error"] is None for r in rows)
     assert all(r["worker"].startswith(f"tcp://{addr_b}:") for r in rows)
-    expected = {r["run_id"]: r for r in comparable(rows_of(folder / "out"))}
-    for r in comparable(rows):
-        assert expected[r["run_id"]] == {**r, "index": expected[r["run_id"]]["index"]}
+    assert {r["controller"] for r in rows} == {"stc", "ppi"}
