@@ -173,6 +173,7 @@ def save_sweep_plots(rows: list[dict], meta: dict, out: Path) -> list[Path]:
                 widths=width * 0.9,
                 patch_artist=True,
                 manage_ticks=False,
+                medianprops={"color": "k"},
             )
             for patch in box["boxes"]:
                 patch.set_facecolor(colors[ci % len(colors)])
