@@ -622,7 +622,7 @@ def _cluster(workers: int | None, scheduler: str | None):
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
     try:
         cluster = LocalCluster(
-            n_workers=workers or os.cpu_count() or 1,
+            n_workers=workers or _cores(),
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
@@ -633,6 +633,13 @@ def _cluster(workers: int | None, scheduler: str | None):
         if main_thread:
             signal.signal(signal.SIGINT, previous)
     return Client(cluster), cluster
+
+
+def _cores() -> int:
+    """The cores this process may run on (a container or taskset may give fewer)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 def _interrupt(signum, frame):
