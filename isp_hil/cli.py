@@ -209,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     service = sub.add_parser("service", help="run one service: isp-hil service NAME --help")
     service.add_argument("name", choices=sorted(SERVICE_MAINS))
     sub.add_parser("router", help="a Zenoh router (no zenohd needed): isp-hil router --help")
+    sub.add_parser("certs", help="certificates for a secured run: isp-hil certs --help")
     sub.add_parser("recover", help="rewrite an MCAP file cut short: isp-hil recover --help")
     sub.add_parser("report", help="metrics and plots from a recording: isp-hil report --help")
     sub.add_parser("replay", help="re-publish a recording, or replay it into a controller")
@@ -226,6 +227,10 @@ def main(argv: list[str] | None = None) -> int:
         from isp_hil.transport.zenoh_session import router_main
 
         return router_main(argv[1:])
+    if argv[:1] == ["certs"]:
+        from isp_hil.transport.security import certs_main
+
+        return certs_main(argv[1:])
     if argv[:1] and argv[0] in RECORDING_MAINS:
         from isp_hil import recording_cli
 

@@ -1,0 +1,144 @@
+"""The secured bus: run certificates, mutual TLS and per-service access control,
+on a real Zenoh router (a Python session in router mode) and real client sessions."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import zenoh
+from e2e import free_port
+
+from bus_schemas import canopen as wire
+from bus_schemas import keys
+from isp_hil.cli import main as cli_main
+from isp_hil.transport.security import (
+    Identity,
+    SecurityError,
+    access_control,
+    make_certs,
+    run_identities,
+    secure_config,
+    service_access,
+)
+from isp_hil.transport.zenoh_session import zenoh_config
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    assert cli_main(["certs", str(d), "--host", "local=127.0.0.1"]) == 0
+    return d
+
+
+@pytest.fixture(scope="module")
+def router(certs):
+    """A TLS router on a free loopback port, with the run's access-control rules."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    conf = zenoh_config("router", listen=[endpoint])
+    rules = access_control(service_access(), ["router-local"])
+    session = zenoh.open(
+        secure_config(conf, Identity.load(certs, "router-local"), listening=True, access=rules)
+    )
+    yield endpoint
+    session.close()
+
+
+def client(certs, endpoint: str, name: str | None) -> zenoh.Session:
+    conf = zenoh_config("client", connect=[endpoint])
+    if name is not None:
+        secure_config(conf, Identity.load(certs, name), listening=False)
+    return zenoh.open(conf)
+
+
+class Seen:
+    """The keys a subscriber received."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.keys: list[str] = []
+        self._cond = threading.Condition()
+        self._sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        with self._cond:
+            self.keys.append(str(sample.key_expr))
+            self._cond.notify_all()
+
+    def wait_for(self, key: str, timeout: float = 5.0) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: key in self.keys, timeout)
+
+
+def can_key(cob_id: int) -> str:
+    return keys.can_frame("can0", cob_id)
+
+
+def test_certificates_are_signed_by_the_run_ca_and_keys_are_private(certs):
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    ca = x509.load_pem_x509_certificate((certs / "ca.pem").read_bytes())
+    for name in [*run_identities(), "router-local"]:
+        cert = x509.load_pem_x509_certificate((certs / f"{name}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == name
+        assert (certs / f"{name}.key").stat().st_mode & 0o077 == 0
+    assert "observer" in run_identities() and "drive1" in run_identities()
+
+
+def test_a_missing_certificate_is_a_clear_error(tmp_path):
+    with pytest.raises(SecurityError, match="no certificate for 'drive1'"):
+        Identity.load(tmp_path, "drive1")
+    with pytest.raises(SystemExit):
+        cli_main(["certs", str(tmp_path), "--host", "noequals"])
+
+
+def test_a_client_without_a_certificate_cannot_connect(router):
+    conf = zenoh_config("client", connect=[router])
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(conf)
+
+
+def test_a_certificate_of_another_ca_cannot_connect(router, tmp_path):
+    make_certs(tmp_path, ["drive1"])  # a CA of its own, same names
+    with pytest.raises(zenoh.ZError):
+        client(tmp_path, router, "drive1")
+
+
+def test_drive1_may_put_only_its_own_identifiers(certs, router):
+    observer = client(certs, router, "observer")
+    drive1 = client(certs, router, "drive1")
+    try:
+        seen = Seen(observer, keys.ALL)
+        time.sleep(0.3)  # the subscription reaches the router
+        for cob_id in (wire.NMT_ID, wire.rpdo_id(1), wire.tpdo_id(2), wire.SYNC_ID):
+            drive1.put(can_key(cob_id), b"refused")
+        drive1.put(keys.plant_truth(), b"refused")
+        drive1.put(can_key(wire.tpdo_id(1)), b"allowed")  # the last one put
+        assert seen.wait_for(can_key(wire.tpdo_id(1)))
+        time.sleep(0.3)
+        assert seen.keys == [can_key(wire.tpdo_id(1))]
+    finally:
+        drive1.close()
+        observer.close()
+
+
+def test_the_controller_may_command_the_drives_and_the_observer_may_put_nothing(certs, router):
+    drive2 = client(certs, router, "drive2")
+    controller = client(certs, router, "controller")
+    observer = client(certs, router, "observer")
+    try:
+        at_drive = Seen(drive2, can_key(wire.rpdo_id(2)))
+        nmt = Seen(drive2, can_key(wire.NMT_ID))
+        time.sleep(0.3)
+        observer.put(can_key(wire.NMT_ID), b"\x02\x00")  # NMT stop: refused
+        controller.put(can_key(wire.rpdo_id(2)), b"\x0f\x00\x10\x00")
+        controller.put(can_key(wire.NMT_ID), b"\x01\x00")
+        assert at_drive.wait_for(can_key(wire.rpdo_id(2)))
+        assert nmt.wait_for(can_key(wire.NMT_ID))
+        time.sleep(0.3)
+        assert nmt.keys == [can_key(wire.NMT_ID)]  # the controller's only
+    finally:
+        for s in (drive2, controller, observer):
+            s.close()
