@@ -36,6 +36,8 @@ from pathlib import Path
 
 from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import CLOCKS, SERVICES
+from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
+from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
 from services.controller.config import KINDS
 
 
@@ -148,7 +150,9 @@ def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
     raise LaunchError(f"the Zenoh router at {endpoint} did not come up in {timeout:g} s")
 
 
-def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> None:
+def write_run_config(
+    path: Path, args, run_dir: Path, connect: list[str], certs: Path | None = None
+) -> None:
     scenario = str(Path(args.scenario).resolve()) if args.scenario else ""
     path.write_text(
         "[run]\n"
@@ -161,6 +165,7 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         "[zenoh]\n"
         f"connect = {json.dumps(connect)}\n"
         'mode = "client"\n'
+        f"certs = {json.dumps(str(certs) if certs else '')}\n"
         "[can]\n"
         f"interface = {json.dumps(args.can_interface)}\n"
         f"channel = {json.dumps(args.can_channel)}\n"
@@ -184,9 +189,16 @@ def main(argv=None) -> int:
     p.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
     p.add_argument("--record", metavar="FILE.mcap", help="record every key of the run to MCAP")
     p.add_argument(
+        "--secure",
+        action="store_true",
+        help="mutual TLS on every Zenoh link and per-service access control: a run CA "
+        "and a certificate per service in RUN_DIR/certs (see ops/make_certs.sh)",
+    )
+    p.add_argument(
         "--zenoh",
         metavar="ENDPOINT",
-        help="one host: the router endpoint (default a free tcp/127.0.0.1 port)",
+        help=f"one host: the router endpoint (default {DEFAULT_ENDPOINT} if it is free, "
+        "else a free loopback port)",
     )
     p.add_argument(
         "--no-router",
@@ -235,8 +247,10 @@ def main(argv=None) -> int:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text())
         else:
-            endpoint = args.zenoh or f"tcp/127.0.0.1:{free_port()}"
-            hosts = [Host("local", endpoint, [], list(SERVICES))]
+            hosts = [Host("local", args.zenoh or default_endpoint(), [], list(SERVICES))]
+        if args.secure:
+            for host in hosts:  # the same address and port, over TLS
+                host.endpoint = "tls/" + host.endpoint.split("/", 1)[1]
         return run(launcher, hosts, args, run_dir)
     except (LaunchError, OSError) as exc:
         launcher.say(f"error: {exc}")
@@ -252,17 +266,20 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
     say(f"run folder {run_dir}")
+    certs = make_run_certs(hosts, run_dir) if args.secure else None
     for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]
         for ep in others:
             cmd += ["--connect", ep]
+        if certs is not None:
+            cmd += ["--certs", str(certs), "--name", f"{ROUTER_PREFIX}{host.name}"]
         launcher.start(f"router-{host.name}", cmd, host.prefix)
     for host in hosts:
         wait_for_port(host.endpoint, host.prefix, 20.0)
     for host in hosts:
         config = run_dir / f"run-{host.name}.toml"
-        write_run_config(config, args, run_dir, [host.endpoint])
+        write_run_config(config, args, run_dir, [host.endpoint], certs)
         if args.record and host is hosts[0]:  # subscribed before the plant starts the clock
             launcher.start(
                 "recorder",
@@ -282,7 +299,9 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     say(
         f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
         f"{args.controller}, seed {args.seed}"
+        + (", secured: mutual TLS and access control" if certs else "")
     )
+    say(f"outside tools join with: source {write_join_file(run_dir, hosts[0].endpoint, certs)}")
     procs = dict(launcher.procs)
     commands = {
         name: (cmd, host.prefix)
@@ -292,7 +311,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     }
     kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
     if kills.pending:
-        kills.connect(hosts[0].endpoint)
+        kills.connect(hosts[0].endpoint, certs)
     deadline = time.monotonic() + 600.0 + 60.0 * args.duration
     t0 = time.monotonic()
     next_report = t0 + 5.0
@@ -344,6 +363,38 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     return 0
 
 
+def default_endpoint() -> str:
+    """The documented endpoint when nothing listens there, else a free loopback port."""
+    host, port = DEFAULT_ENDPOINT.split("/", 1)[1].rsplit(":", 1)
+    with socket.socket() as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError:
+            return f"tcp/127.0.0.1:{free_port()}"
+    return DEFAULT_ENDPOINT
+
+
+def make_run_certs(hosts: list[Host], run_dir: Path) -> Path:
+    """A run CA and every certificate of a secured run, in RUN_DIR/certs; each host's
+    router certificate names the address it listens on."""
+    certs = run_dir / "certs"
+    addrs = {h.name: [h.endpoint.split("/", 1)[1].rsplit(":", 1)[0]] for h in hosts}
+    make_certs(certs, run_identities(), addrs)
+    return certs
+
+
+def write_join_file(run_dir: Path, endpoint: str, certs: Path | None) -> Path:
+    """RUN_DIR/zenoh.env: what an outside tool (python -m can.logger -i zenoh -c can0,
+    can.viewer, a canopen master) sources to join the run: the router, and in a
+    secured run the certificates, as the read-only observer."""
+    lines = [f"export {ENV_CONNECT}={endpoint}"]
+    if certs is not None:
+        lines += [f"export {ENV_CERTS}={certs}", f"export {ENV_IDENTITY}={OBSERVER}"]
+    path = run_dir / "zenoh.env"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def service_command(isp: list[str], name: str, config: Path) -> list[str]:
     cmd = isp + ["service", "drive" if name.startswith("drive") else name, "--config", str(config)]
     return cmd + ["--node-id", name[-1]] if name.startswith("drive") else cmd
@@ -377,11 +428,12 @@ class KillSchedule:
         self.t0 = None
         self.session = None
 
-    def connect(self, endpoint: str) -> None:
+    def connect(self, endpoint: str, certs: Path | None = None) -> None:
         from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
 
+        identity = Identity.load(certs, "start_all") if certs else None
         try:
-            self.session = open_session("client", [endpoint], wait=5.0)
+            self.session = open_session("client", [endpoint], wait=5.0, identity=identity)
         except ZenohSessionError as exc:  # a router in another namespace: the file only
             self.launcher.say(f"kill events go to fault_events.jsonl only: {exc}")
 

@@ -40,6 +40,9 @@ class RunSettings:
 class ZenohSettings:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     mode: str = "client"
+    #: A secured run's certificate folder (isp-hil certs): mutual TLS, each service
+    #: presenting the certificate of its own name. Empty: plain TCP.
+    certs: str = ""
 
 
 @dataclass
@@ -83,6 +86,9 @@ class RunConfig:
             raise ScenarioError("run.step_timeout_s must be > 0")
         if self.zenoh.mode not in ("client", "peer"):
             raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
+        if self.zenoh.certs and self.zenoh.mode != "client":
+            # A peer link bypasses the routers, and with them the access control.
+            raise ScenarioError("zenoh.certs (a secured run) needs zenoh.mode client")
         from isp_hil.transport.zenoh_session import ZenohConfigError, parse_endpoints
 
         try:

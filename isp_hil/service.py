@@ -26,6 +26,7 @@ from collections.abc import Callable
 from bus_schemas import keys, messages
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
+from isp_hil.transport.security import Identity, SecurityError
 from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, open_session
 
 HEALTH_PERIOD_S = 1.0
@@ -339,7 +340,11 @@ def service_main(
         log.error(f"bad config: {exc}")
         return 2
     try:
-        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=5.0)
+        identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
+        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=5.0, identity=identity)
+    except SecurityError as exc:
+        log.error(f"bad config: {exc}")
+        return 2
     except ZenohSessionError as exc:
         log.error(f"bus unreachable: {exc}")
         return 3

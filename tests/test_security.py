@@ -115,7 +115,11 @@ def test_drive1_may_put_only_its_own_identifiers(certs, router):
         for cob_id in (wire.NMT_ID, wire.rpdo_id(1), wire.tpdo_id(2), wire.SYNC_ID):
             drive1.put(can_key(cob_id), b"refused")
         drive1.put(keys.plant_truth(), b"refused")
-        drive1.put(can_key(wire.tpdo_id(1)), b"allowed")  # the last one put
+        # As the services publish: a declared publisher, which sends only where it
+        # knows of a subscriber (here, the observer's isp/v1/**).
+        tpdo1 = drive1.declare_publisher(can_key(wire.tpdo_id(1)))
+        time.sleep(0.3)
+        tpdo1.put(b"allowed")  # the last one
         assert seen.wait_for(can_key(wire.tpdo_id(1)))
         time.sleep(0.3)
         assert seen.keys == [can_key(wire.tpdo_id(1))]

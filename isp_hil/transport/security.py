@@ -179,8 +179,14 @@ def access_control(access: dict[str, Access], routers: Iterable[str]) -> dict:
         )
         return rule_id
 
+    # Every client learns which subscriptions and queryables exist (a declared
+    # publisher sends only where it knows of a subscriber): they are declared under
+    # wildcards (isp/v1/health/*, isp/v1/**), which no narrower rule would cover.
+    discovery = rule(
+        "discovery", ["declare_subscriber", "declare_queryable"], ["egress"], [keys.ALL]
+    )
     for name, a in sorted(access.items()):
-        ids = []
+        ids = [discovery]
         if a.put:
             ids.append(rule(f"{name}-put", ["put", "delete"], ["ingress"], a.put))
         if a.subscribe:
@@ -332,6 +338,11 @@ def make_certs(
         write_key(key, out / f"{cn}.key")
         made.append(path)
     return made
+
+
+def router_names(cert_dir: str | Path) -> list[str]:
+    """The routers of a run: the ``router-*`` certificates in its folder."""
+    return sorted(p.stem for p in Path(cert_dir).glob(f"{ROUTER_PREFIX}*.pem"))
 
 
 def run_identities() -> list[str]:

@@ -7,6 +7,10 @@ design.md require. Defaults come from the environment:
 - ``ISP_HIL_ZENOH``: comma-separated connect endpoints, default
   ``tcp/127.0.0.1:7447``.
 - ``ISP_HIL_ZENOH_MODE``: ``client`` (default), ``peer`` or ``router``.
+- ``ISP_HIL_ZENOH_CERTS``: a secured run's certificate folder
+  (``ops/start_all.sh --secure``); with it, links are mutual TLS and the session
+  presents the certificate ``ISP_HIL_ZENOH_IDENTITY`` (default ``observer``, the
+  read-only identity for outside tools). See isp_hil.transport.security.
 - ``ZENOH_RUNTIME`` (zenoh's own): the thread layout of zenoh's runtime. Unless
   it is set, a client or peer session opened here sets :data:`RUNTIME`, which
   hands the network work over to one application thread: on two cores shared by
@@ -48,8 +52,21 @@ from collections.abc import Callable, Iterable, Sequence
 
 import zenoh
 
+from isp_hil.transport.security import (
+    OBSERVER,
+    ROUTER_PREFIX,
+    Identity,
+    SecurityError,
+    access_control,
+    router_names,
+    secure_config,
+    service_access,
+)
+
 ENV_CONNECT = "ISP_HIL_ZENOH"
 ENV_MODE = "ISP_HIL_ZENOH_MODE"
+ENV_CERTS = "ISP_HIL_ZENOH_CERTS"
+ENV_IDENTITY = "ISP_HIL_ZENOH_IDENTITY"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_MODE = "client"
 MODES = ("client", "peer", "router")
@@ -176,6 +193,8 @@ def zenoh_config(
     *,
     gossip: bool = False,
     connect_timeout_ms: int | None = None,
+    identity: Identity | None = None,
+    access: dict | None = None,
 ) -> zenoh.Config:
     """A Zenoh config with multicast scouting off and explicit endpoints.
 
@@ -190,6 +209,10 @@ def zenoh_config(
 
     ``gossip`` enables gossip scouting; only a mesh of peers behind a router
     needs it (on the router and on every peer), client sessions never do.
+
+    ``identity`` (default: from ``ISP_HIL_ZENOH_CERTS``, if set) makes every link
+    mutual TLS with that certificate; ``access``, on a router, its access-control
+    rules (:func:`isp_hil.transport.security.access_control`).
     """
     mode = _check_mode(mode) if mode is not None else default_mode()
     if connect is None:
@@ -220,7 +243,23 @@ def zenoh_config(
         conf.insert_json5("connect/exit_on_failure", "true")
     elif connect_timeout_ms is not None:
         conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
+    if identity is None and mode != "router":
+        identity = identity_from_env()
+    if identity is not None:
+        secure_config(conf, identity, listening=bool(listen_eps), access=access)
     return conf
+
+
+def identity_from_env() -> Identity | None:
+    """The certificate ``ISP_HIL_ZENOH_IDENTITY`` (default observer) of the folder
+    ``ISP_HIL_ZENOH_CERTS``, or None when that is not set."""
+    cert_dir = os.environ.get(ENV_CERTS)
+    if not cert_dir:
+        return None
+    try:
+        return Identity.load(cert_dir, os.environ.get(ENV_IDENTITY) or OBSERVER)
+    except SecurityError as exc:
+        raise ZenohConfigError(str(exc)) from exc
 
 
 def open_session(
@@ -230,6 +269,8 @@ def open_session(
     *,
     gossip: bool = False,
     wait: float = 0.0,
+    identity: Identity | None = None,
+    access: dict | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session with :func:`zenoh_config`.
 
@@ -238,7 +279,7 @@ def open_session(
     answered, with the endpoints in its message.
     """
     mode = _check_mode(mode) if mode is not None else default_mode()
-    conf = zenoh_config(mode, connect, listen, gossip=gossip)
+    conf = zenoh_config(mode, connect, listen, gossip=gossip, identity=identity, access=access)
     if mode != "router":
         os.environ.setdefault("ZENOH_RUNTIME", RUNTIME)
     endpoints = json.loads(conf.get_json("connect/endpoints"))
@@ -266,7 +307,7 @@ def open_session(
         time.sleep(min(delay, remaining))
         delay = min(delay * 2, 0.5)
         # a config is consumed by zenoh.open: rebuild it for the next try
-        conf = zenoh_config(mode, connect, listen, gossip=gossip)
+        conf = zenoh_config(mode, connect, listen, gossip=gossip, identity=identity, access=access)
 
 
 def run_router(
@@ -275,6 +316,8 @@ def run_router(
     *,
     stop: threading.Event | None = None,
     on_ready: Callable[[zenoh.Session, list[str]], None] | None = None,
+    identity: Identity | None = None,
+    access: dict | None = None,
 ) -> None:
     """Run a Zenoh router in this process (a Python session in router mode) until ``stop``.
 
@@ -288,7 +331,9 @@ def run_router(
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
-        session = open_session("router", connect=connect or [], listen=listen_eps)
+        session = open_session(
+            "router", connect=connect or [], listen=listen_eps, identity=identity, access=access
+        )
         try:
             if on_ready is not None:
                 on_ready(session, listen_eps)
@@ -319,11 +364,27 @@ def router_main(argv: Sequence[str] | None = None) -> int:
         metavar="ENDPOINT",
         help="other routers to connect to, repeatable or comma-separated (default none)",
     )
+    parser.add_argument(
+        "--certs",
+        metavar="DIR",
+        help="a secured run's certificates (isp-hil certs): mutual TLS on every link and "
+        "the run's per-service access control",
+    )
+    parser.add_argument(
+        "--name",
+        default=f"{ROUTER_PREFIX}local",
+        help="this router's certificate, with --certs (default %(default)s)",
+    )
     args = parser.parse_args(argv)
+    identity = access = None
     try:
         listen_eps = parse_endpoints(args.listen) or [DEFAULT_ENDPOINT]
         connect_eps = parse_endpoints(args.connect)
-    except ZenohConfigError as exc:
+        if args.certs:
+            identity = Identity.load(args.certs, args.name)
+            # Any channel name: the rules are on the CAN identifiers.
+            access = access_control(service_access("*"), router_names(args.certs))
+    except (ZenohConfigError, SecurityError) as exc:
         parser.error(str(exc))
     zenoh.try_init_log_from_env()
 
@@ -331,7 +392,7 @@ def router_main(argv: Sequence[str] | None = None) -> int:
         print(f"isp-hil router: listening on {', '.join(eps)} (zid {session.zid()})", flush=True)
 
     try:
-        run_router(listen_eps, connect_eps, on_ready=ready)
+        run_router(listen_eps, connect_eps, on_ready=ready, identity=identity, access=access)
     except ZenohSessionError as exc:
         print(f"isp-hil router: {exc}", file=sys.stderr, flush=True)
         return 1
