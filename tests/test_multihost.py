@@ -40,7 +40,11 @@ def two_hosts():
             subprocess.run(["ip", "netns", "del", n], capture_output=True)
 
 
-def test_closed_loop_across_two_hosts(tmp_path, two_hosts):
+@pytest.mark.parametrize("security", ["plain", "secure"])
+def test_closed_loop_across_two_hosts(tmp_path, two_hosts, security):
+    """The same RPY target over plain TCP and over mutual TLS with access control
+    (start_all --secure: the hosts' endpoints are then tls/, certificates in the run
+    folder, each router naming its host's address)."""
     (ship, lab), (ship_ip, lab_ip) = two_hosts
     hosts = tmp_path / "hosts"
     hosts.write_text(
@@ -49,9 +53,13 @@ def test_closed_loop_across_two_hosts(tmp_path, two_hosts):
         "service vessel,plant,drive1,drive2,drive3,ins ship\n"
         "service controller lab\n"
     )
+    secure = ["--secure"] if security == "secure" else []
     metrics, _ = start_all(
-        "--duration", "20", "--hosts", str(hosts), "--run-dir", str(tmp_path / "run")
+        "--duration", "20", "--hosts", str(hosts), "--run-dir", str(tmp_path / "run"), *secure
     )
     assert metrics["hosts"] == 2
+    if secure:
+        assert (tmp_path / "run" / "certs" / "router-lab.pem").exists()
+        assert "tls/" in (tmp_path / "run" / "zenoh.env").read_text()
     assert max(metrics["rpy_err_max_deg"]) <= 0.03, metrics
-    print(f"two hosts: real-time factor {metrics['real_time_factor']:.3f}")
+    print(f"two hosts, {security}: real-time factor {metrics['real_time_factor']:.3f}")

@@ -3,6 +3,7 @@ on a real Zenoh router (a Python session in router mode) and real client session
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -10,8 +11,8 @@ import pytest
 import zenoh
 from e2e import free_port
 
+from bus_schemas import can_frame, keys
 from bus_schemas import canopen as wire
-from bus_schemas import keys
 from isp_hil.cli import main as cli_main
 from isp_hil.transport.security import (
     Identity,
@@ -146,3 +147,78 @@ def test_the_controller_may_command_the_drives_and_the_observer_may_put_nothing(
     finally:
         for s in (drive2, controller, observer):
             s.close()
+
+
+# -- end to end: a secured run of every service -------------------------------------
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+def plant_running(run_dir) -> bool:
+    log = run_dir / "plant.log"
+    return log.exists() and '"running"' in log.read_text()
+
+
+@pytest.mark.slow
+def test_a_secured_run_refuses_an_intruder_with_a_drive_certificate_and_is_recorded(tmp_path):
+    """start_all --secure: a client holding drive 1's certificate puts NMT stop and a
+    full-scale RPDO for the whole run; the router refuses both, so neither the drives
+    nor the recorder ever see them, and the loop closes as usual."""
+    import subprocess
+
+    from e2e import START_ALL, log_tails
+
+    from isp_hil.recording import read_samples
+
+    run_dir, mcap = tmp_path / "run", tmp_path / "run.mcap"
+    args = ["--secure", "--duration", "2", "--record", str(mcap), "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(
+        ["bash", str(START_ALL), "--json", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    nmt_stop, rpdo_full = b"\x02\x00", b"\x0f\x00\xff\x7f"
+    intruder = None
+    try:
+        wait_for(lambda: plant_running(run_dir), 600, "the plant to run")
+        env = dict(
+            line.removeprefix("export ").split("=", 1)
+            for line in (run_dir / "zenoh.env").read_text().splitlines()
+        )
+        intruder = client(run_dir / "certs", env["ISP_HIL_ZENOH"], "drive1")
+        nmt = intruder.declare_publisher(can_key(wire.NMT_ID))
+        rpdo = intruder.declare_publisher(can_key(wire.rpdo_id(2)))
+
+        def frame(cob_id, data):
+            import can
+
+            return can_frame.encode(
+                can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+            )
+
+        while proc.poll() is None:
+            nmt.put(frame(wire.NMT_ID, nmt_stop))
+            rpdo.put(frame(wire.rpdo_id(2), rpdo_full))
+            time.sleep(0.01)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if intruder is not None:
+            intruder.close()
+        if proc.poll() is None:
+            proc.terminate()
+            proc.communicate(timeout=60)
+    assert proc.returncode == 0, err[-3000:] + log_tails(args)
+    metrics = json.loads(out)
+    assert metrics["control_on_at_s"] is not None
+    seen = [s.payload for s in read_samples(mcap) if s.key == keys.can_frames("can0")]
+    assert len(seen) > 5000
+    decoded = [can_frame.decode(p) for p in seen]
+    assert not [m for m in decoded if m.arbitration_id == wire.NMT_ID and bytes(m.data) == nmt_stop]
+    assert not [m for m in decoded if bytes(m.data) == rpdo_full]

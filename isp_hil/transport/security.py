@@ -112,7 +112,8 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         ),
         "ins": Access(
             put=(*own("ins"), keys.mavlink_bytes("ins"), keys.fault_event()),
-            subscribe=(keys.plant_truth(), keys.clock_tick()),
+            # A MAVLink link is two-way: the INS end listens on it too.
+            subscribe=(keys.plant_truth(), keys.clock_tick(), keys.mavlink_bytes("ins")),
             query=(keys.vessel_motion(),),
         ),
         "controller": Access(
