@@ -6,6 +6,10 @@ set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/bootstrap.sh"
 cd "$ISP_HIL_ROOT"
 ruff check .
+# Compile the numeric kernels into numba's cache once, before the services of many
+# tests start at the same time and each would compile them (a fresh machine).
+echo "compiling numeric kernels (cached after the first run)..." >&2
+isp-hil sim --compare --duration 0.05 --quiet --json >/dev/null
 python -m pytest "$@"
 if [[ "${ISP_HIL_SKIP_VM:-0}" != 1 ]]; then
     bash ops/vcan_vm.sh

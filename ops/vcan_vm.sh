@@ -124,6 +124,13 @@ if [[ ${VCAN_VM_COLLECT:-marked} != all && -d $REPO/tests ]]; then
     done < <(grep -rlE --include='test_*.py' --include='*_test.py' 'mark\.vcan\b' "$REPO/tests" | sort)
 fi
 
+# numba caches kernels per CPU model, and the emulated guest's differs from the
+# host's: compiling there would take minutes per process. Build them here for a
+# generic x86-64 target, which the guest then loads from the cache (same files).
+log "compiling numeric kernels for a generic CPU (numba cache, shared with the guest)"
+(cd "$REPO" && NUMBA_CPU_NAME=generic "$PY" -m isp_hil.cli sim --compare --duration 0.05 \
+    --quiet --json >/dev/null) || die "cannot compile the numeric kernels"
+
 HOST_START_EPOCH=$(date +%s)
 {
     printf '#!/bin/bash\n'
@@ -136,6 +143,7 @@ HOST_START_EPOCH=$(date +%s)
 set -u
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
+export NUMBA_CPU_NAME=generic # the kernels the host compiled for the guest
 glog() { printf '[vcan_vm guest +%ss] %s\n' "$(($(date +%s) - HOST_START_EPOCH))" "$*"; }
 fail() { glog "ERROR: $*"; printf '%s\n' "$*" >"$RES/guest.failed"; exit 3; }
 date +%s >"$RES/guest_start_epoch"
