@@ -12,7 +12,8 @@ from isp_hil.faults import FaultInjector
 
 class FaultyBus:
     """Sends through ``bus`` what the injector lets through; ``on_sent`` sees every
-    frame actually put on the bus, so lockstep counts stay exact."""
+    frame actually put on the bus, so lockstep counts stay exact. With no CAN fault
+    in the plan a frame goes straight to ``bus`` (or ``on_sent``), untouched."""
 
     def __init__(
         self,
@@ -26,17 +27,22 @@ class FaultyBus:
         self.t = 0.0
         self.cycle = 0
         self._delayed: list[tuple[int, can.Message]] = []
+        self.sent = 0  # frames put on the bus
+        if injector is None or not injector.touches_can:
+            self.send = self._put_counted
+
+    def _put_counted(self, msg: can.Message, timeout: float | None = None) -> int:
+        self._put(msg)
+        return 1
 
     def _put(self, msg: can.Message) -> None:
         self.bus.send(msg)
+        self.sent += 1
         if self.on_sent is not None:
             self.on_sent(msg)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> int:
         """Returns the number of frames put on the bus now."""
-        if self.injector is None:
-            self._put(msg)
-            return 1
         sent = 0
         for cob_id, data, delay in self.injector.can_frame(
             self.t, msg.arbitration_id, bytes(msg.data)

@@ -202,6 +202,11 @@ class FaultInjector:
         self.silent = False  # a drive outage: nothing this service sends goes out
         self._started: set[int] = set()  # window faults whose start was reported
 
+    @property
+    def touches_can(self) -> bool:
+        """Whether any fault of the plan acts on the CAN frames this service sends."""
+        return bool(self.plan.of(*CAN_KINDS, "drive_outage"))
+
     def _hit(self, i: int, f: Fault) -> bool:
         return f.fraction >= 1.0 or self._rng[i].random() < f.fraction
 

@@ -40,13 +40,13 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
-from functools import partial
 
 import can
 import canopen
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
+from bus_schemas.pdo import codec_of
 from isp_hil.transport.canopen_glue import (
     CountingNetwork,
     HandleListener,
@@ -118,6 +118,11 @@ class NodeState:
         )
 
 
+def _codec(remote: canopen.RemoteNode, pdo_map) -> tuple[struct.Struct, tuple[int, ...]]:
+    objects = [(v.index, v.subindex, v.length) for v in pdo_map.map]
+    return codec_of(remote.object_dictionary, objects), tuple(i for i, _, _ in objects)
+
+
 def next_controlword(state: S | None, target: str, fault_reset: bool, previous: int) -> int:
     """The controlword that moves a drive one step from ``state`` towards ``target``.
 
@@ -174,20 +179,24 @@ class CanopenMaster:
         self.remotes: dict[int, canopen.RemoteNode] = {}
         self._nodes: dict[int, NodeState] = {}
         self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
-        self._tpdo_slot: dict[int, tuple[int, str]] = {}
+        #: The fast path, codecs from the EDS's PDO mapping: TPDO COB-ID -> (node state,
+        #: TPDO number, codec, mapped indices); node id -> RPDO1 (COB-ID, codec, indices).
+        self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple[int, ...]]] = {}
+        self._rpdo_codecs: dict[int, tuple[int, struct.Struct, tuple[int, ...]]] = {}
         for n in self.node_ids:
             remote = canopen.RemoteNode(n, str(eds))
             self.network.add_node(remote)
             remote.tpdo.read(from_od=True)
             remote.rpdo.read(from_od=True)
             self.remotes[n] = remote
-            self._nodes[n] = NodeState(n)
+            self._nodes[n] = st = NodeState(n)
             for number, pdo_map in remote.tpdo.map.items():
                 if pdo_map.enabled and pdo_map.cob_id:
-                    pdo_map.add_callback(partial(self._on_tpdo, n))
-                    slot = "last_tpdo1_t" if number == 1 else "last_tpdo2_t"
-                    self._tpdo_slot[pdo_map.cob_id] = (n, slot)
-                    self._rx[pdo_map.cob_id] = ((math.ceil(pdo_map.length / 8),), self._notify)
+                    codec, indices = _codec(remote, pdo_map)
+                    self._tpdo_codecs[pdo_map.cob_id] = (st, number, codec, indices)
+                    self._rx[pdo_map.cob_id] = ((codec.size,), self._on_tpdo)
+            rpdo1 = remote.rpdo[1]
+            self._rpdo_codecs[n] = (rpdo1.cob_id, *_codec(remote, rpdo1))
             self._rx[wire.emcy_id(n)] = ((wire.EMCY_DLC,), self._on_emcy)
             self._rx[wire.sdo_tx_id(n)] = ((wire.SDO_DLC,), self._notify)
             self._rx[wire.heartbeat_id(n)] = ((wire.HEARTBEAT_DLC,), self._on_heartbeat)
@@ -238,29 +247,27 @@ class CanopenMaster:
     def _notify(self, cob_id: int, data: bytes, t: float) -> None:
         self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO client, PDO maps
 
-    def _on_tpdo(self, node_id: int, pdo_map: canopen.pdo.PdoMap) -> None:
-        st = self._nodes[node_id]
-        for var in pdo_map.map:
-            if var.index == wire.OD_STATUSWORD:
-                st.statusword = var.raw
-                st.state = wire.state_from_statusword(st.statusword)
+    def _on_tpdo(self, cob_id: int, data: bytes, t: float) -> None:
+        st, number, codec, indices = self._tpdo_codecs[cob_id]
+        for index, value in zip(indices, codec.unpack(data), strict=True):
+            if index == wire.OD_STATUSWORD:
+                st.statusword = value
+                st.state = wire.state_from_statusword(value)
                 if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
                     st.fault_reset = False  # done (or never needed)
-            elif var.index == wire.OD_POSITION_ACTUAL:
-                st.position_counts = var.raw
-                st.position_rad = wire.counts_to_rad(st.position_counts, self.counts_per_rev)
-            elif var.index == wire.OD_VELOCITY_ACTUAL:
-                st.velocity_counts_s = var.raw
-                st.velocity_rad_s = wire.counts_s_to_rad_s(
-                    st.velocity_counts_s, self.counts_per_rev
-                )
-            elif var.index == wire.OD_TORQUE_ACTUAL:
-                st.torque_actual = var.raw
-                st.torque_actual_nm = wire.permille_to_torque_nm(
-                    st.torque_actual, self.rated_torque_nm
-                )
-        _, slot = self._tpdo_slot[pdo_map.cob_id]
-        setattr(st, slot, pdo_map.timestamp)
+            elif index == wire.OD_POSITION_ACTUAL:
+                st.position_counts = value
+                st.position_rad = wire.counts_to_rad(value, self.counts_per_rev)
+            elif index == wire.OD_VELOCITY_ACTUAL:
+                st.velocity_counts_s = value
+                st.velocity_rad_s = wire.counts_s_to_rad_s(value, self.counts_per_rev)
+            elif index == wire.OD_TORQUE_ACTUAL:
+                st.torque_actual = value
+                st.torque_actual_nm = wire.permille_to_torque_nm(value, self.rated_torque_nm)
+        if number == 1:
+            st.last_tpdo1_t = t
+        else:
+            st.last_tpdo2_t = t
 
     def _on_heartbeat(self, cob_id: int, data: bytes, t: float) -> None:
         st = self._nodes[cob_id - wire.HEARTBEAT_BASE]
@@ -317,10 +324,9 @@ class CanopenMaster:
                 torque = 0
                 if st.target == ENABLED and st.state == S.OPERATION_ENABLED:
                     torque = wire.torque_nm_to_permille(st.torque_command_nm, self.rated_torque_nm)
-                pdo = self.remotes[n].rpdo[1]
-                pdo[wire.OD_CONTROLWORD].raw = cw
-                pdo[wire.OD_TARGET_TORQUE].raw = torque
-                pdo.transmit()
+                cob_id, codec, indices = self._rpdo_codecs[n]
+                values = {wire.OD_CONTROLWORD: cw, wire.OD_TARGET_TORQUE: torque}
+                self.network.send_message(cob_id, codec.pack(*[values[i] for i in indices]))
                 st.controlword = cw
                 st.target_torque = torque
 

@@ -34,7 +34,6 @@ the next frame or tick (CiA 301 asks masters to change it in PRE-OPERATIONAL).
 from __future__ import annotations
 
 import logging
-import math
 import os
 import threading
 from collections.abc import Callable
@@ -46,6 +45,7 @@ from canopen.sdo import SdoAbortedError
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State
+from bus_schemas.pdo import PdoLayoutError, codec_of
 from isp_hil.transport.canopen_glue import (
     CountingNetwork,
     HandleListener,
@@ -68,12 +68,18 @@ _ABORT_VALUE_RANGE = 0x06090030
 _ABORT_VALUE_TOO_LOW = 0x06090032
 
 
-@dataclass
 class _Command:
     """The RPDO-mapped (or SDO-written) command values."""
 
-    controlword: int = 0
-    target_torque: int = 0
+    __slots__ = ("controlword", "target_torque")
+
+    def __init__(self) -> None:
+        self.controlword = 0
+        self.target_torque = 0
+
+    def take(self, other: _Command) -> None:
+        self.controlword = other.controlword
+        self.target_torque = other.target_torque
 
 
 @dataclass(frozen=True)
@@ -133,6 +139,10 @@ class DriveNode:
         self._mode = wire.MODE_CST
         self._monitored_id = 0
         self._rpdo_sync = True
+        #: The fast path: RPDO COB-ID -> (codec, mapped indices); TPDOs on SYNC as
+        #: (number, COB-ID, transmission type, codec, mapped indices).
+        self._rpdo_codecs: dict[int, tuple] = {}
+        self._tpdo_codecs: list[tuple] = []
         self._pdo_dirty = False
         self._load_od_settings()
         self._load_pdo_config()
@@ -291,7 +301,7 @@ class DriveNode:
         if self._nmt == wire.NMT_STOPPED:
             return "ignored"
         if self._rpdo_sync:
-            self._applied = replace(self._received)  # synchronous RPDO: actuate on SYNC
+            self._applied.take(self._received)  # synchronous RPDO: actuate on SYNC
         out = self._step(t, sync=True)
         if self._nmt == wire.NMT_OPERATIONAL:
             self._sync_count += 1
@@ -307,23 +317,22 @@ class DriveNode:
     def _on_rpdo_frame(self, cob_id: int, data: bytes, t: float) -> str:
         if self._nmt != wire.NMT_OPERATIONAL:
             return "ignored"
-        self.network.notify(cob_id, bytearray(data), t)  # -> PdoMap.on_message -> _on_rpdo
-        return "handled"
-
-    def _on_rpdo(self, pdo_map: canopen.pdo.PdoMap) -> None:
-        for var in pdo_map.map:
-            if var.index == wire.OD_CONTROLWORD:
-                self._received.controlword = var.raw
-            elif var.index == wire.OD_TARGET_TORQUE:
-                self._received.target_torque = var.raw
-            elif var.index == wire.OD_MODES_OF_OPERATION and var.raw in _SUPPORTED_MODES:
-                self._mode = var.raw
-            elif var.index == wire.OD_MAX_TORQUE:
-                self.drive.params.max_torque_permille = var.raw
-        self._last_rpdo_t = pdo_map.timestamp
+        codec, indices = self._rpdo_codecs[cob_id]
+        received = self._received
+        for index, value in zip(indices, codec.unpack(data), strict=True):
+            if index == wire.OD_CONTROLWORD:
+                received.controlword = value
+            elif index == wire.OD_TARGET_TORQUE:
+                received.target_torque = value
+            elif index == wire.OD_MODES_OF_OPERATION and value in _SUPPORTED_MODES:
+                self._mode = value
+            elif index == wire.OD_MAX_TORQUE:
+                self.drive.params.max_torque_permille = value
+        self._last_rpdo_t = t
         if not self._rpdo_sync:  # event-driven RPDO: actuate at once
-            self._applied = replace(self._received)
-            self._step(pdo_map.timestamp, sync=False)
+            self._applied.take(received)
+            self._step(t, sync=False)
+        return "handled"
 
     def _on_heartbeat(self, cob_id: int, data: bytes, t: float) -> str:
         self._last_hb_t = t  # heartbeat consumption, active from the first heartbeat
@@ -367,20 +376,15 @@ class DriveNode:
             wire.OD_ERROR_CODE: out.error_code,
             wire.OD_ERROR_REGISTER: out.error_register,
         }
-        for number, pdo_map in self.node.tpdo.map.items():
-            tt = pdo_map.trans_type
-            if not pdo_map.enabled or not pdo_map.cob_id or tt is None or tt > 240:
-                continue
+        for number, cob_id, tt, codec, indices in self._tpdo_codecs:
             if tt >= 1 and self._sync_count % tt:
                 continue
-            for var in pdo_map.map:
-                if var.index in values:
-                    var.raw = values[var.index]
-            data = bytes(pdo_map.data)
-            if tt == 0 and self._tpdo_last.get(number) == data:
-                continue  # acyclic synchronous: only when changed
-            self._tpdo_last[number] = data
-            pdo_map.transmit()
+            data = codec.pack(*[values.get(index, 0) for index in indices])
+            if tt == 0:
+                if self._tpdo_last.get(number) == data:
+                    continue  # acyclic synchronous: only when changed
+                self._tpdo_last[number] = data
+            self.network.send_message(cob_id, data)
 
     # --- NMT state and configuration -----------------------------------------------------------
 
@@ -406,6 +410,16 @@ class DriveNode:
         self._refresh_pdo_config(force=True)
         self._boot(t)
         self._step(t, sync=False)
+
+    def _codec(self, pdo_map: canopen.pdo.PdoMap) -> tuple | None:
+        """(codec, mapped indices) of a PDO map; None, logged, for one no codec carries."""
+        objects = [(v.index, v.subindex, v.length) for v in pdo_map.map]
+        try:
+            codec = codec_of(self.node.object_dictionary, objects)
+        except (PdoLayoutError, KeyError) as exc:
+            log.warning("drive %d: %s unusable: %s", self.node_id, pdo_map.name, exc)
+            return None
+        return codec, tuple(index for index, _, _ in objects)
 
     def _od_value(self, index: int, subindex: int = 0):
         obj = self.node.object_dictionary[index]
@@ -454,13 +468,24 @@ class DriveNode:
             wire.sdo_rx_id(self.node_id): _Rx((wire.SDO_DLC,), self._on_sdo),
         }
         self._rpdo_sync = True
+        self._rpdo_codecs = {}
         for pdo_map in self.node.rpdo.map.values():
             if pdo_map.enabled and pdo_map.cob_id:
-                rx[pdo_map.cob_id] = _Rx((math.ceil(pdo_map.length / 8),), self._on_rpdo_frame)
-                if self._on_rpdo not in pdo_map.callbacks:
-                    pdo_map.add_callback(self._on_rpdo)
+                codec = self._codec(pdo_map)
+                if codec is None:
+                    continue
+                self._rpdo_codecs[pdo_map.cob_id] = codec
+                rx[pdo_map.cob_id] = _Rx((codec[0].size,), self._on_rpdo_frame)
                 if pdo_map.trans_type is not None and pdo_map.trans_type >= 254:
                     self._rpdo_sync = False
+        self._tpdo_codecs = []
+        for number, pdo_map in self.node.tpdo.map.items():
+            tt = pdo_map.trans_type
+            if not pdo_map.enabled or not pdo_map.cob_id or tt is None or tt > 240:
+                continue
+            codec = self._codec(pdo_map)
+            if codec is not None:
+                self._tpdo_codecs.append((number, pdo_map.cob_id, tt, *codec))
         if self._monitored_id:
             rx[wire.heartbeat_id(self._monitored_id)] = _Rx(
                 (wire.HEARTBEAT_DLC,), self._on_heartbeat
