@@ -216,30 +216,41 @@ class PlantTruthMsg:
     )
 
 
-_TORQUE = struct.Struct("<BQdd")
+_TORQUE = struct.Struct("<BQddI")
+_TORQUE_WITHOUT_FRAMES = struct.Struct("<BQdd")  # the layout before ``frames``
 
 
 @dataclass(frozen=True)
 class DriveTorque:
-    """The torque a drive applies to its joint during step k (after saturation)."""
+    """The torque a drive applies to its joint during step k (after saturation), and
+    the CAN frames it put on the bus in cycle k: its one message of a step, the
+    plant's input and, in lockstep, the drive's done for the controller."""
 
     step: int
     t: float
     tau_nm: float
+    frames: int = 0
 
     def encode(self) -> bytes:
-        return _TORQUE.pack(LAYOUT_VERSION, self.step, self.t, self.tau_nm)
+        return _TORQUE.pack(LAYOUT_VERSION, self.step, self.t, self.tau_nm, self.frames)
 
     @staticmethod
     def decode(payload: bytes) -> DriveTorque:
+        if len(payload) == _TORQUE_WITHOUT_FRAMES.size:  # recordings made before ``frames``
+            return DriveTorque(*_unpack("DriveTorque", _TORQUE_WITHOUT_FRAMES, payload))
         return DriveTorque(*_unpack("DriveTorque", _TORQUE, payload))
 
     def to_json(self) -> dict:
-        return {"step": self.step, "t": self.t, "tau_nm": self.tau_nm}
+        return {"step": self.step, "t": self.t, "tau_nm": self.tau_nm, "frames": self.frames}
 
     SCHEMA = _schema(
         "DriveTorque",
-        {"step": {"type": "integer"}, "t": {"type": "number"}, "tau_nm": {"type": "number"}},
+        {
+            "step": {"type": "integer"},
+            "t": {"type": "number"},
+            "tau_nm": {"type": "number"},
+            "frames": {"type": "integer"},
+        },
     )
 
 

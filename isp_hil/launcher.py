@@ -249,6 +249,7 @@ def main(argv=None) -> int:
 
 
 def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
+    launched_at = time.time()
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
     say(f"run folder {run_dir}")
@@ -319,6 +320,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     codes = {n: procs[n].returncode for n in ("plant", "controller") if n not in kills.killed}
     if any(codes.values()):
         raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
+    save_cpu_of_running(launcher, run_dir)
     launcher.stop_all()
     from isp_hil.cli import format_table
     from isp_hil.summary import summarize
@@ -326,6 +328,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     metrics = summarize(run_dir)
     metrics["clock"] = args.clock
     metrics["hosts"] = len(hosts)
+    metrics["startup_s"] = startup_s(run_dir, launched_at)
+    metrics["cpu_s"] = cpu_by_process(run_dir)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     if args.json:
         print(json.dumps(metrics))
@@ -347,6 +351,40 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
 def service_command(isp: list[str], name: str, config: Path) -> list[str]:
     cmd = isp + ["service", "drive" if name.startswith("drive") else name, "--config", str(config)]
     return cmd + ["--node-id", name[-1]] if name.startswith("drive") else cmd
+
+
+def save_cpu_of_running(launcher: Launcher, run_dir: Path) -> None:
+    """CPU time so far of the processes still running on this host (the routers, and
+    services that wait to be stopped), from /proc, into cpu/NAME.json; the services
+    that have exited saved their own."""
+    from isp_hil.service import process_cpu_s
+
+    out = run_dir / "cpu"
+    out.mkdir(exist_ok=True)
+    for name, proc in launcher.procs:
+        if proc.poll() is None and not (out / f"{name}.json").exists():
+            with contextlib.suppress(OSError):  # gone meanwhile, or on another host
+                (out / f"{name}.json").write_text(json.dumps({"cpu_s": process_cpu_s(proc.pid)}))
+
+
+def cpu_by_process(run_dir: Path) -> dict[str, float]:
+    """CPU seconds used by each process of the run (cpu/NAME.json)."""
+    cpu = {}
+    for path in sorted((run_dir / "cpu").glob("*.json")):
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            cpu[path.stem] = round(json.loads(path.read_text())["cpu_s"], 3)
+    return cpu
+
+
+def startup_s(run_dir: Path, launched_at: float) -> float | None:
+    """Wall seconds from the launch to the controller's "control on"."""
+    try:
+        for line in (run_dir / "controller.log").read_text().splitlines():
+            if "control on" in line:
+                return round(json.loads(line)["ts"] - launched_at, 3)
+    except (OSError, json.JSONDecodeError, KeyError):
+        return None
+    return None
 
 
 def plant_started_at(run_dir: Path) -> float | None:

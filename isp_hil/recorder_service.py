@@ -3,12 +3,14 @@
 ``isp-hil service recorder --config run.toml [--out FILE.mcap]`` (default
 ``<run_dir>/recording.mcap``). The Zenoh callback only stamps the sample with
 its arrival time (``time.time_ns()``) and enqueues it; the service's loop
-writes it (``isp_hil.recording.McapRecorder``: raw, decoded and rejected
-channels), so a slow disk never stalls the Zenoh session, whose routers block
-their publishers when a subscriber falls behind. Log times are made
-non-decreasing, so file order and log-time order agree. A CAN frame, on the key
-of its identifier, is recorded under its channel's (``keys.gathered``). Its own health samples
-are not recorded (the subscription takes other sessions' samples only).
+puts each control cycle in the bus's order (``CycleOrder``: SYNC, then the
+cycle's frames by CAN identifier, then its other samples) and writes it
+(``isp_hil.recording.McapRecorder``: raw, decoded and rejected channels), so a
+slow disk never stalls the Zenoh session, whose routers block their publishers
+when a subscriber falls behind. Log times are made non-decreasing, so file order
+and log-time order agree. A CAN frame, on the key of its identifier, is recorded
+under its channel's (``keys.gathered``). Its own health samples are not recorded
+(the subscription takes other sessions' samples only).
 
 Health "ready" once subscribed, then every second with counters (samples,
 rejected, queued). On SIGINT/SIGTERM it stops listening, writes what is still
@@ -28,7 +30,7 @@ import time
 from pathlib import Path
 
 from bus_schemas import keys
-from isp_hil.recording import DEFAULT_CHUNK_SECONDS, McapRecorder
+from isp_hil.recording import DEFAULT_CHUNK_SECONDS, CycleOrder, McapRecorder
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.zenoh_session import on_zenoh_thread
 
@@ -93,12 +95,17 @@ def run(service: Service) -> int:
     )
     service.info("recording", out=str(out), key_expr=keys.ALL)
     last_ns = 0
+    order = CycleOrder()
+
+    def write_items(items) -> None:
+        nonlocal last_ns
+        for key, payload, t_ns in items:
+            last_ns = max(last_ns, t_ns)  # log times non-decreasing in file order
+            recorder.write(key, payload, last_ns)
 
     def write(key: str, stamped: tuple[int, bytes]) -> None:
-        nonlocal last_ns
         t_ns, payload = stamped
-        last_ns = max(last_ns, t_ns)  # arrival order = file order, log times non-decreasing
-        recorder.write(key, payload, last_ns)
+        write_items(order.push(key, payload, t_ns))
 
     def update_counters() -> None:
         service.counters = {
@@ -130,6 +137,7 @@ def run(service: Service) -> int:
                 break
             if kind == SAMPLE:
                 write(key, payload)
+        write_items(order.flush())
         counts = recorder.finish()
         counts_path(out).write_text(json.dumps(dict(sorted(counts.items())), indent=2) + "\n")
         update_counters()

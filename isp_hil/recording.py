@@ -35,6 +35,7 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, M
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from bus_schemas import can_frame
 from bus_schemas import recording as table
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,49 @@ DEFAULT_CHUNK_SECONDS = 0.5
 CHUNK_BYTES = 1 << 20
 #: Name of the metadata record that says which recorder wrote a file.
 METADATA_NAME = "isp_hil"
+
+
+class CycleOrder:
+    """The samples of a run in the order a real bus defines it, whatever order they
+    arrived in: cycle by cycle (a SYNC frame opens a cycle and stays its first
+    frame), the cycle's other CAN frames by arbitration identifier, lowest first
+    (frames of one identifier in arrival order), then its other samples in arrival
+    order. ``push`` holds a cycle until the next SYNC and returns what is complete;
+    ``flush`` returns the rest. Items are (key, payload, log_time_ns)."""
+
+    def __init__(self, sync_id: int = 0x080):
+        self._sync_id = sync_id
+        self._sync: tuple | None = None
+        self._frames: list[tuple[int, int, tuple]] = []  # (id, arrival, item)
+        self._others: list[tuple] = []
+
+    def push(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple]:
+        item = (key, payload, log_time_ns)
+        can_id = self._can_id(key, payload)
+        if can_id is None:
+            self._others.append(item)
+            return []
+        if can_id == self._sync_id:
+            done = self.flush()
+            self._sync = item
+            return done
+        self._frames.append((can_id, len(self._frames), item))
+        return []
+
+    def flush(self) -> list[tuple]:
+        self._frames.sort()
+        out = [] if self._sync is None else [self._sync]
+        out += [item for _, _, item in self._frames]
+        out += self._others
+        self._sync, self._frames, self._others = None, [], []
+        return out
+
+    @staticmethod
+    def _can_id(key: str, payload: bytes) -> int | None:
+        """The identifier of a CAN frame sample (bus_schemas.can_frame), else None."""
+        if table.codec_for(key) is not table.CAN or len(payload) < can_frame.HEADER_SIZE:
+            return None
+        return can_frame.HEADER.unpack_from(payload)[3]
 
 
 class RecordingError(RuntimeError):

@@ -16,6 +16,7 @@ import collections
 import contextlib
 import json
 import logging
+import os
 import queue
 import signal
 import sys
@@ -239,6 +240,31 @@ class Service:
                 self._pending.clear()
                 self._handler = _ignore
 
+    def run_lockstep(
+        self,
+        handler: Callable[[str, str, object], None],
+        barrier,
+        *,
+        on_wake: Callable[[], None] | None = None,
+        describe: Callable[[], str] = str,
+    ) -> None:
+        """:meth:`run_inline` until ``barrier`` (an :class:`isp_hil.clock.StepBarrier`)
+        has run its last step. A step that waits longer than the step timeout is a
+        stall, reported with the parties it waits for."""
+
+        def where() -> str:
+            extra = describe()
+            waiting = ", ".join(barrier.missing()) or "its own inputs"
+            return f"waiting for {waiting}" + (f"; {extra}" if extra else "")
+
+        self.run_inline(
+            handler,
+            lambda: barrier.finished,
+            on_wake=on_wake,
+            stall_timeout=self.step_timeout,
+            describe=where,
+        )
+
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
@@ -299,11 +325,23 @@ def _ignore(kind: str, key: str, payload: object) -> None:
     """The inline handler once a service has finished: late inputs are dropped."""
 
 
+def process_cpu_s(pid: int | str = "self") -> float:
+    """CPU time (user + system, s) a process has used, from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _save_published(service: Service) -> None:
-    """The samples published per key (published/NAME.json), and the counters,
-    rejections included (counters/NAME.json)."""
+    """The samples published per key (published/NAME.json), the counters, rejections
+    included (counters/NAME.json), and the CPU time used (cpu/NAME.json)."""
+    cpu = {"cpu_s": process_cpu_s()}
     try:
-        for folder, data in (("published", service.published), ("counters", service.counters)):
+        for folder, data in (
+            ("published", service.published),
+            ("counters", service.counters),
+            ("cpu", cpu),
+        ):
             out = service.config.run_dir / folder
             out.mkdir(parents=True, exist_ok=True)
             (out / f"{service.name}.json").write_text(json.dumps(data, indent=1))
@@ -321,6 +359,7 @@ def service_main(
     """Parse the command line, load the run config, open Zenoh, run, shut down cleanly.
 
     Exit codes: 0 done, 1 failed while running, 2 bad config, 3 bus unreachable.
+    Once the session is open it ends the process itself (``os._exit``).
     """
     parser = argparse.ArgumentParser(prog=f"isp-hil service {name}", description=description)
     parser.add_argument("--config", required=True, metavar="FILE", help="run config (TOML)")
@@ -374,4 +413,10 @@ def service_main(
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return code
+    # Everything is saved and the session closed. Leave without the interpreter's
+    # finalization: a Zenoh thread still about to call into Python would be unwound
+    # through Rust frames there, and the process abort ("exception not rethrown").
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -647,3 +647,53 @@ def test_sdo_configuration_with_notifier_threads(buses):
         for d in drives.values():
             d.close()
         master.close()
+
+
+# --- the PDO fast path: struct codecs from the EDS ---------------------------------------------
+
+
+def test_pdo_codecs_follow_the_eds_mapping_and_the_dbc_agrees(dbc):
+    from bus_schemas import pdo
+
+    signals = {
+        0x6041: "Statusword",
+        0x6064: "PositionActual",
+        0x606C: "VelocityActual",
+        0x6077: "TorqueActual",
+        0x6040: "Controlword",
+        0x6071: "TargetTorque",
+    }
+    od = canopen.import_od(str(wire.EDS_PATH), 1)
+    for layout in (pdo.TPDO1, pdo.TPDO2, pdo.RPDO1):
+        mapping = od[layout.map_index]
+        entries = [pdo.split_mapping(mapping[i].default) for i in range(1, mapping[0].default + 1)]
+        assert layout.objects == tuple((i, s) for i, s, _ in entries)
+        assert layout.length * 8 == sum(bits for _, _, bits in entries)
+        for node in NODES:
+            message = dbc.get_message_by_frame_id(layout.cob_id(node))
+            assert message.length == layout.length, layout.name
+            start = 0
+            for (index, _, bits), char in zip(entries, layout.codec.format[1:], strict=True):
+                sig = message.get_signal_by_name(signals[index])
+                assert (sig.start, sig.length, sig.byte_order) == (start, bits, "little_endian")
+                assert sig.is_signed == char.islower(), (layout.name, sig.name)
+                start += bits
+
+
+def test_the_embedded_run_lays_out_pdos_as_the_eds_says():
+    from bus_schemas import pdo
+    from isp_hil import sim
+
+    assert sim.TPDO1.format == pdo.TPDO1.codec.format
+    assert sim.TPDO2.format == pdo.TPDO2.codec.format
+    assert sim.RPDO1.format == pdo.RPDO1.codec.format
+
+
+def test_a_remapped_pdo_gets_a_codec_of_its_own_and_bad_mappings_are_refused():
+    from bus_schemas import pdo
+
+    od = canopen.import_od(str(wire.EDS_PATH), 1)
+    codec = pdo.codec_of(od, [(0x6077, 0, 16), (0x6041, 0, 16), (0x6064, 0, 32)])
+    assert codec.format == "<hHi"
+    with pytest.raises(pdo.PdoLayoutError):
+        pdo.codec_of(od, [(0x6041, 0, 8)])  # a 16-bit object mapped with 8 bits

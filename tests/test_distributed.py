@@ -6,12 +6,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
-from e2e import ROOT, background, free_port, router, start_all, wait_port
+from e2e import start_all
 
+from bus_schemas import can_frame, keys
+from isp_hil.recording import read_samples
 from isp_hil.scenario import Scenario
 from isp_hil.sim import run as run_embedded
 
@@ -40,62 +41,37 @@ def test_lockstep_closed_loop_through_every_service_agrees_with_embedded(tmp_pat
         assert all(json.loads(line)["service"] == f for line in log if line.startswith("{"))
 
 
-def record_buses(port: int, can_log, mav_log):
-    """can.logger on the Zenoh CAN channel and a raw recorder of the INS's MAVLink bytes."""
-    env = {"ISP_HIL_ZENOH": f"tcp/127.0.0.1:{port}", "PATH": "/usr/bin:/bin"}
-    can_proc = background(
-        [sys.executable, "-m", "can.logger", "-i", "zenoh", "-c", "can0", "-f", str(can_log)],
-        env=env,
-        stdout=subprocess.DEVNULL,
-    )
-    mav_code = (
-        "import signal, sys, zenoh\n"
-        "from bus_schemas import keys\n"
-        "from isp_hil.transport.zenoh_session import open_session\n"
-        f"s = open_session('client', ['tcp/127.0.0.1:{port}'])\n"
-        f"out = open({str(mav_log)!r}, 'wb')\n"
-        "sub = s.declare_subscriber(keys.mavlink_bytes('ins'),"
-        " lambda x: out.write(x.payload.to_bytes()))\n"
-        "signal.sigwait([signal.SIGINT, signal.SIGTERM])\n"
-        "sub.undeclare(); out.close(); s.close()\n"
-    )
-    mav_proc = background([sys.executable, "-c", mav_code], cwd=str(ROOT))
-    return can_proc, mav_proc
-
-
-def frames_of(asc_path) -> list[tuple[str, str]]:
-    frames = []
-    for line in asc_path.read_text().splitlines():
-        parts = line.split()
-        if len(parts) > 6 and parts[1] == "1" and parts[3] == "Rx":
-            frames.append((parts[2], " ".join(parts[6 : 6 + int(parts[5])])))
-    return frames
+def bus_traffic(mcap) -> tuple[list[tuple[int, bytes]], bytes]:
+    """The CAN frames (identifier, data) of a recording in its file order, which is the
+    bus's (a cycle: SYNC, then its frames by identifier), and the MAVLink bytes."""
+    frames, mavlink = [], b""
+    for sample in read_samples(mcap, include_rejected=False):
+        if sample.key == keys.can_frames("can0"):
+            _, _, cob_id, _, _, data = can_frame.unpack(sample.payload)
+            frames.append((cob_id, data))
+        elif sample.key == keys.mavlink_bytes("ins"):
+            mavlink += sample.payload
+    return frames, mavlink
 
 
 def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
-    """Two runs, same seed: the same CAN frames and MAVLink bytes in the same order."""
+    """Two runs, same seed: the same CAN frames in every cycle, in arbitration order
+    (lowest identifier first, as a real bus orders the frames of one cycle: the drives
+    answer SYNC in parallel), and the same MAVLink bytes in the same order."""
     captures = []
     for i in range(2):
-        port = free_port()
-        with router(port):
-            wait_port(port)
-            can_log, mav_log = tmp_path / f"can{i}.asc", tmp_path / f"mav{i}.bin"
-            can_proc, mav_proc = record_buses(port, can_log, mav_log)
-            with can_proc, mav_proc:
-                time.sleep(2.0)  # both subscribed before the run starts
-                start_all(
-                    "--duration",
-                    "0.3",
-                    "--zenoh",
-                    f"tcp/127.0.0.1:{port}",
-                    "--no-router",
-                    "--run-dir",
-                    str(tmp_path / f"run{i}"),
-                )
-                time.sleep(1.0)
-        captures.append((frames_of(can_log), mav_log.read_bytes()))
+        mcap = tmp_path / f"run{i}.mcap"
+        start_all(
+            "--duration", "0.3", "--record", str(mcap), "--run-dir", str(tmp_path / f"run{i}")
+        )
+        captures.append(bus_traffic(mcap))
     (frames_a, mav_a), (frames_b, mav_b) = captures
     assert len(frames_a) > 2500  # ~10 a cycle (SYNC, 6 TPDOs, 3 RPDOs) plus boot-up and NMT
+    syncs = [i for i, (cob_id, _) in enumerate(frames_a) if cob_id == 0x080]
+    assert len(syncs) == 300
+    for start, end in zip(syncs, syncs[1:], strict=False):
+        ids = [cob_id for cob_id, _ in frames_a[start + 1 : end]]
+        assert ids == sorted(ids)
     assert frames_a == frames_b
     assert len(mav_a) > 1000 and mav_a == mav_b
 

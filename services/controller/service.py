@@ -7,11 +7,13 @@ start, CiA 402 state machine to Operation enabled), produces SYNC, and sends
 the torque in RPDO1. The buses are configuration: ``[can] interface/channel``
 and ``[mavlink] url`` (see isp_hil.runconfig).
 
-Lockstep, cycle k: SYNC, wait until every drive and the INS have said they are
-done with cycle k, control, RPDOs, say done; cycle 0 starts on the plant's first
-clock tick, every later one as soon as the previous one is done.
-Real time: a 1 kHz wall-clock cycle; TPDOs that miss the cycle deadline count
-as a deadline miss and the last data are used. Either way every input is
+Lockstep (``isp_hil.clock.StepBarrier``): cycle 0 starts (SYNC 0) on the
+plant's first clock tick; cycle k runs once every drive's message of step k
+(its torque, with the frames it sent in the cycle) and, on the steps the INS
+samples, the INS's are in, and those frames and bytes have arrived: control,
+RPDOs, telemetry, then SYNC k+1. Real time: SYNC on the absolute 1 kHz schedule
+(``RealTimeSchedule``); the RPDOs go out once the TPDOs are in or at the cycle
+deadline with the last data. Either way every input is
 handled on the thread it arrives on (``Service.run_inline``).
 """
 
@@ -29,6 +31,7 @@ from bus_schemas import keys, messages
 from bus_schemas.canopen import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil import quaternion as quat
+from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.service import Service, ServiceError, service_main
@@ -37,6 +40,7 @@ from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
 from services.plant.drive_service import close_can_bus, open_can_bus
+from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS
 
@@ -48,6 +52,19 @@ def drive_of(cob_id: int) -> int | None:
         if n in NODES:
             return n
     return None
+
+
+def drive_key_node(service: Service, key: str) -> int | None:
+    """The drive of a torque key, or None (counted, logged) for a key of no drive."""
+    try:
+        node = keys.node_of_drive_key(key)
+    except ValueError as exc:
+        service.reject("torque", str(exc), key=key)
+        return None
+    if node not in NODES:
+        service.reject("torque", f"no drive {node}", key=key)
+        return None
+    return node
 
 
 def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
@@ -74,30 +91,6 @@ def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
     return thread
 
 
-class SentCounter:
-    """Counts, per drive, the frames put on the bus that the drive consumes, so each
-    drive knows in lockstep when it has all of a cycle's."""
-
-    def __init__(self):
-        self.sent_to = {n: 0 for n in NODES}
-
-    def __call__(self, msg) -> None:
-        cob = msg.arbitration_id
-        for n in NODES:
-            if cob in (
-                0x000,
-                0x080,
-                wire.heartbeat_id(wire.MASTER_NODE_ID),
-                wire.rpdo_id(n),
-                wire.sdo_rx_id(n),
-            ):
-                self.sent_to[n] += 1
-
-    def take_counts(self) -> dict[int, int]:
-        counts, self.sent_to = self.sent_to, {n: 0 for n in NODES}
-        return counts
-
-
 class ControllerService:
     def __init__(self, service: Service):
         self.service = service
@@ -120,11 +113,10 @@ class ControllerService:
                 )
             ],
         )
-        self.counting = SentCounter()
         self.injector = FaultInjector(
             load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"
         )
-        self.faulty = FaultyBus(self.bus, self.injector, on_sent=self.counting)
+        self.faulty = FaultyBus(self.bus, self.injector)
         self.master = CanopenMaster(self.faulty, NODES, notifier=False)
         try:
             self.link = open_link(cfg.mavlink.url, session=service.session)
@@ -136,13 +128,11 @@ class ControllerService:
             self.scenario.controller.kind == "stc-hosmo",
         )
         self.ins = None
-        #: Lockstep: whether this bus brings a drive the controller's frames in order
-        #: with its done messages (the Zenoh CAN bus, on the service's own session).
-        self.ordered = cfg.can.interface == "zenoh"
-        self.applied: dict[int, set[str]] = {}  # lockstep: step -> drives done with it
         self.records: list[list[float]] = []
         self.cycle_us: list[float] = []
         self.deadline_misses = 0
+        self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
+        self.schedule: RealTimeSchedule | None = None
         self.faults = 0
 
     def on_frame(self, msg, t: float) -> None:
@@ -230,86 +220,76 @@ class ControllerService:
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.service
-        self.k = 0
-        self.synced = False  # SYNC k is out
-        self.ticks: set[int] = set()
-        self.dones: dict[str, dict[int, int]] = {
-            n: {} for n in ("drive1", "drive2", "drive3", "ins")
-        }
-        self.frames = {n: 0 for n in NODES}  # frames received from each drive this cycle
+        ins_due = ins_due_steps(self.scenario)
+        drives = tuple(f"drive{n}" for n in NODES)
+        with_ins = (*drives, "ins")
+        self.barrier = StepBarrier(
+            self.n_steps,
+            lambda k: with_ins if ins_due[k] else drives,
+            self.on_step,
+            ready=self.cycle_arrived,
+        )
+        self.started = False  # SYNC 0 is out
+        #: Frames received from each drive, and MAVLink bytes, not yet in a finished cycle.
+        self.frames = {n: 0 for n in NODES}
         self.mav_bytes = 0
         s.health("ready")
-        s.run_inline(
+        s.run_lockstep(
             self.on_lockstep_event,
-            lambda: self.k >= self.n_steps,
-            stall_timeout=s.step_timeout,
-            describe=lambda: f"SYNC {'sent' if self.synced else 'not sent'}",
+            self.barrier,
+            describe=lambda: "" if self.started else "the plant's first tick",
         )
 
     def on_lockstep_event(self, kind: str, key: str, payload) -> None:
-        if kind == "tick":
-            self.ticks.add(payload.step)
-        elif kind == "can":
+        b = self.barrier
+        if kind == "can":
             node = drive_of(payload.arbitration_id)
             if node is not None:
                 self.frames[node] += 1
-            self.on_frame(payload, self.k * self.h)
+            self.on_frame(payload, b.k * self.h)
+            b.advance()
+        elif kind == "torque":
+            node = drive_key_node(self.service, key)
+            if node is not None:
+                b.arrive(f"drive{node}", payload.step, payload.frames)
+        elif kind == "done":
+            b.arrive("ins", payload.step, payload.count)
         elif kind == "mavlink":
             self.mav_bytes += self.on_mavlink(payload)
-        elif kind == "applied":
-            self.applied.setdefault(payload.step, set()).add(key)
-        elif kind == "done":
-            who = key.rsplit("/", 1)[-1]
-            if who in self.dones:
-                self.dones[who][payload.step] = payload.count
-        self._advance()
+            b.advance()
+        elif kind == "tick" and not self.started:
+            # The plant's first tick says every service is up: cycle 0 starts.
+            self.started = True
+            self.start_cycle(0)
 
-    def _advance(self) -> None:
-        s = self.service
-        while self.k < self.n_steps:
-            k = self.k
-            if not self.synced:
-                # The plant's first tick says every service is up. After it, cycle k
-                # follows cycle k-1 at once: a drive holds SYNC k until it has the truth
-                # of step k, so the plant's tick is off the critical path. That needs a
-                # drive to get the frames of cycle k after the done of cycle k-1, as it
-                # does when both come through one Zenoh session; on any other CAN bus
-                # (SocketCAN...) the frames could overtake the done, so cycle k waits
-                # until every drive has applied its torque of cycle k-1, that is, has
-                # finished it.
-                if (k == 0 and k not in self.ticks) or (
-                    k > 0 and not self.ordered and len(self.applied.get(k - 1, ())) < len(NODES)
-                ):
-                    return
-                self.applied.pop(k - 1, None)
-                t = k * self.h
-                self.faulty.advance(k, t)
-                self.supervise()
-                self.master.sync(t)
-                self.synced = True
-            # Then wait until the drives and the INS are done with cycle k.
-            if not self._cycle_complete(k):
-                return
-            self.control(k, k * self.h)
-            self.master.send_rpdos(k * self.h)
-            for n, count in self.counting.take_counts().items():
-                s.publish(
-                    keys.clock_done(f"controller/drive{n}"), messages.StepDone(k, count).encode()
-                )
-            self.record()
-            for d in self.dones.values():
-                d.pop(k, None)
-            self.frames = {n: 0 for n in NODES}
-            self.mav_bytes = 0
-            self.k, self.synced = k + 1, False
-            s.step, s.t = k + 1, (k + 1) * self.h
-            s.health()
+    def cycle_arrived(self, k: int, got: dict) -> bool:
+        """Every frame and byte the done messages of cycle k announced has arrived (on
+        a bus other than the session's, frames may come after the done)."""
+        return (
+            self.started
+            and all(self.frames[n] >= got[f"drive{n}"] for n in NODES)
+            and self.mav_bytes >= got.get("ins", 0)
+        )
 
-    def _cycle_complete(self, k: int) -> bool:
+    def on_step(self, k: int, got: dict) -> None:
         for n in NODES:
-            if self.dones[f"drive{n}"].get(k) != self.frames[n]:
-                return False
-        return self.dones["ins"].get(k) == self.mav_bytes
+            self.frames[n] -= got[f"drive{n}"]
+        self.mav_bytes -= got.get("ins", 0)
+        t = k * self.h
+        self.control(k, t)
+        self.master.send_rpdos(t)
+        self.record()  # before SYNC k+1: a recording keeps a cycle's telemetry in it
+        s = self.service
+        s.step, s.t = k + 1, t + self.h
+        if k + 1 < self.n_steps:
+            self.start_cycle(k + 1)
+        s.health()
+
+    def start_cycle(self, k: int) -> None:
+        t = k * self.h
+        self.faulty.advance(k, t)
+        self.supervise()
+        self.master.sync(t)
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
@@ -324,12 +304,13 @@ class ControllerService:
         while self.offset is None and not s.stop.is_set():
             s.wake.wait(1.0)
             s.health()
-        next_cycle = time.monotonic()
+        schedule = self.schedule = RealTimeSchedule(self.h)
+        cycle = 0
         while not s.stop.is_set():
-            time.sleep(max(0.0, next_cycle - time.monotonic()))
+            schedule.wait(cycle)
+            cycle_start = schedule.start_of(cycle)
             with s.exclusive():
-                cycle_start = time.monotonic()
-                t = cycle_start + self.offset
+                t = time.monotonic() + self.offset
                 if t >= self.scenario.duration_s:
                     break
                 k = int(round(t / self.h))
@@ -349,9 +330,11 @@ class ControllerService:
                 self.record()
                 s.step, s.t = k, t
                 s.health()
-            next_cycle += self.h
-            if time.monotonic() > next_cycle + self.h:  # fell behind: skip, do not burst
-                next_cycle = time.monotonic()
+            cycle += 1
+            now = schedule.current()
+            if now > cycle:  # a whole period behind: skip to the grid, do not burst
+                self.skipped_cycles += now - cycle
+                cycle = now + 1
 
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.service
@@ -385,6 +368,8 @@ class ControllerService:
             "faults_injected": self.injector.counts,
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
+            "skipped_cycles": self.skipped_cycles,
+            **(self.schedule.jitter_us() if self.schedule else {}),
             "mavlink": self.decoder.counters(),
             "can": self.master.counters.as_dict(),
         }
@@ -400,9 +385,8 @@ def run(service: Service) -> int:
     ctl = ControllerService(service)
     service.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
     if service.config.run.clock == "lockstep":
-        service.subscribe(keys.clock_done_all(), "done", messages.StepDone.decode)
-        if not ctl.ordered:  # the torque a drive applied says it has finished a cycle
-            service.subscribe(keys.drive_torque_all(), "applied", messages.DriveTorque.decode)
+        service.subscribe(keys.clock_done("ins"), "done", messages.StepDone.decode)
+        service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
     start_mavlink_reader(service, ctl.link)
     try:
         if service.config.run.clock == "lockstep":

@@ -1,18 +1,23 @@
 """One motor drive as its own process: a CiA 402 node on the CAN bus whose encoder
 reads the plant's truth and whose torque acts on the plant.
 
-Lockstep, cycle k: the drive holds SYNC k until it has the plant's truth of
-step k, and SYNC k+1 until it is done with cycle k; drives answer in node order
-(drive n sends after drive n-1 has said it is done), which makes the frame order
-on the bus the same in every run; once the controller has said it is done with
-cycle k, the drive tells the plant the torque it applies during step k. Real
-time: frames are handled as they come and the torque is published as soon as an
-RPDO is actuated. Either way every input is handled on the thread it arrives
-on (``Service.run_inline``).
+CiA 301 synchronous PDOs: at SYNC k the drive applies the torque it received in
+cycle k-1 (RPDO1 transmission type 1; 255 applies it on reception), samples its
+encoder into TPDO1/TPDO2 and tells the plant the torque of step k.
+
+Lockstep (``isp_hil.clock.StepBarrier``): step k runs once SYNC k and the
+plant's truth of step k are in; the drives answer SYNC k in parallel, each with
+its one message of the step (its torque and the frames it sent in the cycle,
+``DriveTorque``). Frames that come after a SYNC wait until that SYNC has been
+handled. Real time: frames are handled as they come; the drive counts the cycles
+it missed (no RPDO between two SYNCs, CiA 301) and the SYNC-to-RPDO latency.
+Either way every input is handled on the thread it arrives on
+(``Service.run_inline``).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import sys
 import threading
@@ -23,6 +28,7 @@ import numpy as np
 
 from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
+from isp_hil.clock import StepBarrier
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.scenario import rng_streams
@@ -86,27 +92,10 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
     return thread
 
 
-class GatedBus:
-    """Holds back what the drive node sends until the drive's turn in the cycle."""
-
-    def __init__(self, bus: FaultyBus):
-        self.bus = bus
-        self.closed = False
-        self.held: list[can.Message] = []
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.closed:
-            self.held.append(msg)
-        else:
-            self.bus.send(msg, timeout)
-
-    def release(self, cycle: int, t: float) -> int:
-        """Send what the cycle holds (after the fault plan); returns the frames sent."""
-        n = self.bus.advance(cycle, t)
-        for msg in self.held:
-            n += self.bus.send(msg)
-        self.held.clear()
-        return n
+def rpdo_transmission_type(scenario) -> int:
+    """RPDO1's transmission type for the run: 1 (synchronous, the default) or 255."""
+    drive = getattr(scenario, "drive", None)  # the scenario key arrives with core-plant
+    return getattr(drive, "rpdo_transmission_type", 1)
 
 
 class DriveService:
@@ -136,14 +125,18 @@ class DriveService:
             load_fault_plan(cfg.run.faults), scenario.seed, f"drive{node_id}"
         )
         self.faulty = FaultyBus(self.bus, self.faults)
-        self.gate = GatedBus(self.faulty)
-        self.gate.closed = self.lockstep
-        self.node = DriveNode(self.gate, node_id, CiA402Drive(), notifier=False)
-        if cfg.run.rpdo_timeout_ms:  # as a commissioning tool would set it
-            self.node.node.sdo[wire.OD_RPDO1_COMM][5].raw = cfg.run.rpdo_timeout_ms
-        self.truth: dict[int, messages.PlantTruthMsg] = {}
+        self.node = DriveNode(self.faulty, node_id, CiA402Drive(), notifier=False)
+        # As a commissioning tool would set them: RPDO1's transmission type and watchdog.
+        rpdo1 = self.node.node.sdo[wire.OD_RPDO1_COMM]
+        rpdo1[2].raw = rpdo_transmission_type(scenario)
+        if cfg.run.rpdo_timeout_ms:
+            rpdo1[5].raw = cfg.run.rpdo_timeout_ms
+        self.rpdo_id = wire.rpdo_id(node_id)
         self.latencies_us: list[float] = []
+        self.cycles = 0  # real time: SYNCs received while operational
+        self.missed_cycles = 0  # ... of which came with no RPDO since the SYNC before
         self._sync_wall = None
+        self._rpdo_seen = False
 
     # -- shared -----------------------------------------------------------------
     def feedback(self, truth: messages.PlantTruthMsg) -> None:
@@ -157,76 +150,56 @@ class DriveService:
         for event in self.faults.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
-    def publish_torque(self, step: int, t: float) -> None:
+    def publish_torque(self, step: int, t: float, frames: int = 0) -> None:
         self.service.publish(
             keys.drive_torque(self.node_id),
-            messages.DriveTorque(step, t, self.node.torque_nm).encode(),
+            messages.DriveTorque(step, t, self.node.torque_nm, frames).encode(),
         )
 
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.service
-        self.done_prev: set[int] = set()  # steps drive n-1 is done with
-        self.master_done: dict[int, int] = {}  # step -> frames the master sent us in it
-        self.held: list[can.Message] = []  # frames that wait for the truth of their cycle
-        self.k, self.master_frames, self.synced, self.turn_taken = 0, 0, False, False
-        self.node.start(0.0)
+        self.held: collections.deque = collections.deque()  # frames from a waiting SYNC on
+        self.syncs = 0  # SYNC frames received: the n-th opens cycle n - 1
+        self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
+        self.sent_before = 0  # frames put on the bus before this cycle's
+        self.barrier = StepBarrier(self.n_steps, lambda k: ("truth", "sync"), self.on_step)
         s.health("ready")
-        s.run_inline(
-            self.on_lockstep_event,
-            lambda: self.k >= self.n_steps,
-            stall_timeout=s.step_timeout,
-            describe=lambda: (
-                f"truth {self.k in self.truth}, SYNC {self.synced}, "
-                f"master done {self.k in self.master_done}"
-            ),
-        )
+        s.run_lockstep(self.on_lockstep_event, self.barrier)
 
     def on_lockstep_event(self, kind: str, key: str, payload) -> None:
         if kind == "truth":
-            self.truth[payload.step] = payload
-        elif kind == "done_prev":
-            self.done_prev.add(payload.step)
-        elif kind == "done_master":
-            self.master_done[payload.step] = payload.count
+            self.barrier.arrive("truth", payload.step, payload)
         elif kind == "can":
-            self.held.append(payload)
-        # Work through what this cycle can do now, in order.
-        s, held = self.service, self.held
-        progress = True
-        while progress and self.k < self.n_steps:
-            progress = False
-            k = self.k
-            t = k * self.h
-            # SYNC k waits for the truth of step k; SYNC k+1 for the end of cycle k.
-            while held and (
-                held[0].arbitration_id != 0x080 or (k in self.truth and not self.synced)
-            ):
-                msg = held.pop(0)
-                self.master_frames += 1  # the bus passes only what the master sends us
-                if msg.arbitration_id == 0x080:
-                    self.feedback(self.truth[k])
-                    self.node.tick(t)
-                    self.synced = True
-                self.node.handle(msg, t)
-                progress = True
-            if self.synced and not self.turn_taken and (self.node_id == 1 or k in self.done_prev):
-                count = self.gate.release(k, t)
-                self.publish_faults()
-                s.publish(
-                    keys.clock_done(f"drive{self.node_id}"), messages.StepDone(k, count).encode()
-                )
-                self.turn_taken = True
-                progress = True
-            if self.turn_taken and self.master_done.get(k) == self.master_frames:
-                self.publish_torque(k, t)
-                self.truth.pop(k, None)
-                self.master_done.pop(k)
-                self.done_prev.discard(k)
-                self.k, self.master_frames, self.synced, self.turn_taken = k + 1, 0, False, False
-                s.step, s.t = k + 1, (k + 1) * self.h
-                s.health()
-                progress = True
+            if payload.arbitration_id == wire.SYNC_ID:
+                self.held.append(payload)
+                self.syncs += 1
+                self.barrier.arrive("sync", self.syncs - 1)
+            elif self.held:  # after a SYNC that waits for its truth: after it
+                self.held.append(payload)
+            else:
+                self.node.handle(payload, self.cycle_t)
+
+    def on_step(self, k: int, inputs: dict) -> None:
+        """SYNC k with the truth of step k: sample, apply, answer; then the frames
+        that came after SYNC k, up to the next SYNC."""
+        s, t = self.service, k * self.h
+        self.cycle_t = t
+        if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
+            self.node.start(t)
+        self.faulty.advance(k, t)
+        self.feedback(inputs["truth"])
+        self.node.tick(t)
+        self.node.handle(self.held.popleft(), t)
+        self.publish_faults()
+        sent = self.faulty.sent
+        self.publish_torque(k, t, sent - self.sent_before)
+        self.sent_before = sent
+        held = self.held
+        while held and held[0].arbitration_id != wire.SYNC_ID:
+            self.node.handle(held.popleft(), t)
+        s.step, s.t = k + 1, t + self.h
+        s.health()
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
@@ -262,14 +235,21 @@ class DriveService:
             self.node.tick(t)
         elif kind == "can":
             msg = payload
-            if msg.arbitration_id == 0x080:
+            cob_id = msg.arbitration_id
+            if cob_id == wire.SYNC_ID:
+                if self.node.nmt_state == wire.NMT_OPERATIONAL:
+                    # CiA 301: a cycle is missed when its RPDO is not in by the next SYNC.
+                    self.cycles += 1
+                    if not self._rpdo_seen and self._sync_wall is not None:
+                        self.missed_cycles += 1
+                self._rpdo_seen = False
                 self._sync_wall = msg.timestamp
                 self.faulty.advance(s.step, s.t)
                 self.node.tick(t)
             self.node.handle(msg, t)
-            if msg.arbitration_id == wire.rpdo_id(self.node_id) and self._sync_wall:
+            if cob_id == self.rpdo_id and not self._rpdo_seen and self._sync_wall is not None:
                 self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
-                self._sync_wall = None
+                self._rpdo_seen = True
         self._publish_if_changed(t)
         s.health()
 
@@ -280,10 +260,12 @@ class DriveService:
 
     def latency_report(self) -> dict:
         lat = np.array(self.latencies_us)
+        cycles = {"cycles": self.cycles, "missed_cycles": self.missed_cycles}
         if lat.size == 0:
-            return {"node": self.node_id, "samples": 0}
+            return {"node": self.node_id, "samples": 0, **cycles}
         return {
             "node": self.node_id,
+            **cycles,
             "samples": int(lat.size),
             "sync_to_torque_p50_us": float(np.percentile(lat, 50)),
             "sync_to_torque_p99_us": float(np.percentile(lat, 99)),
@@ -299,11 +281,6 @@ def run(service: Service) -> int:
     node_id = service.args.node_id
     drive = DriveService(service, node_id)
     service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
-    if drive.lockstep:
-        done = messages.StepDone.decode
-        if node_id > 1:
-            service.subscribe(keys.clock_done(f"drive{node_id - 1}"), "done_prev", done)
-        service.subscribe(keys.clock_done(f"controller/drive{node_id}"), "done_master", done)
     try:
         drive.run_lockstep() if drive.lockstep else drive.run_realtime()
     finally:

@@ -1,10 +1,11 @@
 """The plant service: the ISP's dynamics on the moving base; it owns simulated time.
 
-Lockstep: for each step it publishes its truth (and every 100 steps its clock
-tick), waits for the torque of every drive for that step, then integrates, on
-the thread the last torque came on. Real time: it integrates at the wall-clock
-rate with the latest torque of each drive (zero-order hold), and counts the
-steps it could not finish in time.
+Lockstep (``isp_hil.clock.StepBarrier``): step k runs once every drive's torque
+of step k (latched at SYNC k) is in: it integrates, on the thread the last torque
+came on, and publishes the truth of step k+1 (and every 100 steps its clock
+tick). Real time: it integrates on the absolute wall-clock schedule
+(``RealTimeSchedule``) with the latest torque of each drive (zero-order hold),
+and counts the steps it could not start in time.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import time
 import numpy as np
 
 from bus_schemas import keys, messages
+from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runconfig import SERVICES
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.sim import TrueErrors, initial_joints
@@ -22,8 +24,8 @@ from services.plant.model import Plant
 from services.vessel.service import VesselFeedClient
 
 NODES = (1, 2, 3)
+DRIVES = tuple(f"drive{n}" for n in NODES)
 READY_TIMEOUT_S = 300.0  # slow machines (an emulated VM) start seven Pythons slowly
-MAX_LAG_S = 0.05
 
 
 def wait_until_ready(service: Service, names) -> None:
@@ -73,6 +75,7 @@ class PlantRun:
         }
         self.series["t"] = np.arange(self.n_steps) * self.h
         self.k = 0
+        self.scratch = np.zeros(3)  # lockstep: the torques are the barrier's
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
         self.wall0 = time.perf_counter()  # reset when the run starts
         self.next_progress = 5.0
@@ -110,61 +113,49 @@ class PlantRun:
 
     # -- lockstep: the last torque of a step integrates it, on the thread it came on
     def run_lockstep(self) -> None:
-        self.pending: dict[int, dict[int, float]] = {}  # step -> node -> torque
-        self.scratch = np.zeros(3)
-        self.publish_truth()
         s = self.service
+        self.barrier = StepBarrier(
+            self.n_steps, lambda k: DRIVES, self.on_step, ready=self.motion_ready
+        )
+        self.publish_truth()
 
         def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
-            if self.k < self.n_steps:
-                self.feed.at(self.k + 1, 0)
+            if not self.barrier.finished:
+                self.feed.at(self.barrier.k + 1, 0)
                 with s.exclusive():
-                    self._advance()
+                    self.barrier.advance()
 
-        s.run_inline(
-            self.on_lockstep_event,
-            lambda: self.k >= self.n_steps,
-            on_wake=fetch_motion,
-            stall_timeout=lambda: s.config.run.step_timeout_s,
-            describe=lambda: (
-                "no torque from drive(s) "
-                + str(sorted(set(NODES) - set(self.pending.get(self.k, {}))))
-            ),
-        )
+        s.run_lockstep(self.on_lockstep_event, self.barrier, on_wake=fetch_motion)
 
     def on_lockstep_event(self, kind: str, key: str, msg) -> None:
         got = _take_torque(self.service, (kind, key, msg), self.scratch, self.limit_nm)
         if got is not None:
             node, step, value = got
-            self.pending.setdefault(step, {})[node] = value
-            self._advance()
+            self.barrier.arrive(DRIVES[node - 1], step, value)
 
-    def _advance(self) -> None:
-        while self.k < self.n_steps and len(self.pending.get(self.k, {})) == len(NODES):
-            if not self.feed.ready(self.k + 1):
-                self.service.wake.set()  # the waiting thread fetches it
-                return
-            values = self.pending.pop(self.k)
-            self.integrate(np.array([values[n] for n in NODES]))
-            self.publish_truth()
+    def motion_ready(self, k: int, torques: dict) -> bool:
+        if self.feed.ready(k + 1):
+            return True
+        self.service.wake.set()  # the waiting thread fetches it
+        return False
+
+    def on_step(self, k: int, torques: dict) -> None:
+        self.integrate(np.array([torques[d] for d in DRIVES]))
+        self.publish_truth()
 
     # -- real time: physics keeps the wall clock, torques are held as they come
     def run_realtime(self) -> None:
         s = self.service
         latest = np.zeros(3)
         s.handle_inline(lambda *event: _take_torque(s, event, latest, self.limit_nm))
+        schedule = RealTimeSchedule(self.h)
         late_steps = 0
         while not s.stop.is_set():
             self.publish_truth()
             if self.k >= self.n_steps:
                 break
-            deadline = self.wall0 + (self.k + 1) * self.h
-            time.sleep(max(0.0, deadline - time.perf_counter()))
-            lag = time.perf_counter() - deadline
-            if lag > self.h:  # a step that starts late is counted
+            if schedule.wait(self.k + 1) > self.h:  # a step that starts late is counted
                 late_steps += 1
-                if lag > MAX_LAG_S:  # hopelessly behind: let time slip, do not burst
-                    self.wall0 += lag
             with s.exclusive():
                 tau = latest.copy()
             self.integrate(tau)

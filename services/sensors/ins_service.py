@@ -1,9 +1,10 @@
 """The INS as its own process: samples the vessel motion with the INS error model
 and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
 
-Lockstep: for each plant step it sends what is due at that step, then says how
-many bytes it sent (the controller waits for them). Real time: it sends as the
-plant's steps come. Either way on the thread the plant's truth arrives on
+Lockstep: at each plant step where a sample is due (200 Hz) it sends it, then
+says how many bytes it sent (``StepDone``; 0 for a sample a fault dropped): the
+controller waits for that on those steps only (``ins_due_steps``). Real time: it
+sends as the plant's steps come. Either way on the thread the plant's truth arrives on
 (``Service.run_inline``).
 """
 
@@ -19,6 +20,20 @@ from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.sensors.ins import InsModel
 from services.vessel.service import VesselFeedClient
+
+
+def ins_due_steps(scenario) -> list[bool]:
+    """The steps at which the INS samples (``InsModel.due`` on the plant's step times):
+    the steps on which the controller waits for the INS in lockstep."""
+    h, period = 1.0 / scenario.controller.rate_hz, 1.0 / scenario.ins.rate_hz
+    n_steps = int(round(scenario.duration_s * scenario.controller.rate_hz))
+    due, next_t = [], 0.0
+    for k in range(n_steps):
+        now = k * h + 1e-9 >= next_t
+        due.append(now)
+        if now:
+            next_t += period
+    return due
 
 
 def run(service: Service) -> int:
@@ -48,7 +63,8 @@ def run(service: Service) -> int:
         service.step, service.t = tick.step, tick.t
         model.extra_gyro_bias = faults.gyro_bias(tick.t)
         model.attitude_bias = base_attitude_bias + faults.attitude_bias(tick.t)
-        sample = model.sample(feed.at(tick.step, 0)) if model.due(tick.t) else None
+        due = model.due(tick.t)
+        sample = model.sample(feed.at(tick.step, 0)) if due else None
         sent = 0
         if sample is not None and not faults.mavlink_sample(sample.t):
             sample = None
@@ -61,7 +77,7 @@ def run(service: Service) -> int:
             writes = service.published.get(link_key, 0) + 1
             service.published[link_key] = writes
             service.count("samples")
-        if lockstep:
+        if lockstep and due:
             service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())
         service.health()
 

@@ -1,0 +1,127 @@
+"""The runtime's clock policy: the lockstep barrier, the real-time schedule, and
+the order a recording puts a cycle's frames in."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from bus_schemas import can_frame, keys, messages
+from isp_hil.clock import RealTimeSchedule, StepBarrier
+from isp_hil.recording import CycleOrder
+from isp_hil.scenario import Scenario
+from services.sensors.ins import InsModel
+from services.sensors.ins_service import ins_due_steps
+
+
+def test_a_step_runs_once_every_party_of_it_is_in_and_in_order():
+    ran = []
+    barrier = StepBarrier(
+        3, lambda k: ("a", "b") if k % 2 == 0 else ("a",), lambda k, got: ran.append((k, got))
+    )
+    barrier.arrive("a", 1, "a1")  # a later step waits its turn
+    barrier.arrive("a", 0, "a0")
+    assert ran == []
+    barrier.arrive("b", 0, "b0")
+    assert ran == [(0, {"a": "a0", "b": "b0"}), (1, {"a": "a1"})]  # step 1 needs a only
+    assert barrier.missing() == ["a", "b"]
+    assert not barrier.arrive("a", 0, "late")  # a step already run
+    barrier.arrive("a", 2)
+    assert not barrier.arrive("a", 2)  # one done per party per step
+    barrier.arrive("b", 2)
+    assert barrier.finished and [k for k, _ in ran] == [0, 1, 2]
+
+
+def test_a_step_waits_for_its_own_condition_too():
+    frames = {"n": 0}
+    ran = []
+    barrier = StepBarrier(
+        2,
+        lambda k: ("drive",),
+        lambda k, got: ran.append(k),
+        ready=lambda k, got: frames["n"] >= got["drive"],
+    )
+    barrier.arrive("drive", 0, 2)  # announces two frames
+    frames["n"] = 1
+    barrier.advance()
+    assert ran == []
+    frames["n"] = 2
+    barrier.advance()
+    assert ran == [0]
+
+
+def test_what_a_step_sends_may_come_back_inside_it():
+    """Zenoh delivers a session's own samples at once, on the publishing thread."""
+    ran = []
+
+    def on_step(k, got):
+        ran.append(k)
+        if k + 1 < 3:
+            barrier.arrive("self", k + 1)
+
+    barrier = StepBarrier(3, lambda k: ("self",), on_step)
+    barrier.arrive("self", 0)
+    assert ran == [0, 1, 2] and barrier.finished
+
+
+def test_the_real_time_schedule_is_absolute_and_does_not_drift():
+    period = 0.002
+    schedule = RealTimeSchedule(period)
+    for k in range(50):
+        schedule.wait(k)
+        if k == 10:
+            time.sleep(0.005)  # a late cycle: the next ones stay on the grid
+    assert time.monotonic() - schedule.t0 == pytest.approx(49 * period, abs=0.003)
+    jitter = schedule.jitter_us()
+    assert 0 <= jitter["sync_jitter_p50_us"] <= jitter["sync_jitter_p99_us"]
+    assert max(schedule.errors_s) >= 0.002  # cycle 11 started late, and it says so
+
+
+def frame(cob_id: int, data: bytes = b"") -> bytes:
+    import can
+
+    return can_frame.encode(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+
+
+def test_a_cycle_is_recorded_in_arbitration_order_after_its_sync():
+    can_key, other = keys.can_frames("can0"), keys.controller_telemetry()
+    order = CycleOrder()
+    arrivals = [
+        (can_key, frame(0x080)),
+        (can_key, frame(0x183, b"3")),
+        (other, b"telemetry"),
+        (can_key, frame(0x181, b"a")),
+        (can_key, frame(0x201, b"r")),
+        (can_key, frame(0x181, b"b")),  # one identifier: arrival order
+        (can_key, frame(0x000, b"n")),  # NMT before the next SYNC: in this cycle
+        (can_key, frame(0x080)),
+        (can_key, frame(0x182)),
+    ]
+    out = []
+    for i, (key, payload) in enumerate(arrivals):
+        out += order.push(key, payload, i)
+    out += order.flush()
+    ids = [can_frame.unpack(p)[2] if k == can_key else p.decode() for k, p, _ in out]
+    assert ids == [0x080, 0x000, 0x181, 0x181, 0x183, 0x201, "telemetry", 0x080, 0x182]
+    assert [can_frame.unpack(p)[5] for k, p, _ in out if k == can_key][2:4] == [b"a", b"b"]
+
+
+def test_the_controller_expects_the_ins_on_the_steps_it_samples():
+    scenario = Scenario(duration_s=0.1)
+    model = InsModel(scenario.ins, np.random.default_rng(0))
+    h = 1.0 / scenario.controller.rate_hz
+    due = []
+    for k in range(100):
+        due.append(model.due(k * h))
+        if due[-1]:
+            model._next_t += model._period
+    assert ins_due_steps(scenario) == due and sum(due) == 20
+
+
+def test_a_drive_torque_says_how_many_frames_came_with_it_and_old_layouts_still_decode():
+    msg = messages.DriveTorque(7, 0.007, -1.5, 2)
+    assert messages.DriveTorque.decode(msg.encode()) == msg
+    old = msg.encode()[:-4]  # recorded before the frames count
+    assert messages.DriveTorque.decode(old) == messages.DriveTorque(7, 0.007, -1.5, 0)
