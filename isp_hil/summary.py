@@ -86,4 +86,14 @@ def summarize(run_dir: str | Path, torque_limit: float = 12.2) -> dict:
         metrics["sync_to_torque_p99_us"] = float(max(p99))
     if metrics["cycles"]:
         metrics["deadline_miss_rate"] = metrics["deadline_misses"] / metrics["cycles"]
+    # Real time: a cycle is missed (CiA 301) when a drive lacks its RPDO at the next SYNC.
+    counted = [d for d in lat if d.get("cycles")]
+    if counted:
+        worst = max(counted, key=lambda d: d["missed_cycles"] / d["cycles"])
+        metrics["deadline_misses"] = worst["missed_cycles"]
+        metrics["deadline_miss_rate"] = worst["missed_cycles"] / worst["cycles"]
+        metrics["tpdo_late_cycles"] = info["controller"]["deadline_misses"]
+    for key in ("sync_jitter_p50_us", "sync_jitter_p99_us", "skipped_cycles"):
+        if key in info["controller"]:
+            metrics[key] = info["controller"][key]
     return metrics

@@ -237,19 +237,23 @@ class DriveService:
             msg = payload
             cob_id = msg.arbitration_id
             if cob_id == wire.SYNC_ID:
-                if self.node.nmt_state == wire.NMT_OPERATIONAL:
-                    # CiA 301: a cycle is missed when its RPDO is not in by the next SYNC.
-                    self.cycles += 1
-                    if not self._rpdo_seen and self._sync_wall is not None:
-                        self.missed_cycles += 1
+                if self.node.nmt_state == wire.NMT_OPERATIONAL and self._sync_wall is not None:
+                    # CiA 301: a cycle is missed when its RPDO is not in by the next SYNC;
+                    # SYNCs the master never sent (a gap of whole periods) are cycles missed.
+                    periods = max(1, round((msg.timestamp - self._sync_wall) / self.h))
+                    self.cycles += periods
+                    self.missed_cycles += periods - 1 + (not self._rpdo_seen)
                 self._rpdo_seen = False
                 self._sync_wall = msg.timestamp
                 self.faulty.advance(s.step, s.t)
                 self.node.tick(t)
             self.node.handle(msg, t)
             if cob_id == self.rpdo_id and not self._rpdo_seen and self._sync_wall is not None:
-                self.latencies_us.append((time.time() - self._sync_wall) * 1e6)
+                latency = time.time() - self._sync_wall
+                self.latencies_us.append(latency * 1e6)
                 self._rpdo_seen = True
+                if latency > self.h:  # in after SYNC k+1 was due (which may come late)
+                    self.missed_cycles += 1
         self._publish_if_changed(t)
         s.health()
 
