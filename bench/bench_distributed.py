@@ -1,10 +1,19 @@
-"""The distributed loop: lockstep real-time factor and real-time latency.
+"""The distributed loop, every service and a router on this machine: lockstep
+real-time factor, CPU per service per simulated second, and the real-time
+metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 
-Runs ops/start_all.sh (seven services and a router on this machine) --repeat
-times per clock and prints the medians: the lockstep real-time factor at 1 kHz
-(target >= 1.0), and in real time the SYNC-to-torque-applied latency p50/p99
-(target p99 <= 1 ms) and the deadline-miss rate (target < 0.1 %).
-Usage: python bench/bench_distributed.py [--duration 5] [--repeat 3]
+- lockstep: ``real_time_factor`` of a --duration run (target >= 1.0, goal 2).
+- CPU per simulated second, per process, router included (target <= 1.5 s/s in
+  all): a long run minus a short one (--short s), from /proc (cpu/NAME.json of
+  the run folder), so start-up cancels out.
+- real time, --rt-duration s at 1 kHz and 500 Hz: deadline misses (CiA 301: a
+  drive without its RPDO at the next SYNC; target <= 5 % at 1 kHz, <= 1 % at
+  500 Hz), SYNC-to-RPDO at the drive p50/p99 (target p99 <= 2 ms at 1 kHz), SYNC
+  jitter p50/p99 (the period error of the SYNC schedule).
+- start-up: launch to control on (target <= 5 s warm).
+
+Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
+       [--repeat 3] [--skip-realtime]
 """
 
 from __future__ import annotations
@@ -29,36 +38,76 @@ def start_all(*args: str) -> dict:
             timeout=3600,
         )
     if p.returncode != 0:
-        sys.exit(f"start_all failed:\n{p.stderr[-2000:]}")
+        sys.exit(f"start_all {' '.join(args)} failed:\n{p.stderr[-2000:]}")
     return json.loads(p.stdout)
+
+
+def median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return statistics.median(values) if values else None
+
+
+def row(name: str, values, unit: str = "", fmt: str = ".3g") -> str:
+    m = median(values)
+    runs = ", ".join("-" if v is None else format(v, fmt) for v in values)
+    shown = "-" if m is None else format(m, fmt)
+    return f"| {name} | {shown} {unit} | {runs} |"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--duration", type=float, default=5.0)
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--short", type=float, default=2.0)
+    parser.add_argument("--rt-duration", type=float, default=30.0)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--skip-realtime", action="store_true")
     args = parser.parse_args()
-    d = str(args.duration)
-    lock = [start_all("--duration", d)["real_time_factor"] for _ in range(args.repeat)]
-    print(
-        f"lockstep, 1 kHz, {d} s, 7 processes: real-time factor median "
-        f"{statistics.median(lock):.3f} (runs {', '.join(f'{x:.3f}' for x in lock)})"
+    lines = ["| figure | median | runs |", "| --- | --- | --- |"]
+    long_runs, short_runs = [], []
+    for _ in range(args.repeat):
+        long_runs.append(start_all("--duration", str(args.duration)))
+        short_runs.append(start_all("--duration", str(args.short)))
+    lines.append(
+        row(
+            f"lockstep {args.duration:g} s: real_time_factor",
+            [m["real_time_factor"] for m in long_runs],
+        )
     )
-    rt = [start_all("--duration", d, "--clock", "realtime") for _ in range(args.repeat)]
-    for key, unit in (
-        ("sync_to_torque_p50_us", "us"),
-        ("sync_to_torque_p99_us", "us"),
-        ("deadline_miss_rate", ""),
-        ("cycle_p50_us", "us"),
-        ("cycle_p99_us", "us"),
-        ("real_time_factor", ""),
-    ):
-        values = [m.get(key) for m in rt if m.get(key) is not None]
-        if values:
-            print(
-                f"real time, 1 kHz: {key} median {statistics.median(values):.4g} {unit} "
-                f"(runs {', '.join(f'{x:.4g}' for x in values)})"
+    lines.append(
+        row("lockstep: startup_s (launch to control on)", [m["startup_s"] for m in long_runs], "s")
+    )
+    simulated = args.duration - args.short
+    per_run = [
+        {p: (lg["cpu_s"][p] - sh["cpu_s"].get(p, 0.0)) / simulated for p in lg["cpu_s"]}
+        for lg, sh in zip(long_runs, short_runs, strict=True)
+    ]
+    for p in sorted(per_run[0]):
+        lines.append(row(f"lockstep CPU s per simulated s: {p}", [r.get(p) for r in per_run]))
+    lines.append(row("lockstep CPU s per simulated s: all", [sum(r.values()) for r in per_run]))
+    if not args.skip_realtime:
+        for rate in (1000, 500):
+            runs = [
+                start_all(
+                    "--duration", str(args.rt_duration), "--clock", "realtime", "--rate", str(rate)
+                )
+                for _ in range(args.repeat)
+            ]
+            for key, unit in (
+                ("deadline_miss_rate", ""),
+                ("sync_to_torque_p50_us", "us"),
+                ("sync_to_torque_p99_us", "us"),
+                ("sync_jitter_p50_us", "us"),
+                ("sync_jitter_p99_us", "us"),
+                ("skipped_cycles", ""),
+            ):
+                lines.append(row(f"real time {rate} Hz: {key}", [m.get(key) for m in runs], unit))
+            lines.append(
+                row(
+                    f"real time {rate} Hz: max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
+                    [max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None for m in runs],
+                )
             )
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -156,6 +156,7 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
         f"run_dir = {json.dumps(str(run_dir))}\n"
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
+        f"rate_hz = {args.rate or 0.0}\n"
         f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
         f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
@@ -177,6 +178,7 @@ def main(argv=None) -> int:
     p.add_argument("--clock", choices=CLOCKS, default="lockstep")
     p.add_argument("--controller", choices=KINDS, default="stc")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rate", type=float, metavar="HZ", help="control (SYNC) rate; default 1000")
     p.add_argument("--scenario", metavar="FILE")
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")

@@ -34,6 +34,8 @@ class RunSettings:
     rpdo_timeout_ms: int = 0
     #: Give up when a lockstep step waits longer than this (a service died).
     step_timeout_s: float = 10.0
+    #: The control (SYNC) rate, Hz; 0: the scenario's (1 kHz, the paper's).
+    rate_hz: float = 0.0
 
 
 @dataclass
@@ -81,6 +83,10 @@ class RunConfig:
             )
         if not r.step_timeout_s > 0:
             raise ScenarioError("run.step_timeout_s must be > 0")
+        if not (r.rate_hz == 0 or 1 <= r.rate_hz <= 10000):
+            raise ScenarioError(
+                f"run.rate_hz must be 0 (the scenario's) or 1..10000, got {r.rate_hz}"
+            )
         if self.zenoh.mode not in ("client", "peer"):
             raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
         from isp_hil.transport.zenoh_session import ZenohConfigError, parse_endpoints
@@ -96,6 +102,8 @@ class RunConfig:
         scenario.duration_s = self.run.duration_s
         scenario.seed = self.run.seed
         scenario.controller.kind = self.run.controller
+        if self.run.rate_hz:
+            scenario.controller.rate_hz = self.run.rate_hz
         scenario.validate()
         return scenario
 
