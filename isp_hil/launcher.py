@@ -222,6 +222,14 @@ def main(argv=None) -> int:
             "kill faults need --clock realtime: in lockstep every step waits for every "
             "service, so a killed service stops the clock"
         )
+    sync_faults = [
+        f.kind for _, f in plan.of("can_drop", "can_duplicate", "can_delay") if "SYNC" in f.objects
+    ]
+    if sync_faults and args.clock != "realtime":
+        p.error(
+            f"{', '.join(sorted(set(sync_faults)))} of SYNC frames need --clock realtime: "
+            "in lockstep SYNC is the clock of every step (give the fault objects without SYNC)"
+        )
     if args.rpdo_timeout_ms is None:
         args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0
     root = Path(__file__).resolve().parents[1]
