@@ -34,6 +34,7 @@ the ``v1`` segment of the keys if needed).
 from __future__ import annotations
 
 import base64
+import functools
 import math
 import struct
 from typing import TYPE_CHECKING, Any
@@ -109,9 +110,7 @@ def decode_with_sender(
 ) -> tuple[can.Message, int]:
     """``(message, sender)`` of wire bytes; raises :class:`CanFrameError` on anything else."""
     flags, dlc, arbitration_id, timestamp, sender, data = unpack(payload)
-    from can import Message
-
-    msg = Message(
+    msg = _message_class()(
         timestamp=timestamp,
         arbitration_id=arbitration_id,
         is_extended_id=bool(flags & FLAG_EXTENDED),
@@ -126,6 +125,14 @@ def decode_with_sender(
         error_state_indicator=bool(flags & FLAG_ESI),
     )
     return msg, sender
+
+
+@functools.cache
+def _message_class():
+    """python-can's Message, imported on first use (so that encoding needs no python-can)."""
+    from can import Message
+
+    return Message
 
 
 def unpack(payload: bytes | bytearray | memoryview) -> tuple[int, int, int, float, int, bytes]:

@@ -58,6 +58,8 @@ class FaultyBus:
     def advance(self, cycle: int, t: float) -> int:
         """Enter a cycle: send the delayed frames that are due; returns how many."""
         self.cycle, self.t = cycle, t
+        if not self._delayed:
+            return 0
         due = [m for c, m in self._delayed if c <= cycle]
         self._delayed = [(c, m) for c, m in self._delayed if c > cycle]
         for msg in due:

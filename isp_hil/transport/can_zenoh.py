@@ -181,6 +181,7 @@ class ZenohCanBus(can.BusABC):
         self._state = BusState.ACTIVE
         self._closed = False
         self._probe: zenoh.Publisher | None = None
+        self._exact_keys = False
         self.sent_frames = 0
         self.received_frames = 0
         self.rejected_frames = 0
@@ -343,6 +344,8 @@ class ZenohCanBus(can.BusABC):
         filter, so Zenoh delivers nothing else; any other filter takes the whole
         channel, and every filter is still checked on each frame received."""
         wanted = _filter_keys(self._channel, filters)
+        # Keys of single identifiers are the filters: nothing else to check per frame.
+        self._exact_keys = keys.can_frames_all(self._channel) not in wanted
         if wanted == self.subscribed_keys:
             return
         for sub in self._subscribers:
@@ -396,7 +399,7 @@ class ZenohCanBus(can.BusABC):
             return
         if sender == self._sender:
             msg.is_rx = False
-        if self._filters and not self._matches_filters(msg):
+        if self._filters and not self._exact_keys and not self._matches_filters(msg):
             return
         if self._on_receive is not None:
             self._on_receive(msg)

@@ -400,6 +400,11 @@ class CanopenMaster:
         with self._lock:
             return replace(self._nodes[node_id])
 
+    def live_state(self, node_id: int) -> NodeState:
+        """The master's own state of a drive, not a copy: to read, per cycle, by the
+        one thread that also feeds the master its frames (no copy on the cycle's path)."""
+        return self._nodes[node_id]
+
     def states(self) -> dict[int, NodeState]:
         with self._lock:
             return {n: replace(s) for n, s in self._nodes.items()}

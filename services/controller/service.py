@@ -146,7 +146,7 @@ class ControllerService:
     def control(self, k: int, t: float) -> None:
         """One control step, through the supervisor: torques from the latest measurements,
         or zero while data are missing or stale."""
-        states = [self.master.state(n) for n in NODES]
+        states = [self.master.live_state(n) for n in NODES]
         enabled = all(st.state == Cia402State.OPERATION_ENABLED for st in states)
         times = [
             None
@@ -179,8 +179,8 @@ class ControllerService:
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
     def record(self) -> None:
-        """Telemetry of the last control step: published once the RPDOs (and in
-        lockstep the dones) are out, off the loop's critical path."""
+        """Telemetry of the last control step: published once the RPDOs are out and
+        before the next SYNC, so a recording has it in the cycle it belongs to."""
         k, t, active, tau, out = self._to_record
         msg = messages.ControllerTelemetry.from_output(k, t, active, tau, out, quat.to_rpy)
         self.service.publish(keys.controller_telemetry(), msg.encode())
@@ -203,7 +203,7 @@ class ControllerService:
         is not started, and ask every drive for Operation enabled. A drive that
         reboots (a boot-up frame) is started again."""
         for n in NODES:
-            st = self.master.state(n)
+            st = self.master.live_state(n)
             if not st.started and (st.bootups > 0 or st.nmt_state is not None):
                 self.master.start_nodes([n])
             if st.state == Cia402State.FAULT and not st.fault_reset:

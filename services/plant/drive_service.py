@@ -141,8 +141,9 @@ class DriveService:
     # -- shared -----------------------------------------------------------------
     def feedback(self, truth: messages.PlantTruthMsg) -> None:
         i = self.node_id - 1
-        self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
-        self.faults.silent = self.faults.drive_silent(truth.t, self.node_id)
+        if self.faults.plan.faults:
+            self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
+            self.faults.silent = self.faults.drive_silent(truth.t, self.node_id)
         reading = self.encoder.read(truth.q[i : i + 1], truth.dq[i : i + 1])
         self.node.set_feedback(int(reading.position_counts[0]), int(reading.velocity_cps[0]))
 
