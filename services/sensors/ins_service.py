@@ -1,7 +1,9 @@
 """The INS as its own process: samples the vessel motion with the INS error model
 and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
 
-Lockstep: at each plant step where a sample is due (200 Hz) it sends it, then
+Lockstep: at each plant step where a sample is due (200 Hz) it sends it once it
+has the truth of the step and its SYNC (so a sample is on the link in the cycle
+of its step, never before the controller has finished the cycle before), then
 says how many bytes it sent (``StepDone``; 0 for a sample a fault dropped): the
 controller waits for that on those steps only (``ins_due_steps``). Real time: it
 sends as the plant's steps come. Either way on the thread the plant's truth arrives on
@@ -12,12 +14,14 @@ from __future__ import annotations
 
 import sys
 
+from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
 from isp_hil.scenario import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
+from services.plant.drive_service import close_can_bus, open_can_bus
 from services.sensors.ins import InsModel
 from services.vessel.service import VesselFeedClient
 
@@ -57,7 +61,9 @@ def run(service: Service) -> int:
         else cfg.mavlink.ins_url
     )
     lockstep = cfg.run.clock == "lockstep"
-    backlog: list[messages.PlantTruthMsg] = []  # steps waiting for the vessel's motion
+    backlog: list[messages.PlantTruthMsg] = []  # steps waiting for their motion or SYNC
+    syncs = [0]  # lockstep: SYNC frames seen; SYNC k opens cycle k
+    bus = open_can_bus(service, [wire.SYNC_ID]) if lockstep else None
 
     def on_step(tick: messages.PlantTruthMsg) -> None:
         service.step, service.t = tick.step, tick.t
@@ -84,15 +90,20 @@ def run(service: Service) -> int:
     def work_through() -> None:
         while backlog and backlog[0].step < n_steps:
             tick = backlog[0]
-            if model.due(tick.t) and not feed.ready(tick.step):
-                service.wake.set()  # the waiting thread fetches it
-                return
+            if model.due(tick.t):
+                if lockstep and syncs[0] <= tick.step:
+                    return  # SYNC of the step's cycle not yet out
+                if not feed.ready(tick.step):
+                    service.wake.set()  # the waiting thread fetches it
+                    return
             on_step(backlog.pop(0))
 
-    def on_truth(kind: str, key: str, tick) -> None:
+    def on_truth(kind: str, key: str, payload) -> None:
         if kind == "truth":
-            backlog.append(tick)
-            work_through()
+            backlog.append(payload)
+        elif kind == "can" and payload.arbitration_id == wire.SYNC_ID:
+            syncs[0] += 1
+        work_through()
 
     def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
         if backlog:
@@ -111,6 +122,8 @@ def run(service: Service) -> int:
         )
     finally:
         link.close()
+        if bus is not None:
+            close_can_bus(service, bus)
     return 0
 
 
