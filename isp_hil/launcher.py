@@ -135,12 +135,20 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
 
 def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    if not prefix:  # this host: probe here, not in a Python started per try
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection((host, int(port)), 1).close()
+                return
+            except OSError:
+                time.sleep(0.05)
+        raise LaunchError(f"the Zenoh router at {endpoint} did not come up in {timeout:g} s")
     probe = [
         sys.executable,
         "-c",
         f"import socket; socket.create_connection(({host!r}, {int(port)}), 1).close()",
     ]
-    deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if subprocess.run(prefix + probe, capture_output=True).returncode == 0:
             return
@@ -269,8 +277,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         for ep in others:
             cmd += ["--connect", ep]
         launcher.start(f"router-{host.name}", cmd, host.prefix)
-    for host in hosts:
-        wait_for_port(host.endpoint, host.prefix, 20.0)
+    # The services start beside their router (their Python start-up is the longer
+    # wait): each retries its router for ROUTER_WAIT_S.
     for host in hosts:
         config = run_dir / f"run-{host.name}.toml"
         write_run_config(config, args, run_dir, [host.endpoint])
@@ -290,6 +298,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
             )
         for name in host.services:
             launcher.start(name, service_command(isp, name, config), host.prefix)
+    for host in hosts:
+        wait_for_port(host.endpoint, host.prefix, 20.0)
     say(
         f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
         f"{args.controller}, seed {args.seed}"

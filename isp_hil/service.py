@@ -32,6 +32,8 @@ from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 300.0
 SWITCH_INTERVAL_S = 2e-4
+#: How long a service retries its router: started beside it, not after it.
+ROUTER_WAIT_S = 30.0
 
 
 class JsonLogFormatter(logging.Formatter):
@@ -378,7 +380,7 @@ def service_main(
         log.error(f"bad config: {exc}")
         return 2
     try:
-        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=5.0)
+        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=ROUTER_WAIT_S)
     except ZenohSessionError as exc:
         log.error(f"bus unreachable: {exc}")
         return 3
