@@ -47,6 +47,9 @@ class Host:
     services: list[str] = field(default_factory=list)
 
 
+RECORDER_GRACE_S = 120.0
+
+
 class LaunchError(RuntimeError):
     pass
 
@@ -115,7 +118,18 @@ class Launcher:
         return proc
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        alive = [(n, p) for n, p in self.procs if p.poll() is None]
+        """SIGTERM the services, then the recorder (with RECORDER_GRACE_S to write
+        what it still holds and finish its file), then the routers; SIGKILL after
+        the grace time."""
+
+        def alive(which) -> list[tuple[str, subprocess.Popen]]:
+            return [(n, p) for n, p in self.procs if p.poll() is None and which(n)]
+
+        self._stop(alive(lambda n: n != "recorder" and not n.startswith("router")), grace_s)
+        self._stop(alive(lambda n: n == "recorder"), RECORDER_GRACE_S)
+        self._stop(alive(lambda n: n.startswith("router")), grace_s)
+
+    def _stop(self, alive: list[tuple[str, subprocess.Popen]], grace_s: float) -> None:
         for _, p in alive:
             _signal_group(p, signal.SIGTERM)
         deadline = time.monotonic() + grace_s

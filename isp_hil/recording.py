@@ -35,7 +35,7 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, M
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from bus_schemas import can_frame
+from bus_schemas import can_frame, keys
 from bus_schemas import recording as table
 
 log = logging.getLogger(__name__)
@@ -45,6 +45,9 @@ DEFAULT_CHUNK_SECONDS = 0.5
 CHUNK_BYTES = 1 << 20
 #: Name of the metadata record that says which recorder wrote a file.
 METADATA_NAME = "isp_hil"
+
+
+_CAN_KEYS = keys.can_frames("")  # the channels' keys, as the recorder gathers frames
 
 
 class CycleOrder:
@@ -85,7 +88,11 @@ class CycleOrder:
     @staticmethod
     def _can_id(key: str, payload: bytes) -> int | None:
         """The identifier of a CAN frame sample (bus_schemas.can_frame), else None."""
-        if table.codec_for(key) is not table.CAN or len(payload) < can_frame.HEADER_SIZE:
+        if (
+            not key.startswith(_CAN_KEYS)
+            or len(payload) < can_frame.HEADER_SIZE
+            or payload[0] != can_frame.VERSION
+        ):
             return None
         return can_frame.HEADER.unpack_from(payload)[3]
 
