@@ -75,6 +75,8 @@ class StepBarrier:
 
     def missing(self) -> list[str]:
         """The parties the current step still waits for (for a stall report)."""
+        if self.finished:
+            return []
         got = self._arrived.get(self.k, {})
         return [p for p in self._parties(self.k) if p not in got]
 

@@ -36,6 +36,7 @@ from pathlib import Path
 
 from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import CLOCKS, SERVICES
+from isp_hil.scenario import PRESETS
 from services.controller.config import KINDS
 
 
@@ -179,6 +180,7 @@ def write_run_config(path: Path, args, run_dir: Path, connect: list[str]) -> Non
         f"run_dir = {json.dumps(str(run_dir))}\n"
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
         f"rate_hz = {args.rate or 0.0}\n"
+        f'preset = "{args.preset or ""}"\n'
         f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
         f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
@@ -201,6 +203,12 @@ def main(argv=None) -> int:
     p.add_argument("--controller", choices=KINDS, default="stc")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--rate", type=float, metavar="HZ", help="control (SYNC) rate; default 1000")
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        help="paper: the paper's ideal sensors, INS at the control rate, torque on reception; "
+        "hardware (default): realistic sensors, synchronous PDOs",
+    )
     p.add_argument("--scenario", metavar="FILE")
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")

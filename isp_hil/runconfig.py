@@ -36,6 +36,9 @@ class RunSettings:
     step_timeout_s: float = 10.0
     #: The control (SYNC) rate, Hz; 0: the scenario's (1 kHz, the paper's).
     rate_hz: float = 0.0
+    #: The scenario's preset (isp_hil.scenario.PRESETS); empty: the scenario file's
+    #: ``preset`` key, else hardware.
+    preset: str = ""
 
 
 @dataclass
@@ -98,12 +101,13 @@ class RunConfig:
 
     def scenario(self) -> Scenario:
         """The scenario with this run's duration, seed and controller."""
-        scenario = load_scenario(self.run.scenario or None)
+        overrides = {"controller": {"rate_hz": self.run.rate_hz}} if self.run.rate_hz else {}
+        scenario = load_scenario(
+            self.run.scenario or None, preset=self.run.preset or None, overrides=overrides
+        )
         scenario.duration_s = self.run.duration_s
         scenario.seed = self.run.seed
         scenario.controller.kind = self.run.controller
-        if self.run.rate_hz:
-            scenario.controller.rate_hz = self.run.rate_hz
         scenario.validate()
         return scenario
 

@@ -31,6 +31,8 @@ from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, 
 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 300.0
+#: Steps that get the start-up grace: the first, and those in which the drives come on.
+STARTUP_STEPS = 10
 SWITCH_INTERVAL_S = 2e-4
 #: How long a service retries its router: started beside it, not after it.
 ROUTER_WAIT_S = 30.0
@@ -249,10 +251,12 @@ class Service:
         *,
         on_wake: Callable[[], None] | None = None,
         describe: Callable[[], str] = str,
+        after: Callable[[], bool] | None = None,
     ) -> None:
         """:meth:`run_inline` until ``barrier`` (an :class:`isp_hil.clock.StepBarrier`)
-        has run its last step. A step that waits longer than the step timeout is a
-        stall, reported with the parties it waits for."""
+        has run its last step (and ``after()`` holds, for what comes after it). A
+        step that waits longer than the step timeout is a stall, reported with the
+        parties it waits for."""
 
         def where() -> str:
             extra = describe()
@@ -261,22 +265,29 @@ class Service:
 
         self.run_inline(
             handler,
-            lambda: barrier.finished,
+            lambda: barrier.finished and (after is None or after()),
             on_wake=on_wake,
             stall_timeout=self.step_timeout,
             describe=where,
         )
 
+    def declare(self, *keys_: str) -> None:
+        """Declare the publishers of these keys now, before the loop, so that the first
+        sample of each does not go out with a publisher the router has just met."""
+        import zenoh
+
+        for key in keys_:
+            if key not in self._publishers:
+                # Blocking congestion control: lockstep must never drop a message.
+                self._publishers[key] = self.session.declare_publisher(
+                    key, congestion_control=zenoh.CongestionControl.BLOCK
+                )
+
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            import zenoh
-
-            # Blocking congestion control: lockstep must never drop a message.
-            pub = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-            self._publishers[key] = pub
+            self.declare(key)
+            pub = self._publishers[key]
         pub.put(payload)
         self.published[key] = self.published.get(key, 0) + 1
 
@@ -311,9 +322,9 @@ class Service:
                     return None
 
     def step_timeout(self) -> float:
-        """How long a lockstep service waits for the next event: longer before the
-        first step, while the other services start."""
-        extra = STARTUP_GRACE_S if self.step == 0 else 0.0
+        """How long a lockstep service waits for the next event: longer in the first
+        steps, while the other services start and the drives come on."""
+        extra = STARTUP_GRACE_S if self.step < STARTUP_STEPS else 0.0
         return self.config.run.step_timeout_s + extra
 
     def close(self) -> None:

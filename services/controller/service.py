@@ -40,6 +40,7 @@ from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
 from services.plant.drive_service import close_can_bus, open_can_bus
+from services.sensors.ins import InsSample
 from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS
@@ -118,6 +119,8 @@ class ControllerService:
         )
         self.faulty = FaultyBus(self.bus, self.injector)
         self.master = CanopenMaster(self.faulty, NODES, notifier=False)
+        # The drives' encoders (0x608F), as commissioning knows them.
+        self.master.counts_per_rev = self.scenario.encoder.counts_per_rev
         try:
             self.link = open_link(cfg.mavlink.url, session=service.session)
         except (ValueError, LinkError) as exc:
@@ -127,13 +130,25 @@ class ControllerService:
             lambda: make_controller(self.scenario.controller),
             self.scenario.controller.kind == "stc-hosmo",
         )
+        self.warm_up()
         self.ins = None
+        self.drive_parties = tuple(f"drive{n}" for n in NODES)
         self.records: list[list[float]] = []
         self.cycle_us: list[float] = []
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
         self.faults = 0
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the law's kernels now, on a scratch
+        supervisor, not in the cycle where the drives come on."""
+        c = self.scenario.controller
+        law = ControlSupervisor(lambda: make_controller(c), c.kind == "stc-hosmo")
+        zero = np.zeros(3)
+        sample = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), zero, zero, zero, zero)
+        law.step(0.0, True, zero, zero, sample, True)
+        quat.to_rpy(np.array([1.0, 0.0, 0.0, 0.0]))
 
     def on_frame(self, msg, t: float) -> None:
         self.master.handle(msg, t)
@@ -221,7 +236,7 @@ class ControllerService:
     def run_lockstep(self) -> None:
         s = self.service
         ins_due = ins_due_steps(self.scenario)
-        drives = tuple(f"drive{n}" for n in NODES)
+        drives = self.drive_parties
         with_ins = (*drives, "ins")
         self.barrier = StepBarrier(
             self.n_steps,
@@ -233,6 +248,7 @@ class ControllerService:
         #: Frames received from each drive, and MAVLink bytes, not yet in a finished cycle.
         self.frames = {n: 0 for n in NODES}
         self.mav_bytes = 0
+        s.declare(keys.controller_telemetry())
         s.health("ready")
         s.run_lockstep(
             self.on_lockstep_event,
@@ -253,7 +269,9 @@ class ControllerService:
             if node is not None:
                 b.arrive(f"drive{node}", payload.step, payload.frames)
         elif kind == "done":
-            b.arrive("ins", payload.step, payload.count)
+            who = key.rsplit("/", 1)[-1]
+            if who == "ins" or who in self.drive_parties:
+                b.arrive(who, payload.step, payload.count)
         elif kind == "mavlink":
             self.mav_bytes += self.on_mavlink(payload)
             b.advance()
@@ -283,6 +301,8 @@ class ControllerService:
         s.step, s.t = k + 1, t + self.h
         if k + 1 < self.n_steps:
             self.start_cycle(k + 1)
+        elif self.scenario.drive.actuation_delay_steps == 0:
+            self.master.sync(t + self.h)  # torque on reception: SYNC n ends cycle n-1
         s.health()
 
     def start_cycle(self, k: int) -> None:
@@ -386,7 +406,11 @@ def run(service: Service) -> int:
     service.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
     if service.config.run.clock == "lockstep":
         service.subscribe(keys.clock_done("ins"), "done", messages.StepDone.decode)
-        service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+        if ctl.scenario.drive.actuation_delay_steps:  # a drive's torque is its done
+            service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+        else:  # torque on reception: the drives say done apart from their torque
+            for party in ctl.drive_parties:
+                service.subscribe(keys.clock_done(party), "done", messages.StepDone.decode)
     start_mavlink_reader(service, ctl.link)
     try:
         if service.config.run.clock == "lockstep":

@@ -192,6 +192,16 @@ class DriveNode:
             self._position = wire.saturate(int(position_counts), wire.INT32_MIN, wire.INT32_MAX)
             self._velocity = wire.saturate(int(velocity_counts_s), wire.INT32_MIN, wire.INT32_MAX)
 
+    def set_encoder_resolution(self, counts_per_rev: int) -> None:
+        """The encoder this drive is fitted with (0x608F, read-only on the bus)."""
+        with self._lock:
+            od = self.node.object_dictionary[wire.OD_ENCODER_RESOLUTION]
+            self.node.set_data(
+                wire.OD_ENCODER_RESOLUTION, 1, od[1].encode_raw(counts_per_rev), False
+            )
+            self.node.set_data(wire.OD_ENCODER_RESOLUTION, 2, od[2].encode_raw(1), False)
+            self.drive.params.counts_per_rev = counts_per_rev
+
     def raise_fault(self, code: int, info: int = 0, t: float | None = None) -> None:
         """Inject a drive fault now (EMCY sent, torque off per the fault reaction)."""
         with self._lock:

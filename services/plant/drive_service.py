@@ -92,12 +92,6 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
     return thread
 
 
-def rpdo_transmission_type(scenario) -> int:
-    """RPDO1's transmission type for the run: 1 (synchronous, the default) or 255."""
-    drive = getattr(scenario, "drive", None)  # the scenario key arrives with core-plant
-    return getattr(drive, "rpdo_transmission_type", 1)
-
-
 class DriveService:
     def __init__(self, service: Service, node_id: int):
         self.service = service
@@ -109,6 +103,10 @@ class DriveService:
         self.lockstep = cfg.run.clock == "lockstep"
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
+        )
+        # Compile (or load) the encoder's kernels now, on a scratch stream, not in cycle 0.
+        EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(
+            np.zeros(1), np.zeros(1)
         )
         # What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's heartbeat.
         self.bus = open_can_bus(
@@ -128,7 +126,11 @@ class DriveService:
         self.node = DriveNode(self.faulty, node_id, CiA402Drive(), notifier=False)
         # As a commissioning tool would set them: RPDO1's transmission type and watchdog.
         rpdo1 = self.node.node.sdo[wire.OD_RPDO1_COMM]
-        rpdo1[2].raw = rpdo_transmission_type(scenario)
+        rpdo1[2].raw = scenario.drive.rpdo_transmission_type
+        self.node.set_encoder_resolution(scenario.encoder.counts_per_rev)
+        #: Torque on reception (255): the torque of step k is the one in effect when
+        #: SYNC k+1 comes (after RPDO k), so the plant's step waits for the cycle.
+        self.on_reception = scenario.drive.actuation_delay_steps == 0
         if cfg.run.rpdo_timeout_ms:
             rpdo1[5].raw = cfg.run.rpdo_timeout_ms
         self.rpdo_id = wire.rpdo_id(node_id)
@@ -165,14 +167,23 @@ class DriveService:
         self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
         self.sent_before = 0  # frames put on the bus before this cycle's
         self.barrier = StepBarrier(self.n_steps, lambda k: ("truth", "sync"), self.on_step)
+        s.declare(keys.drive_torque(self.node_id), keys.clock_done(f"drive{self.node_id}"))
         s.health("ready")
-        s.run_lockstep(self.on_lockstep_event, self.barrier)
+        # On reception, the last step's torque goes with the master's last SYNC.
+        s.run_lockstep(
+            self.on_lockstep_event,
+            self.barrier,
+            after=lambda: not self.on_reception or self.syncs > self.n_steps,
+        )
 
     def on_lockstep_event(self, kind: str, key: str, payload) -> None:
         if kind == "truth":
             self.barrier.arrive("truth", payload.step, payload)
         elif kind == "can":
             if payload.arbitration_id == wire.SYNC_ID:
+                if self.on_reception and self.syncs and not self.held:
+                    k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
+                    self.publish_torque(k, k * self.h)
                 self.held.append(payload)
                 self.syncs += 1
                 self.barrier.arrive("sync", self.syncs - 1)
@@ -194,7 +205,13 @@ class DriveService:
         self.node.handle(self.held.popleft(), t)
         self.publish_faults()
         sent = self.faulty.sent
-        self.publish_torque(k, t, sent - self.sent_before)
+        if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
+            s.publish(
+                keys.clock_done(f"drive{self.node_id}"),
+                messages.StepDone(k, sent - self.sent_before).encode(),
+            )
+        else:
+            self.publish_torque(k, t, sent - self.sent_before)
         self.sent_before = sent
         held = self.held
         while held and held[0].arbitration_id != wire.SYNC_ID:

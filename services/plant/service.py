@@ -10,6 +10,7 @@ and counts the steps it could not start in time.
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 
@@ -79,6 +80,13 @@ class PlantRun:
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
         self.wall0 = time.perf_counter()  # reset when the run starts
         self.next_progress = 5.0
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernels of a step, on a copy: the
+        first step of the loop must not wait for a compiler while every service waits."""
+        base = self.feed.at(0, 0)
+        copy.deepcopy(self.plant).step(self.h, np.zeros(3), base, self.feed.at(0, 1), base)
+        copy.deepcopy(self.truth_errors).evaluate(0.0, self.plant.state.q, np.zeros(3), base)
 
     def publish_truth(self) -> None:
         """The truth of step k (and every 100 steps the clock tick)."""
@@ -185,8 +193,10 @@ class PlantRun:
 def run(service: Service) -> int:
     cfg = service.config
     plant = PlantRun(service)
+    plant.warm_up()
     service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
     service.subscribe(keys.health_all(), "health", messages.decode_health)
+    service.declare(keys.plant_truth(), keys.clock_tick())
     service.health("ready")
     wait_until_ready(
         service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
