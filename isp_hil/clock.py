@@ -13,6 +13,18 @@
 
 Both are plain code: the services feed them from their inline handlers
 (:meth:`isp_hil.service.Service.run_inline`).
+
+A lockstep step with synchronous PDOs (RPDO1 transmission type 1), and its
+critical path in Zenoh hops (client -> router -> client each)::
+
+    controller --SYNC k-->  drives      1 hop: each drive, once it has the truth of
+                                        step k, applies RPDO k-1, sends TPDO1/2 k and
+                                        its DriveTorque k, all three in parallel
+    drives --TPDOs, DriveTorque k--> controller   1 hop: cycle k, RPDOs k, SYNC k+1
+    drives --DriveTorque k--> plant --truth k+1--> drives, INS   (in parallel)
+
+Two hops in sequence per step (before: six, the drives one after another and
+the plant between the controller and the drives).
 """
 
 from __future__ import annotations
