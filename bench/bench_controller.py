@@ -6,7 +6,7 @@ controller service runs in real time against a router, fed by this script as its
 drives and INS would: on each SYNC the controller sends, the drive frames
 (boot-up, heartbeats, TPDOs, EMCY) and the MAVLink bytes of the next recorded
 cycle go out on the Zenoh CAN channel and link, and the plant's clock ticks
-every 100 ms with the recorded time of the cycle fed (so the INS samples stay
+every 10 cycles with the recorded time of the cycle fed (so the INS samples stay
 fresh and the law runs: ``active_fraction``). The controller's CPU time from
 /proc over the fed cycles, divided by the cycles, is the figure; medians of
 --repeat runs.
@@ -87,6 +87,8 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
                 if k == 100:  # past the start: the measured window opens
                     fed["cpu0"], fed["t0"] = process_cpu_s(controller.pid), time.monotonic()
                 frames, mavlink = cycles[k]
+                if k % 10 == 0:  # the plant's clock: the recorded time of this cycle
+                    tick.put(messages.ClockTick(k, k * 1e-3).encode())
                 for frame in frames:
                     bus.send(frame)
                 for data in mavlink:
@@ -109,9 +111,8 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
         while time.monotonic() - t0 < duration - 1.0 or fed["cpu0"] is None:
             if controller.poll() is not None or time.monotonic() - t0 > duration + 120:
                 raise SystemExit(f"the controller did not run: see {workdir / 'controller.log'}")
-            with lock:  # the plant's clock: the recorded time of the cycle fed
-                now_t = fed["cycles"] * 1e-3
-            tick.put(messages.ClockTick(0, now_t).encode())
+            if fed["cycles"] == 0:  # the plant's clock starts the controller's cycles
+                tick.put(messages.ClockTick(0, 0.0).encode())
             time.sleep(0.1)
         with lock:
             cpu = process_cpu_s(controller.pid) - fed["cpu0"]
