@@ -271,23 +271,16 @@ class Service:
             describe=where,
         )
 
-    def declare(self, *keys_: str) -> None:
-        """Declare the publishers of these keys now, before the loop, so that the first
-        sample of each does not go out with a publisher the router has just met."""
-        import zenoh
-
-        for key in keys_:
-            if key not in self._publishers:
-                # Blocking congestion control: lockstep must never drop a message.
-                self._publishers[key] = self.session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.BLOCK
-                )
-
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            self.declare(key)
-            pub = self._publishers[key]
+            import zenoh
+
+            # Blocking congestion control: lockstep must never drop a message.
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            self._publishers[key] = pub
         pub.put(payload)
         self.published[key] = self.published.get(key, 0) + 1
 

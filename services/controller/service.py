@@ -130,7 +130,6 @@ class ControllerService:
             lambda: make_controller(self.scenario.controller),
             self.scenario.controller.kind == "stc-hosmo",
         )
-        self.warm_up()
         self.ins = None
         self.drive_parties = tuple(f"drive{n}" for n in NODES)
         self.records: list[list[float]] = []
@@ -248,7 +247,6 @@ class ControllerService:
         #: Frames received from each drive, and MAVLink bytes, not yet in a finished cycle.
         self.frames = {n: 0 for n in NODES}
         self.mav_bytes = 0
-        s.declare(keys.controller_telemetry())
         s.health("ready")
         s.run_lockstep(
             self.on_lockstep_event,
@@ -412,6 +410,7 @@ def run(service: Service) -> int:
             for party in ctl.drive_parties:
                 service.subscribe(keys.clock_done(party), "done", messages.StepDone.decode)
     start_mavlink_reader(service, ctl.link)
+    ctl.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     try:
         if service.config.run.clock == "lockstep":
             ctl.run_lockstep()

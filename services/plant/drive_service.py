@@ -167,7 +167,6 @@ class DriveService:
         self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
         self.sent_before = 0  # frames put on the bus before this cycle's
         self.barrier = StepBarrier(self.n_steps, lambda k: ("truth", "sync"), self.on_step)
-        s.declare(keys.drive_torque(self.node_id), keys.clock_done(f"drive{self.node_id}"))
         s.health("ready")
         # On reception, the last step's torque goes with the master's last SYNC.
         s.run_lockstep(

@@ -193,10 +193,9 @@ class PlantRun:
 def run(service: Service) -> int:
     cfg = service.config
     plant = PlantRun(service)
-    plant.warm_up()
     service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
     service.subscribe(keys.health_all(), "health", messages.decode_health)
-    service.declare(keys.plant_truth(), keys.clock_tick())
+    plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     service.health("ready")
     wait_until_ready(
         service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])

@@ -111,7 +111,6 @@ def run(service: Service) -> int:
             with service.exclusive():
                 work_through()
 
-    service.declare(keys.clock_done("ins"))
     service.health("ready")
     try:
         service.run_inline(
