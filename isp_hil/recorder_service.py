@@ -35,6 +35,8 @@ from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.zenoh_session import on_zenoh_thread
 
 SAMPLE = "sample"
+#: A cycle held for its order is written once nothing has come for this long.
+QUIET_FLUSH_S = 1.0
 
 
 def counts_path(out: Path) -> Path:
@@ -118,15 +120,19 @@ def run(service: Service) -> int:
     try:
         update_counters()
         service.health("ready")
+        last_sample = time.monotonic()
         while not service.stop.is_set():
             event = service.next_event(0.25)
             update_counters()
             if event is None:
+                if time.monotonic() - last_sample >= QUIET_FLUSH_S:
+                    write_items(order.flush())  # the bus is quiet: the cycle is over
                 continue
             kind, key, payload = event
             if kind == "stop":
                 break
             if kind == SAMPLE:
+                last_sample = time.monotonic()
                 write(key, payload)
     finally:
         subscriber.undeclare()
