@@ -36,6 +36,7 @@ from pathlib import Path
 
 from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import CLOCKS, SERVICES
+from isp_hil.scenario import PRESETS
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
 from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
 from services.controller.config import KINDS
@@ -47,6 +48,9 @@ class Host:
     endpoint: str
     prefix: list[str] = field(default_factory=list)
     services: list[str] = field(default_factory=list)
+
+
+RECORDER_GRACE_S = 120.0
 
 
 class LaunchError(RuntimeError):
@@ -117,7 +121,18 @@ class Launcher:
         return proc
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        alive = [(n, p) for n, p in self.procs if p.poll() is None]
+        """SIGTERM the services, then the recorder (with RECORDER_GRACE_S to write
+        what it still holds and finish its file), then the routers; SIGKILL after
+        the grace time."""
+
+        def alive(which) -> list[tuple[str, subprocess.Popen]]:
+            return [(n, p) for n, p in self.procs if p.poll() is None and which(n)]
+
+        self._stop(alive(lambda n: n != "recorder" and not n.startswith("router")), grace_s)
+        self._stop(alive(lambda n: n == "recorder"), RECORDER_GRACE_S)
+        self._stop(alive(lambda n: n.startswith("router")), grace_s)
+
+    def _stop(self, alive: list[tuple[str, subprocess.Popen]], grace_s: float) -> None:
         for _, p in alive:
             _signal_group(p, signal.SIGTERM)
         deadline = time.monotonic() + grace_s
@@ -137,12 +152,20 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
 
 def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
     host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    if not prefix:  # this host: probe here, not in a Python started per try
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection((host, int(port)), 1).close()
+                return
+            except OSError:
+                time.sleep(0.05)
+        raise LaunchError(f"the Zenoh router at {endpoint} did not come up in {timeout:g} s")
     probe = [
         sys.executable,
         "-c",
         f"import socket; socket.create_connection(({host!r}, {int(port)}), 1).close()",
     ]
-    deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if subprocess.run(prefix + probe, capture_output=True).returncode == 0:
             return
@@ -160,6 +183,8 @@ def write_run_config(
         f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
         f"run_dir = {json.dumps(str(run_dir))}\n"
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
+        f"rate_hz = {args.rate or 0.0}\n"
+        f'preset = "{args.preset or ""}"\n'
         f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
         f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
@@ -182,6 +207,13 @@ def main(argv=None) -> int:
     p.add_argument("--clock", choices=CLOCKS, default="lockstep")
     p.add_argument("--controller", choices=KINDS, default="stc")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rate", type=float, metavar="HZ", help="control (SYNC) rate; default 1000")
+    p.add_argument(
+        "--preset",
+        choices=PRESETS,
+        help="paper: the paper's ideal sensors, INS at the control rate, torque on reception; "
+        "hardware (default): realistic sensors, synchronous PDOs",
+    )
     p.add_argument("--scenario", metavar="FILE")
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
@@ -232,6 +264,14 @@ def main(argv=None) -> int:
             "kill faults need --clock realtime: in lockstep every step waits for every "
             "service, so a killed service stops the clock"
         )
+    sync_faults = [
+        f.kind for _, f in plan.of("can_drop", "can_duplicate", "can_delay") if "SYNC" in f.objects
+    ]
+    if sync_faults and args.clock != "realtime":
+        p.error(
+            f"{', '.join(sorted(set(sync_faults)))} of SYNC frames need --clock realtime: "
+            "in lockstep SYNC is the clock of every step (give the fault objects without SYNC)"
+        )
     if args.rpdo_timeout_ms is None:
         args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0
     root = Path(__file__).resolve().parents[1]
@@ -263,6 +303,7 @@ def main(argv=None) -> int:
 
 
 def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
+    launched_at = time.time()
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
     say(f"run folder {run_dir}")
@@ -275,8 +316,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         if certs is not None:
             cmd += ["--certs", str(certs), "--name", f"{ROUTER_PREFIX}{host.name}"]
         launcher.start(f"router-{host.name}", cmd, host.prefix)
-    for host in hosts:
-        wait_for_port(host.endpoint, host.prefix, 20.0)
+    # The services start beside their router (their Python start-up is the longer
+    # wait): each retries its router for ROUTER_WAIT_S.
     for host in hosts:
         config = run_dir / f"run-{host.name}.toml"
         write_run_config(config, args, run_dir, [host.endpoint], certs)
@@ -296,6 +337,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
             )
         for name in host.services:
             launcher.start(name, service_command(isp, name, config), host.prefix)
+    for host in hosts:
+        wait_for_port(host.endpoint, host.prefix, 20.0)
     say(
         f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
         f"{args.controller}, seed {args.seed}"
@@ -338,6 +381,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     codes = {n: procs[n].returncode for n in ("plant", "controller") if n not in kills.killed}
     if any(codes.values()):
         raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
+    save_cpu_of_running(launcher, run_dir)
     launcher.stop_all()
     from isp_hil.cli import format_table
     from isp_hil.summary import summarize
@@ -345,6 +389,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     metrics = summarize(run_dir)
     metrics["clock"] = args.clock
     metrics["hosts"] = len(hosts)
+    metrics["startup_s"] = startup_s(run_dir, launched_at)
+    metrics["cpu_s"] = cpu_by_process(run_dir)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     if args.json:
         print(json.dumps(metrics))
@@ -398,6 +444,40 @@ def write_join_file(run_dir: Path, endpoint: str, certs: Path | None) -> Path:
 def service_command(isp: list[str], name: str, config: Path) -> list[str]:
     cmd = isp + ["service", "drive" if name.startswith("drive") else name, "--config", str(config)]
     return cmd + ["--node-id", name[-1]] if name.startswith("drive") else cmd
+
+
+def save_cpu_of_running(launcher: Launcher, run_dir: Path) -> None:
+    """CPU time so far of the processes still running on this host (the routers, and
+    services that wait to be stopped), from /proc, into cpu/NAME.json; the services
+    that have exited saved their own."""
+    from isp_hil.service import process_cpu_s
+
+    out = run_dir / "cpu"
+    out.mkdir(exist_ok=True)
+    for name, proc in launcher.procs:
+        if proc.poll() is None and not (out / f"{name}.json").exists():
+            with contextlib.suppress(OSError):  # gone meanwhile, or on another host
+                (out / f"{name}.json").write_text(json.dumps({"cpu_s": process_cpu_s(proc.pid)}))
+
+
+def cpu_by_process(run_dir: Path) -> dict[str, float]:
+    """CPU seconds used by each process of the run (cpu/NAME.json)."""
+    cpu = {}
+    for path in sorted((run_dir / "cpu").glob("*.json")):
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            cpu[path.stem] = round(json.loads(path.read_text())["cpu_s"], 3)
+    return cpu
+
+
+def startup_s(run_dir: Path, launched_at: float) -> float | None:
+    """Wall seconds from the launch to the controller's "control on"."""
+    try:
+        for line in (run_dir / "controller.log").read_text().splitlines():
+            if "control on" in line:
+                return round(json.loads(line)["ts"] - launched_at, 3)
+    except (OSError, json.JSONDecodeError, KeyError):
+        return None
+    return None
 
 
 def plant_started_at(run_dir: Path) -> float | None:

@@ -34,6 +34,11 @@ class RunSettings:
     rpdo_timeout_ms: int = 0
     #: Give up when a lockstep step waits longer than this (a service died).
     step_timeout_s: float = 10.0
+    #: The control (SYNC) rate, Hz; 0: the scenario's (1 kHz, the paper's).
+    rate_hz: float = 0.0
+    #: The scenario's preset (isp_hil.scenario.PRESETS); empty: the scenario file's
+    #: ``preset`` key, else hardware.
+    preset: str = ""
 
 
 @dataclass
@@ -84,6 +89,10 @@ class RunConfig:
             )
         if not r.step_timeout_s > 0:
             raise ScenarioError("run.step_timeout_s must be > 0")
+        if not (r.rate_hz == 0 or 1 <= r.rate_hz <= 10000):
+            raise ScenarioError(
+                f"run.rate_hz must be 0 (the scenario's) or 1..10000, got {r.rate_hz}"
+            )
         if self.zenoh.mode not in ("client", "peer"):
             raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
         if self.zenoh.certs and self.zenoh.mode != "client":
@@ -98,7 +107,10 @@ class RunConfig:
 
     def scenario(self) -> Scenario:
         """The scenario with this run's duration, seed and controller."""
-        scenario = load_scenario(self.run.scenario or None)
+        overrides = {"controller": {"rate_hz": self.run.rate_hz}} if self.run.rate_hz else {}
+        scenario = load_scenario(
+            self.run.scenario or None, preset=self.run.preset or None, overrides=overrides
+        )
         scenario.duration_s = self.run.duration_s
         scenario.seed = self.run.seed
         scenario.controller.kind = self.run.controller

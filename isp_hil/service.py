@@ -16,6 +16,7 @@ import collections
 import contextlib
 import json
 import logging
+import os
 import queue
 import signal
 import sys
@@ -31,7 +32,11 @@ from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, 
 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 300.0
+#: Steps that get the start-up grace: the first, and those in which the drives come on.
+STARTUP_STEPS = 10
 SWITCH_INTERVAL_S = 2e-4
+#: How long a service retries its router: started beside it, not after it.
+ROUTER_WAIT_S = 30.0
 
 
 class JsonLogFormatter(logging.Formatter):
@@ -240,6 +245,33 @@ class Service:
                 self._pending.clear()
                 self._handler = _ignore
 
+    def run_lockstep(
+        self,
+        handler: Callable[[str, str, object], None],
+        barrier,
+        *,
+        on_wake: Callable[[], None] | None = None,
+        describe: Callable[[], str] = str,
+        after: Callable[[], bool] | None = None,
+    ) -> None:
+        """:meth:`run_inline` until ``barrier`` (an :class:`isp_hil.clock.StepBarrier`)
+        has run its last step (and ``after()`` holds, for what comes after it). A
+        step that waits longer than the step timeout is a stall, reported with the
+        parties it waits for."""
+
+        def where() -> str:
+            extra = describe()
+            waiting = ", ".join(barrier.missing()) or "its own inputs"
+            return f"waiting for {waiting}" + (f"; {extra}" if extra else "")
+
+        self.run_inline(
+            handler,
+            lambda: barrier.finished and (after is None or after()),
+            on_wake=on_wake,
+            stall_timeout=self.step_timeout,
+            describe=where,
+        )
+
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
@@ -284,9 +316,9 @@ class Service:
                     return None
 
     def step_timeout(self) -> float:
-        """How long a lockstep service waits for the next event: longer before the
-        first step, while the other services start."""
-        extra = STARTUP_GRACE_S if self.step == 0 else 0.0
+        """How long a lockstep service waits for the next event: longer in the first
+        steps, while the other services start and the drives come on."""
+        extra = STARTUP_GRACE_S if self.step < STARTUP_STEPS else 0.0
         return self.config.run.step_timeout_s + extra
 
     def close(self) -> None:
@@ -300,11 +332,23 @@ def _ignore(kind: str, key: str, payload: object) -> None:
     """The inline handler once a service has finished: late inputs are dropped."""
 
 
+def process_cpu_s(pid: int | str = "self") -> float:
+    """CPU time (user + system, s) a process has used, from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _save_published(service: Service) -> None:
-    """The samples published per key (published/NAME.json), and the counters,
-    rejections included (counters/NAME.json)."""
+    """The samples published per key (published/NAME.json), the counters, rejections
+    included (counters/NAME.json), and the CPU time used (cpu/NAME.json)."""
+    cpu = {"cpu_s": process_cpu_s()}
     try:
-        for folder, data in (("published", service.published), ("counters", service.counters)):
+        for folder, data in (
+            ("published", service.published),
+            ("counters", service.counters),
+            ("cpu", cpu),
+        ):
             out = service.config.run_dir / folder
             out.mkdir(parents=True, exist_ok=True)
             (out / f"{service.name}.json").write_text(json.dumps(data, indent=1))
@@ -322,6 +366,7 @@ def service_main(
     """Parse the command line, load the run config, open Zenoh, run, shut down cleanly.
 
     Exit codes: 0 done, 1 failed while running, 2 bad config, 3 bus unreachable.
+    Once the session is open it ends the process itself (``os._exit``).
     """
     parser = argparse.ArgumentParser(prog=f"isp-hil service {name}", description=description)
     parser.add_argument("--config", required=True, metavar="FILE", help="run config (TOML)")
@@ -341,7 +386,9 @@ def service_main(
         return 2
     try:
         identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
-        session = open_session(config.zenoh.mode, config.zenoh.connect, wait=5.0, identity=identity)
+        session = open_session(
+            config.zenoh.mode, config.zenoh.connect, wait=ROUTER_WAIT_S, identity=identity
+        )
     except SecurityError as exc:
         log.error(f"bad config: {exc}")
         return 2
@@ -379,4 +426,10 @@ def service_main(
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return code
+    # Everything is saved and the session closed. Leave without the interpreter's
+    # finalization: a Zenoh thread still about to call into Python would be unwound
+    # through Rust frames there, and the process abort ("exception not rethrown").
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -112,8 +112,14 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         ),
         "ins": Access(
             put=(*own("ins"), keys.mavlink_bytes("ins"), keys.fault_event()),
-            # A MAVLink link is two-way: the INS end listens on it too.
-            subscribe=(keys.plant_truth(), keys.clock_tick(), keys.mavlink_bytes("ins")),
+            # A MAVLink link is two-way: the INS end listens on it too. In lockstep
+            # SYNC tells it the cycle.
+            subscribe=(
+                keys.plant_truth(),
+                keys.clock_tick(),
+                keys.mavlink_bytes("ins"),
+                *can(wire.SYNC_ID),
+            ),
             query=(keys.vessel_motion(),),
         ),
         "controller": Access(
