@@ -9,8 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from services.controller.config import KINDS
-
 METRIC_ROWS = [
     ("rpy_err_max_deg", "RPY error max, t>=10 s (deg)", "{:.4f}"),
     ("rpy_err_rms_deg", "RPY error RMS, t>=10 s (deg)", "{:.4f}"),
@@ -81,6 +79,8 @@ def cmd_sim(args) -> int:
     except ScenarioError as exc:
         print(f"isp-hil sim: {exc}", file=sys.stderr)
         return 2
+    from services.controller.config import KINDS
+
     kinds = list(KINDS) if args.compare else [scenario.controller.kind]
     results = {}
     for kind in kinds:
@@ -187,7 +187,10 @@ def cmd_summary(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # Imported here, not at the top: `isp-hil router` must start without the
+    # numeric kernels (numba's start-up takes seconds in an emulated VM).
     from isp_hil.scenario import PRESETS
+    from services.controller.config import KINDS
 
     parser = argparse.ArgumentParser(prog="isp-hil", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)

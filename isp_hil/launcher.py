@@ -145,6 +145,14 @@ class Launcher:
                 p.wait(5)
 
 
+class Terminated(Exception):
+    """start_all got SIGTERM: it stops its services before it exits."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated
+
+
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, sig)  # the child leads its own session: its group is ours
@@ -283,6 +291,7 @@ def main(argv=None) -> int:
         latest.symlink_to(run_dir.name)
     (run_dir / "pids").write_text("")
     launcher = Launcher(run_dir)
+    signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
     try:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text())
@@ -298,6 +307,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         launcher.say("interrupted")
         return 130
+    except Terminated:
+        launcher.say("terminated")
+        return 143
     finally:
         launcher.stop_all()
 

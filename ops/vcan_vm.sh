@@ -126,10 +126,14 @@ fi
 
 # numba caches kernels per CPU model, and the emulated guest's differs from the
 # host's: compiling there would take minutes per process. Build them here for a
-# generic x86-64 target, which the guest then loads from the cache (same files).
-log "compiling numeric kernels for a generic CPU (numba cache, shared with the guest)"
-(cd "$REPO" && NUMBA_CPU_NAME=generic "$PY" -m isp_hil.cli sim --compare --duration 0.05 \
-    --quiet --json >/dev/null) || die "cannot compile the numeric kernels"
+# generic x86-64 target (kept in .venv between runs), in a cache folder the guest
+# can write, as numba requires (the repo is read-only there): a copy in $RES.
+GENERIC_CACHE=$REPO/.venv/numba-cache-generic
+log "compiling numeric kernels for a generic CPU into $GENERIC_CACHE (fast once cached)"
+(cd "$REPO" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$GENERIC_CACHE "$PY" -m isp_hil.cli sim \
+    --compare --duration 0.05 --quiet --json >/dev/null) || die "cannot compile the numeric kernels"
+rm -rf -- "$RES/numba-cache"
+cp -a -- "$GENERIC_CACHE" "$RES/numba-cache"
 
 HOST_START_EPOCH=$(date +%s)
 {
@@ -143,7 +147,7 @@ HOST_START_EPOCH=$(date +%s)
 set -u
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
 export PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
-export NUMBA_CPU_NAME=generic # the kernels the host compiled for the guest
+export NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$RES/numba-cache # compiled on the host
 glog() { printf '[vcan_vm guest +%ss] %s\n' "$(($(date +%s) - HOST_START_EPOCH))" "$*"; }
 fail() { glog "ERROR: $*"; printf '%s\n' "$*" >"$RES/guest.failed"; exit 3; }
 date +%s >"$RES/guest_start_epoch"
