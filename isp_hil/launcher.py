@@ -145,6 +145,10 @@ class Launcher:
                 p.wait(5)
 
 
+#: How long the controller may go on once the plant has finished (it saves its report).
+CONTROLLER_GRACE_S = 20.0
+
+
 class Terminated(Exception):
     """start_all got SIGTERM: it stops its services before it exits."""
 
@@ -370,6 +374,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     deadline = time.monotonic() + 600.0 + 60.0 * args.duration
     t0 = time.monotonic()
     next_report = t0 + 5.0
+    plant_done_at = None
     while procs["plant"].poll() is None or (
         procs["controller"].poll() is None and "controller" not in kills.killed
     ):
@@ -385,6 +390,13 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         if time.monotonic() > deadline:
             raise LaunchError("the run did not finish in time")
         kills.poll(procs)
+        if procs["plant"].poll() is not None:  # the run's time is over
+            plant_done_at = plant_done_at or time.monotonic()
+            if time.monotonic() - plant_done_at > CONTROLLER_GRACE_S:
+                # A controller restarted too late to see the plant's clock waits for it.
+                say("the plant has finished: stopping the controller")
+                _signal_group(procs["controller"], signal.SIGTERM)
+                procs["controller"].wait(30)
         if time.monotonic() > next_report:
             say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
             next_report += 5.0

@@ -122,7 +122,8 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     )
     run_dir, mcap = tmp_path / "run", tmp_path / "kill.mcap"
     start_all(
-        "--clock", "realtime", "--duration", "9", "--scenario", str(scenario),
+        # 14 s: the restarted controller loads its compiled kernels first (2-5 s here).
+        "--clock", "realtime", "--duration", "14", "--scenario", str(scenario),
         "--faults", str(faults), "--record", str(mcap), "--run-dir", str(run_dir),
     )  # fmt: skip
     events = [json.loads(line) for line in (run_dir / "fault_events.jsonl").open()]
