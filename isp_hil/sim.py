@@ -26,11 +26,12 @@ from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEn
 from isp_hil import quaternion as quat
 from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
-from isp_hil.truth import TrueErrors
+from isp_hil.truth import TrueErrors, true_errors
+from services.controller import kernels as K
 from services.controller.controllers import make_controller
 from services.controller.nominal import camera_in_base, joints_for_orientation
 from services.controller.reference import reference_at
-from services.controller.supervisor import ControlSupervisor
+from services.controller.supervisor import INS_STALE_S, ControlSupervisor
 from services.plant import chain
 from services.plant.model import Plant, PlantState
 from services.sensors import encoder as encoder_model
@@ -38,7 +39,17 @@ from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel, InsSample
 from services.vessel.model import VesselModel
-from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motion_from_row, motions_from_rows
+from services.vessel.motion import (
+    MOTION_A,
+    MOTION_COLUMNS,
+    MOTION_P,
+    MOTION_R,
+    MOTION_V,
+    MOTION_W,
+    BaseMotion,
+    motion_from_row,
+    motions_from_rows,
+)
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
 NODES = (1, 2, 3)
@@ -80,6 +91,16 @@ class VesselFeed:
         self.base_rows = np.empty((len(times), chain.BASE_COLUMNS))
         chain.base_inputs(self.motions, chain.GRAVITY, self.base_rows)
         self.bases = motions_from_rows(self.motions[::2])
+
+    @property
+    def start(self) -> int:
+        """The step whose motion row is the chunk's first."""
+        return self._start
+
+    @property
+    def steps(self) -> int:
+        """Whole steps the chunk covers: start .. start + steps - 1."""
+        return (len(self.motions) - 1) // 2
 
     def index(self, k: int) -> int:
         """The row of t = k h; the rows of (k + 1/2) h and (k + 1) h follow it."""
@@ -316,6 +337,126 @@ def _through_mavlink(out) -> bool:
     return abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE
 
 
+class InsPlan:
+    """The fast path's INS outputs over one vessel chunk, as the controller gets them.
+
+    The INS does not depend on the loop (it samples the vessel's motion), so its
+    samples are made a chunk ahead, in the order and with the draws of one step at a
+    time: per step of the chunk, whether a sample arrives (``valid``), its row of
+    float32 MAVLink fields (``rows``) and its wire time (HIGHRES_IMU.time_usec)."""
+
+    def __init__(self, ins: InsModel, h: float):
+        self.ins = ins
+        self.h = h
+        self.start = -1
+        self.rows = np.empty((0, ins_model.OUT_COLUMNS))
+        self.valid = np.zeros(0, dtype=np.bool_)
+        self.wire_t = np.empty(0)
+
+    def index(self, k: int, vessel: VesselFeed, n: int) -> int:
+        """The plan's entry of step k, planning vessel's chunk when it is a new one
+        (steps from vessel.index(k), which must be called first)."""
+        if self.start != vessel.start:
+            self._plan(vessel, min(vessel.steps, n - vessel.start))
+        return k - self.start
+
+    def _plan(self, vessel: VesselFeed, steps: int) -> None:
+        ins, motions = self.ins, vessel.motions
+        self.start = vessel.start
+        self.rows = np.empty((steps, ins_model.OUT_COLUMNS))
+        self.valid = np.zeros(steps, dtype=np.bool_)
+        self.wire_t = np.zeros(steps)
+        for p in range(steps):
+            if ins.due((self.start + p) * self.h):
+                ins.advance()
+                ins.measure_row(motions[2 * p], self.rows[p])
+                self.valid[p] = _through_mavlink(self.rows[p])
+                self.wire_t[p] = round(motions[2 * p, 0] * 1e6) / 1e6
+
+    def sample(self, p: int) -> InsSample:
+        return ins_model.sample_from_row(self.wire_t[p], self.rows[p])
+
+
+# The laws the compiled loop runs, by their kernels' codes.
+LAW_CODES = {"stc": 0, "stc-hosmo": 1, "ppi": 2, "ctpid": 3}
+LAW_STC, LAW_STC_HOSMO, LAW_PPI = 0, 1, 2
+# Why the compiled loop returned: its steps done, the INS stale before a step (the
+# supervisor holds: Python's step), the law's torque not finite (the step done with
+# zero torque; the supervisor starts the law afresh), the plant's step failed.
+FUSED_DONE, FUSED_INS_STALE, FUSED_LAW_FAULT, FUSED_PLANT_FAULT = 0, 1, 2, 3
+# Steps per call of the compiled loop: a progress line is at most this late, and the
+# encoders' noise blocks (NOISE_BLOCK, a multiple of it) start at a call's first step.
+FUSED_BLOCK = 512
+
+
+@njit(cache=True)
+def _fused_steps(
+    k0, k1, h, law, cfg, law_body, law_state, ins_vec, ins_start, ins_rows, ins_valid,
+    ins_wire_t, rad_per_count, encoder_bias, noise_counts, velocity_noise_cps, noise,
+    table, rated, drive_limit, held, delay, sliding, observer, target, k_c,
+    motions, vessel_start, base_rows, body, friction, use_friction, plant_limit, x,
+):  # fmt: skip
+    """Steps k0 .. k1 - 1 of the fast path with the law on, all in one compiled loop:
+    INS sample (from the plan) -> encoders -> supervisor's check -> law -> truth
+    errors -> series row and plant step, as the per-step path does them. Returns
+    (why it returned, the next step to run, the plan entry of the latest INS sample
+    it used or -1). The law's state and ``ins_vec`` (its packed INS sample) are
+    advanced in place; ``law``: a LAW_CODES value."""
+    latest = -1
+    R0 = np.empty((3, 3))
+    zero = np.zeros(3)
+    for k in range(k0, k1):
+        t = k * h
+        p = k - ins_start
+        if ins_valid[p]:
+            row = ins_rows[p]
+            ins_vec[K.INS_T] = ins_wire_t[p]
+            ins_vec[K.INS_Q : K.INS_Q + 4] = row[ins_model.OUT_Q : ins_model.OUT_Q + 4]
+            for j in range(3):
+                ins_vec[K.INS_GYRO + j] = row[ins_model.OUT_GYRO + j]
+                ins_vec[K.INS_ACCEL + j] = row[ins_model.OUT_ACCEL + j]
+                ins_vec[K.INS_POS + j] = row[ins_model.OUT_POSITION + j]
+                ins_vec[K.INS_VEL + j] = row[ins_model.OUT_VELOCITY + j]
+            latest = p
+        if t - ins_vec[K.INS_T] > INS_STALE_S:
+            return FUSED_INS_STALE, k, latest
+        q_meas, dq_meas = _joint_feedback(
+            x, rad_per_count, encoder_bias, noise_counts, velocity_noise_cps, noise,
+            k % encoder_model.NOISE_BLOCK,
+        )  # fmt: skip
+        if law == LAW_STC:
+            out = K.stc_step(t, q_meas, dq_meas, ins_vec, cfg, law_body, law_state)
+        elif law == LAW_STC_HOSMO:
+            out = K.stc_hosmo_step(t, q_meas, ins_vec, cfg, law_body, law_state)
+        elif law == LAW_PPI:
+            out = K.ppi_step(t, q_meas, dq_meas, ins_vec, cfg, law_body, law_state)
+        else:
+            out = K.ctpid_step(t, q_meas, dq_meas, ins_vec, cfg, law_body, law_state)
+        finite = True
+        for j in range(3):
+            finite = finite and math.isfinite(out[K.OUT_TAU + j])
+        i = 2 * (k - vessel_start)
+        m = motions[i]
+        for j in range(9):
+            R0[j // 3, j % 3] = m[MOTION_R + j]
+        rpy_err, s_y_true = true_errors(
+            t, x[0:3], x[3:6], R0, m[MOTION_P : MOTION_P + 3], m[MOTION_V : MOTION_V + 3],
+            m[MOTION_A : MOTION_A + 3], m[MOTION_W : MOTION_W + 3], target, k_c,
+        )  # fmt: skip
+        stepped = _record_and_step(
+            table, k, out[K.OUT_TAU : K.OUT_TAU + 3] if finite else zero, True, rated,
+            drive_limit, held, delay, rpy_err, s_y_true, finite, out[K.OUT_E : K.OUT_E + 4],
+            out[K.OUT_S_X : K.OUT_S_X + 3], out[K.OUT_S_Y : K.OUT_S_Y + 3],
+            out[K.OUT_W_INT : K.OUT_W_INT + 3], out[K.OUT_DQ_HAT : K.OUT_DQ_HAT + 3],
+            sliding, observer, body, friction, use_friction, plant_limit, h, base_rows, i, x,
+        )  # fmt: skip
+        if not stepped:
+            return FUSED_PLANT_FAULT, k, latest
+        if not finite:
+            return FUSED_LAW_FAULT, k + 1, latest
+    return FUSED_DONE, k1, latest
+
+
 @njit(cache=True)
 def _record_and_step(
     table, k, tau_in, quantize, rated, drive_limit, held, delay, rpy_err, s_y_true, has_out,
@@ -400,6 +541,14 @@ def _warm_up(scenario: Scenario, plant: Plant, feed: VesselFeed, truth_errors) -
         feed.base_rows, i, x,
     )  # fmt: skip
     EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(q[:1], dq[:1])
+    plan_rows, plan_valid = np.zeros((1, ins_model.OUT_COLUMNS)), np.zeros(1, dtype=np.bool_)
+    _fused_steps(
+        0, 0, 1e-3, LAW_CODES[c.kind], law.law.cfg, law.law.body, law.law.state,
+        np.zeros(K.INS_SIZE), 0, plan_rows, plan_valid, np.zeros(1), 1e-6, np.zeros(3), 0.0,
+        0.0, np.zeros((3, 1, 2)), np.empty((1, SERIES_WIDTH)), 1.0, 1.0, np.zeros(3), 1, True,
+        True, truth_errors.target, truth_errors.k_c, feed.motions, 0, feed.base_rows,
+        plant.body, plant.friction_params, plant.enable_friction, plant.torque_limit, x,
+    )  # fmt: skip
 
 
 _KERNELS = (
@@ -410,7 +559,12 @@ _KERNELS = (
     _joint_feedback,
     _through_mavlink,
     _record_and_step,
+    _fused_steps,
 )
+
+
+def _report_progress(stream, t: float, wall: float, duration: float) -> None:
+    print(f"  t = {t:5.1f} / {duration:g} s  ({t / wall:.1f}x real time)", file=stream, flush=True)
 
 
 def run(
@@ -476,7 +630,9 @@ def run(
     enc_cfg = scenario.encoder
     block = encoder_model.NOISE_BLOCK
     noise = np.empty((3, 0, 2))
-    ins_row = np.empty(ins_model.OUT_COLUMNS)
+    ins_plan = InsPlan(ins, h)
+    law_code = LAW_CODES[c.kind]
+    target, k_c = truth_errors.target, truth_errors.k_c
     base_attitude_bias = ins.attitude_bias.copy()
     ins_encoder, ins_decoder = InsEncoder(), InsDecoder()
     fresh = [0.0, 0.0, 0.0]  # every drive's TPDOs of this cycle arrived (no faults)
@@ -486,20 +642,48 @@ def run(
     wall0 = time.perf_counter()
     startup_s = wall0 - started_at
     next_report = wall0 + PROGRESS_EVERY_S
-    for k in range(n):
+    k = 0
+    while k < n:
         t = k * h
         i = vessel.index(k)
-        motions = vessel.motions
         if fast:
-            if ins.due(t):
-                ins.advance()
-                ins.measure_row(motions[i], ins_row)
-                if _through_mavlink(ins_row):
-                    wire_t = round(motions[i, 0] * 1e6) / 1e6  # HIGHRES_IMU.time_usec
-                    latest_ins = ins_model.sample_from_row(wire_t, ins_row)
             r = k % block
             if r == 0:
                 noise = np.stack([enc.noise_block(block) for enc in encoders])
+            p = ins_plan.index(k, vessel, n)
+            if (
+                supervisor.active_since is not None
+                and not supervisor.holding
+                and latest_ins is not None
+            ):
+                # The law is on: the compiled loop runs up to the next block or chunk end.
+                k_end = min(n, (k // FUSED_BLOCK + 1) * FUSED_BLOCK, vessel.start + vessel.steps)
+                law = supervisor.law
+                why, k_next, latest = _fused_steps(
+                    k, k_end, h, law_code, law.cfg, law.body, law.state,
+                    law.ins_vector(latest_ins), ins_plan.start, ins_plan.rows, ins_plan.valid,
+                    ins_plan.wire_t, rad_per_count, encoder_bias, enc_cfg.noise_counts,
+                    enc_cfg.velocity_noise_cps, noise, table, rated, drive_limit, held, delay,
+                    sliding, observer, target, k_c, vessel.motions, vessel.start,
+                    vessel.base_rows, body, friction, use_friction, plant_limit, x,
+                )  # fmt: skip
+                if latest >= 0:
+                    latest_ins = ins_plan.sample(latest)
+                if why == FUSED_PLANT_FAULT:
+                    raise ValueError(f"non-finite state at t = {k_next * h}")
+                if why == FUSED_LAW_FAULT:
+                    supervisor.law_fault()
+                if progress:
+                    now = time.perf_counter()
+                    if now >= next_report:
+                        _report_progress(stream, k_next * h, now - wall0, scenario.duration_s)
+                        next_report = now + PROGRESS_EVERY_S
+                if why != FUSED_INS_STALE or k_next > k:
+                    k = k_next
+                    continue
+                # The INS is stale at step k: the supervisor holds, in Python.
+            if ins_plan.valid[p]:
+                latest_ins = ins_plan.sample(p)
             q_meas, dq_meas = _joint_feedback(
                 x, rad_per_count, encoder_bias, enc_cfg.noise_counts,
                 enc_cfg.velocity_noise_cps, noise, r,
@@ -549,13 +733,9 @@ def run(
         if progress and k & 127 == 127:
             now = time.perf_counter()
             if now >= next_report:
-                rate = (t + h) / (now - wall0)
-                print(
-                    f"  t = {t + h:5.1f} / {scenario.duration_s:g} s  ({rate:.1f}x real time)",
-                    file=stream,
-                    flush=True,
-                )
+                _report_progress(stream, t + h, now - wall0, scenario.duration_s)
                 next_report = now + PROGRESS_EVERY_S
+        k += 1
     wall = time.perf_counter() - wall0
     plant.state = PlantState(n * h, x[0:3].copy(), x[3:6].copy())
     series = {

@@ -91,7 +91,12 @@ class ControlSupervisor:
         out = self.law.step(t, q, None if self.observer else dq, ins)
         t0, t1, t2 = out.tau.tolist()
         if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
-            self.law_faults += 1
-            self.law = self.make_law()
-            return SupervisedOutput(np.zeros(3), None, "law_fault")
+            return self.law_fault()
         return SupervisedOutput(out.tau, out, event)
+
+    def law_fault(self) -> SupervisedOutput:
+        """The law's torque was not finite: zero torque this step, the law starts afresh.
+        Also called by the embedded run's compiled loop, which runs the law itself."""
+        self.law_faults += 1
+        self.law = self.make_law()
+        return SupervisedOutput(np.zeros(3), None, "law_fault")
