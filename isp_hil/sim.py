@@ -574,12 +574,14 @@ def run(
     faults: FaultPlan | None = None,
     recorder=None,
     started_at: float | None = None,
+    fused: bool = True,
 ) -> RunResult:
     """The embedded run. ``recorder`` (an isp_hil.recording.McapRecorder) gets the
     samples the services would publish, on the same keys: CAN frames, MAVLink
     bytes, plant truth, clock, drive torques, controller telemetry, fault events.
     ``started_at`` (a time.perf_counter value, default: now) is where the metric
-    ``startup_s`` counts from, to the start of the loop."""
+    ``startup_s`` counts from, to the start of the loop. ``fused`` False: the fast
+    path one step a Python iteration, the reference the compiled loop must equal."""
     from isp_hil.metrics import compute_metrics
 
     started_at = time.perf_counter() if started_at is None else started_at
@@ -652,7 +654,8 @@ def run(
                 noise = np.stack([enc.noise_block(block) for enc in encoders])
             p = ins_plan.index(k, vessel, n)
             if (
-                supervisor.active_since is not None
+                fused
+                and supervisor.active_since is not None
                 and not supervisor.holding
                 and latest_ins is not None
             ):

@@ -53,3 +53,15 @@ def test_fast_path_run_equals_the_frame_by_frame_run(tmp_path, kind):
     frames = run(scenario, progress=False, faults=load_fault_plan(path)).series
     for name, values in fast.items():
         np.testing.assert_array_equal(values, frames[name], err_msg=name)
+
+
+@pytest.mark.parametrize("kind", ["stc", "stc-hosmo", "ppi", "ctpid"])
+def test_compiled_loop_equals_the_step_by_step_fast_path(kind):
+    """1.2 s: across blocks of the compiled loop, a vessel chunk and an encoder noise
+    block, bit for bit the same as one step a Python iteration."""
+    scenario = load_scenario(overrides={"duration_s": 1.2, "controller": {"kind": kind}})
+    fused = run(scenario, progress=False).series
+    stepwise = run(scenario, progress=False, fused=False).series
+    assert np.isfinite(fused["rpy_err_meas"][-1]).all()  # the law was on to the end
+    for name, values in fused.items():
+        np.testing.assert_array_equal(values, stepwise[name], err_msg=name)
