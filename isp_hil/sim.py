@@ -7,7 +7,9 @@ distributed run of one scenario and seed agree.
 
 Without faults and without recording the buses are modelled by what they do
 to the numbers (int32 counts, per-mille torques, the INS's float32 MAVLink
-fields), in compiled kernels, and the step is a handful of calls; with either,
+fields), in compiled kernels; once the law is on, blocks of steps run in one
+compiled loop (``_fused_steps``), back in Python only at the start, a hold, a law
+fault, a progress line and a vessel chunk's end. With faults or recording,
 every frame is encoded, offered to the fault injectors and decoded as on the wire.
 """
 
