@@ -84,7 +84,7 @@ class VesselFeed:
         self._per_chunk = max(1, int(round(CHUNK_S / h)))
         self.motions = np.empty((0, MOTION_COLUMNS))
         self.base_rows = np.empty((0, chain.BASE_COLUMNS))
-        self.bases: list[BaseMotion] = []  # the rows of whole steps, t = k h, as BaseMotion
+        self._bases: list[BaseMotion] | None = []
 
     def _fill(self, k: int) -> None:
         self._start = k
@@ -92,7 +92,14 @@ class VesselFeed:
         self.motions = self.model.motion_rows_uniform(times)
         self.base_rows = np.empty((len(times), chain.BASE_COLUMNS))
         chain.base_inputs(self.motions, chain.GRAVITY, self.base_rows)
-        self.bases = motions_from_rows(self.motions[::2])
+        self._bases = None  # made when asked for: the compiled loop reads the rows
+
+    @property
+    def bases(self) -> list[BaseMotion]:
+        """The rows of whole steps, t = k h, as BaseMotion."""
+        if self._bases is None:
+            self._bases = motions_from_rows(self.motions[::2])
+        return self._bases
 
     @property
     def start(self) -> int:
@@ -367,13 +374,12 @@ class InsPlan:
         self.start = vessel.start
         self.rows = np.empty((steps, ins_model.OUT_COLUMNS))
         self.valid = np.zeros(steps, dtype=np.bool_)
-        self.wire_t = np.zeros(steps)
+        self.wire_t = np.round(motions[0 : 2 * steps : 2, 0] * 1e6) / 1e6  # HIGHRES_IMU.time_usec
         for p in range(steps):
             if ins.due((self.start + p) * self.h):
                 ins.advance()
                 ins.measure_row(motions[2 * p], self.rows[p])
                 self.valid[p] = _through_mavlink(self.rows[p])
-                self.wire_t[p] = round(motions[2 * p, 0] * 1e6) / 1e6
 
     def sample(self, p: int) -> InsSample:
         return ins_model.sample_from_row(self.wire_t[p], self.rows[p])
