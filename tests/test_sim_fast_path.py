@@ -65,3 +65,19 @@ def test_compiled_loop_equals_the_step_by_step_fast_path(kind):
     assert np.isfinite(fused["rpy_err_meas"][-1]).all()  # the law was on to the end
     for name, values in fused.items():
         np.testing.assert_array_equal(values, stepwise[name], err_msg=name)
+
+
+def test_compiled_loop_restarts_a_diverged_law_as_the_supervisor_does():
+    """Observer gains that blow the law's state up: the steps of its non-finite
+    torques get zero torque and no law output, the law starts afresh, as step by step."""
+    gains = {"k1": 1e300, "k2": 1e300, "k3": 1e300}
+    scenario = load_scenario(
+        overrides={"duration_s": 0.2, "controller": {"kind": "stc-hosmo", "stc": gains}}
+    )
+    fused = run(scenario, progress=False).series
+    stepwise = run(scenario, progress=False, fused=False).series
+    faulted = np.isnan(fused["rpy_err_meas"][1:, 0])  # step 0: the law is on at once
+    assert faulted.any() and not faulted.all()
+    assert (fused["tau_cmd"][1:][faulted] == 0.0).all()
+    for name, values in fused.items():
+        np.testing.assert_array_equal(values, stepwise[name], err_msg=name)
