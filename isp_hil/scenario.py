@@ -258,4 +258,9 @@ def load_scenario(
 
 
 def to_dict(scenario: Scenario) -> dict:
-    return dataclasses.asdict(scenario)
+    """The scenario's values as a scenario file holds them: without what follows from
+    others (the controller's actuation delay is the drives' RPDO transmission type),
+    so ``scenario_from_dict(to_dict(s))`` gives ``s`` back."""
+    data = dataclasses.asdict(scenario)
+    del data["controller"]["actuation_delay_steps"]
+    return data
