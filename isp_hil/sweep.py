@@ -77,9 +77,10 @@ SCALAR_METRICS = (
     "hosmo_conv_time_s",
     "saturated_fraction",
     "real_time_factor",
+    "startup_s",
 )
 #: Columns that differ between two sweeps of one plan (timing and placement).
-NONDETERMINISTIC = ("wall_s", "real_time_factor", "host", "worker")
+NONDETERMINISTIC = ("wall_s", "real_time_factor", "startup_s", "host", "worker")
 
 
 class PlanError(ValueError):

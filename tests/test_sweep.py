@@ -224,7 +224,7 @@ def test_rows_equal_isp_hil_sim_json_one_by_one(two_workers):
         for row, metrics in zip(rows, pool.map(sim, rows), strict=True):
             assert metrics["controller"] == row["controller"]
             for key, value in metrics.items():
-                if key not in ("controller", "real_time_factor"):
+                if key != "controller" and key not in NONDETERMINISTIC:
                     assert row[key] == value, (row["run_id"], key)
 
 
