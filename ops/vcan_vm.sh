@@ -132,6 +132,10 @@ GENERIC_CACHE=$REPO/.venv/numba-cache-generic
 log "compiling numeric kernels for a generic CPU into $GENERIC_CACHE (fast once cached)"
 (cd "$REPO" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$GENERIC_CACHE "$PY" -m isp_hil.cli sim \
     --compare --duration 0.05 --quiet --json >/dev/null) || die "cannot compile the numeric kernels"
+# ... and those the services call (the vessel's, the drives' and the INS's), by a short run.
+(cd "$REPO" && NUMBA_CPU_NAME=generic NUMBA_CACHE_DIR=$GENERIC_CACHE "$PY" -m isp_hil.launcher \
+    --duration 0.05 --json --run-dir "$RES/warm-up-run" >/dev/null 2>"$RES/warm-up-run.log") ||
+    die "the warm-up run failed: see $RES/warm-up-run.log"
 rm -rf -- "$RES/numba-cache"
 cp -a -- "$GENERIC_CACHE" "$RES/numba-cache"
 

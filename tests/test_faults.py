@@ -105,7 +105,7 @@ def test_dropped_tpdos_degrade_tracking_gracefully(tmp_path):
 
 def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_path):
     """End to end, in real time (lockstep would stop with its master): SIGKILL the
-    controller at 3 s, start it again 1.5 s later. Every drive's RPDO watchdog fires:
+    controller at 6 s, start it again 1.5 s later. Every drive's RPDO watchdog fires:
     torque off, EMCY 0x8250, Fault in the statusword; the new controller resets the
     faults through the state machine, boots the drives and controls again."""
     from e2e import start_all
@@ -118,12 +118,13 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     scenario.write_text("[controller]\nrate_hz = 250.0\n")  # what two cores sustain
     faults = tmp_path / "kill.toml"
     faults.write_text(
-        '[[fault]]\nkind = "kill"\nservice = "controller"\nstart_s = 3.0\nrestart_after_s = 1.5\n'
+        '[[fault]]\nkind = "kill"\nservice = "controller"\nstart_s = 6.0\nrestart_after_s = 1.5\n'
     )
     run_dir, mcap = tmp_path / "run", tmp_path / "kill.mcap"
     start_all(
-        # 14 s: the restarted controller loads its compiled kernels first (2-5 s here).
-        "--clock", "realtime", "--duration", "14", "--scenario", str(scenario),
+        # The controller may take seconds to boot the drives on a loaded host, and a
+        # restarted one loads its compiled kernels first (2-5 s here): kill it at 6 s.
+        "--clock", "realtime", "--duration", "20", "--scenario", str(scenario),
         "--faults", str(faults), "--record", str(mcap), "--run-dir", str(run_dir),
     )  # fmt: skip
     events = [json.loads(line) for line in (run_dir / "fault_events.jsonl").open()]
