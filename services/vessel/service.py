@@ -44,7 +44,9 @@ class VesselFeedClient:
     next chunk is asked for as soon as a chunk is first used, so a real-time loop
     does not wait for it."""
 
-    def __init__(self, session, rate_hz: float, timeout_s: float = 60.0, stop=None):
+    # 300 s: in an emulated VM the vessel service may still be loading its compiled
+    # kernels when the plant first asks (a stop ends the wait at once).
+    def __init__(self, session, rate_hz: float, timeout_s: float = 300.0, stop=None):
         self.session = session
         self.stop = stop if stop is not None else threading.Event()  # set: waits give up
         self.h = 1.0 / rate_hz
