@@ -36,6 +36,7 @@ from bus_schemas import can_frame, keys, messages  # noqa: E402
 from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
 from isp_hil.recording import read_samples  # noqa: E402
 from isp_hil.service import process_cpu_s  # noqa: E402
+
 # open_session disables multicast scouting and sets every endpoint explicitly.
 from isp_hil.transport.zenoh_session import open_session  # noqa: E402
 

@@ -23,6 +23,7 @@ from isp_hil.transport.security import (
     secure_config,
     service_access,
 )
+
 # zenoh_config disables multicast scouting and sets every endpoint explicitly.
 from isp_hil.transport.zenoh_session import zenoh_config
 
