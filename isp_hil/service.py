@@ -28,7 +28,12 @@ from bus_schemas import keys, messages
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
 from isp_hil.transport.security import Identity, SecurityError
-from isp_hil.transport.zenoh_session import ZenohSessionError, on_zenoh_thread, open_session
+from isp_hil.transport.zenoh_session import (
+    ZenohSessionError,
+    keep_thread_states,
+    on_zenoh_thread,
+    open_session,
+)
 
 HEALTH_PERIOD_S = 1.0
 STARTUP_GRACE_S = 300.0
@@ -377,6 +382,7 @@ def service_main(
     # Zenoh delivers on its own threads: hand the GIL over quickly, so a frame never
     # waits the default 5 ms for a busy main thread.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    keep_thread_states()  # this process ends with os._exit, after its session closed
     full_name = name if getattr(args, "node_id", None) is None else f"{name}{args.node_id}"
     log = setup_logging(full_name, args.log_level)
     try:

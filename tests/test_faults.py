@@ -158,10 +158,13 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     S = wire.Cia402State
     for n in (1, 2, 3):
         assert wire.EMCY_RPDO_TIMEOUT in emcy[n], n
-        # No SYNC while the master is away, so no TPDO: the first one after the kill
-        # answers the new master's first SYNC, in Fault; the way back to Operation
-        # enabled goes through Fault reset -> Switch on disabled.
-        after = [st for w, st in states[n] if w > kill["wall"]]
+        # No SYNC while the master is away, so no TPDO (but those of the last SYNC
+        # before the kill, which may be recorded after it): the first one after the
+        # restart answers the new master's first SYNC, in Fault; the way back to
+        # Operation enabled goes through Fault reset -> Switch on disabled.
+        away = [st for w, st in states[n] if kill["wall"] + 0.5 < w < restart["wall"]]
+        assert away == [], (n, away[:5])
+        after = [st for w, st in states[n] if w > restart["wall"]]
         assert after[0] == S.FAULT and after[-1] == S.OPERATION_ENABLED, (n, after[:5])
         back = after.index(S.OPERATION_ENABLED)
         assert S.SWITCH_ON_DISABLED in after[:back], (n, after[:back])
