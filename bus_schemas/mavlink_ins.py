@@ -175,7 +175,9 @@ class InsDecoder:
     counted as bad are not counted again. ``incomplete`` counts partial sets
     dropped, ``ignored`` valid messages that are not INS messages or come from
     another source, ``samples`` the samples emitted, ``bytes_discarded`` the
-    bytes skipped. Each reason is logged at its 1st, 2nd, 4th, 8th, ...
+    bytes skipped, ``packets`` the frames that checked (CRC and a known
+    message id). A datagram that ends inside a frame is rejected as
+    ``truncated``. Each reason is logged at its 1st, 2nd, 4th, 8th, ...
     occurrence: a bounded, clock-free rate limit.
     """
 
@@ -203,9 +205,14 @@ class InsDecoder:
         self.ignored = 0
         self.samples = 0
         self.bytes_discarded = 0
+        self.packets = 0
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[InsSample]:
-        """Add received bytes; return the samples they complete, oldest first."""
+    def feed(self, data: bytes | bytearray | memoryview, datagram: bool = False) -> list[InsSample]:
+        """Add received bytes; return the samples they complete, oldest first.
+
+        ``datagram``: ``data`` is one unit of a datagram link (a Zenoh sample),
+        whole packets parsed on their own: a frame it leaves incomplete is dropped
+        (``rejected_truncated``), not completed by the next datagram."""
         buf = self._buf
         buf += data
         out: list[InsSample] = []
@@ -253,9 +260,17 @@ class InsDecoder:
                 pos += 1
                 continue
             pos += size
+            self.packets += 1
             sample = self._on_message(msg)
             if sample is not None:
                 out.append(sample)
+        if datagram and pos < n:
+            self.bytes_discarded += n - pos
+            if self._base + pos >= self._suspect_end:
+                self._reject("truncated", f"{n - pos} byte(s) left at the end of a datagram")
+            pos = n
+        if datagram:
+            self._in_garbage = False  # the next datagram's garbage is a new run
         del buf[:pos]
         self._base += pos
         return out
@@ -268,6 +283,7 @@ class InsDecoder:
             "incomplete": self.incomplete,
             "ignored": self.ignored,
             "bytes_discarded": self.bytes_discarded,
+            "packets": self.packets,
         }
         flat.update({f"rejected_{k}": v for k, v in sorted(self.reasons.items())})
         return flat

@@ -90,7 +90,8 @@ _DONE = struct.Struct("<BQI")
 
 @dataclass(frozen=True)
 class StepDone:
-    """A service has sent everything it sends in step k: ``count`` frames or bytes."""
+    """A service has sent everything it sends in step k: ``count`` frames (a drive) or
+    MAVLink datagrams (the INS)."""
 
     step: int
     count: int

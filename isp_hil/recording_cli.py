@@ -409,7 +409,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
     for sample in read_samples(path, include_rejected=False):
         key, payload = sample.key, sample.payload
         if key == mav_key:
-            for s in decoder.feed(payload):
+            for s in decoder.feed(payload, datagram=True):  # one recorded sample, parsed alone
                 ins = s
         elif key == tel_key:
             try:

@@ -709,7 +709,7 @@ def run(
             if sample is not None and buses.ins.mavlink_sample(sample.t):
                 # Through the MAVLink wire (float32 fields), as the controller service gets it.
                 data = ins_encoder.encode(sample)
-                decoded = ins_decoder.feed(data)
+                decoded = ins_decoder.feed(data, datagram=True)
                 latest_ins = decoded[-1] if decoded else latest_ins
                 if rec:
                     rec.write(t, rec.keys.mavlink_bytes("ins"), data)

@@ -90,3 +90,15 @@ def wait_port(port: int, timeout: float = 20.0) -> None:
         except OSError:
             time.sleep(0.1)
     raise AssertionError(f"nothing listens on port {port}")
+
+
+def wait_running(run_dir, proc, timeout: float = 300.0) -> None:
+    """Until the plant says it runs (every service is up)."""
+    deadline = time.monotonic() + timeout
+    log = run_dir / "plant.log"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, "start_all ended before the run started"
+        if log.exists() and '"msg": "running"' in log.read_text(errors="replace"):
+            return
+        time.sleep(0.2)
+    raise AssertionError("the plant never started running")

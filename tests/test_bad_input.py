@@ -20,7 +20,7 @@ import time
 
 import can
 import numpy as np
-from e2e import START_ALL, free_port, log_tails
+from e2e import START_ALL, free_port, log_tails, wait_running
 
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
@@ -40,18 +40,6 @@ def bad_crc_packet() -> bytes:
     packet = bytearray(InsEncoder().encode(sample))
     packet[-1] ^= 0xFF  # the last packet's CRC
     return bytes(packet)
-
-
-def wait_running(run_dir, proc, timeout: float = 300.0) -> None:
-    """Until the plant says it runs (every service is up)."""
-    deadline = time.monotonic() + timeout
-    log = run_dir / "plant.log"
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, "start_all ended before the run started"
-        if log.exists() and '"msg": "running"' in log.read_text(errors="replace"):
-            return
-        time.sleep(0.2)
-    raise AssertionError("the plant never started running")
 
 
 def inject(endpoint: str) -> dict[str, list[bytes]]:

@@ -77,12 +77,18 @@ def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
 
 
 def test_realtime_loop_closes_and_reports_latency(tmp_path):
+    # At 1 kHz the eight processes need 3-5 times the CPU two cores have (see
+    # bench/bench_distributed.py): the drives' RPDO watchdogs fire and control never
+    # comes on. 250 Hz is what this machine sustains.
+    scenario = tmp_path / "rt250.toml"
+    scenario.write_text("[controller]\nrate_hz = 250.0\n")
     metrics, _ = start_all(
-        "--duration", "10", "--clock", "realtime", "--run-dir", str(tmp_path / "rt")
-    )
+        "--duration", "10", "--clock", "realtime", "--scenario", str(scenario),
+        "--run-dir", str(tmp_path / "rt"),
+    )  # fmt: skip
     assert metrics["clock"] == "realtime"
     assert metrics["control_on_at_s"] is not None  # drives booted and enabled
-    assert metrics["cycles"] > 2000  # the controller kept cycling on the wall clock
+    assert metrics["cycles"] > 1000  # the controller kept cycling on the wall clock (of 2500)
     for key in (
         "sync_to_torque_p50_us",
         "sync_to_torque_p99_us",

@@ -273,6 +273,30 @@ def test_garbage_between_samples_is_counted_and_skipped():
     assert set(dec.reasons) <= {"garbage", "bad_crc", "bad_header", "bad_frame", "unknown_msgid"}
 
 
+# A header that promises a 240-byte payload: a stream waits for it, swallowing what follows.
+FALSE_HEADER = bytes([0xFD, 240, 0, 0, 0, 1, 200, 105, 0, 0])
+
+
+def test_a_garbage_datagram_never_swallows_the_next_one():
+    """Over Zenoh one sample is whole packets parsed on its own: a garbage sample
+    that ends inside a would-be frame is dropped and counted, and the genuine
+    sample after it decodes at once. As a stream, the same bytes lose that sample
+    (the decoder finds it again only once the false frame fails its CRC)."""
+    sent = make_samples(3, seed=11)
+    enc = InsEncoder()
+    datagrams = [enc.encode(sent[0]), FALSE_HEADER, b"", enc.encode(sent[1]), b"\x00" * 3000]
+    datagrams.append(enc.encode(sent[2]))
+    dec = InsDecoder()
+    got = [dec.feed(d, datagram=True) for d in datagrams]
+    assert [len(g) for g in got] == [1, 0, 0, 1, 0, 1]
+    assert_same_samples([g[0] for g in got if g], sent)
+    assert dec.reasons["truncated"] == 1 and dec.reasons["garbage"] == 1
+    assert dec.packets == 9 and dec.bytes_discarded == len(FALSE_HEADER) + 3000
+
+    stream = InsDecoder()
+    assert [len(stream.feed(d)) for d in datagrams[:4]] == [1, 0, 0, 0]
+
+
 def test_random_and_mutated_streams_never_raise_and_are_chunk_independent():
     enc = InsEncoder()
     clean = b"".join(enc.encode(s) for s in make_samples(30, seed=9))

@@ -126,6 +126,8 @@ class ControllerService:
         except (ValueError, LinkError) as exc:
             raise ServiceError(f"cannot open the INS link {cfg.mavlink.url}: {exc}") from exc
         self.decoder = InsDecoder()
+        #: Over Zenoh each sample is whole packets, parsed on its own (bus_schemas.mavlink_ins).
+        self.datagrams = isinstance(self.link, ZenohLink)
         self.supervisor = ControlSupervisor(
             lambda: make_controller(self.scenario.controller),
             self.scenario.controller.kind == "stc-hosmo",
@@ -153,9 +155,12 @@ class ControllerService:
         self.master.handle(msg, t)
 
     def on_mavlink(self, data: bytes) -> int:
-        for sample in self.decoder.feed(data):
+        """Decode what the INS link gave; 1 if it held a MAVLink packet that checked
+        (the INS's unit of a lockstep step), 0 for garbage, counted and dropped."""
+        packets = self.decoder.packets
+        for sample in self.decoder.feed(data, datagram=self.datagrams):
             self.ins = sample
-        return len(data)
+        return int(self.decoder.packets > packets)
 
     def control(self, k: int, t: float) -> None:
         """One control step, through the supervisor: torques from the latest measurements,
@@ -244,9 +249,9 @@ class ControllerService:
             ready=self.cycle_arrived,
         )
         self.started = False  # SYNC 0 is out
-        #: Frames received from each drive, and MAVLink bytes, not yet in a finished cycle.
+        #: Frames received from each drive, and MAVLink datagrams, not yet in a finished cycle.
         self.frames = {n: 0 for n in NODES}
-        self.mav_bytes = 0
+        self.mav_datagrams = 0
         s.health("ready")
         s.run_lockstep(
             self.on_lockstep_event,
@@ -271,7 +276,7 @@ class ControllerService:
             if who == "ins" or who in self.drive_parties:
                 b.arrive(who, payload.step, payload.count)
         elif kind == "mavlink":
-            self.mav_bytes += self.on_mavlink(payload)
+            self.mav_datagrams += self.on_mavlink(payload)
             b.advance()
         elif kind == "tick" and not self.started:
             # The plant's first tick says every service is up: cycle 0 starts.
@@ -279,18 +284,18 @@ class ControllerService:
             self.start_cycle(0)
 
     def cycle_arrived(self, k: int, got: dict) -> bool:
-        """Every frame and byte the done messages of cycle k announced has arrived (on
-        a bus other than the session's, frames may come after the done)."""
+        """Every frame and MAVLink datagram the done messages of cycle k announced has
+        arrived (on a bus other than the session's, frames may come after the done)."""
         return (
             self.started
             and all(self.frames[n] >= got[f"drive{n}"] for n in NODES)
-            and self.mav_bytes >= got.get("ins", 0)
+            and self.mav_datagrams >= got.get("ins", 0)
         )
 
     def on_step(self, k: int, got: dict) -> None:
         for n in NODES:
             self.frames[n] -= got[f"drive{n}"]
-        self.mav_bytes -= got.get("ins", 0)
+        self.mav_datagrams -= got.get("ins", 0)
         t = k * self.h
         self.control(k, t)
         self.master.send_rpdos(t)

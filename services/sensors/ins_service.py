@@ -4,7 +4,8 @@ and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
 Lockstep: at each plant step where a sample is due (200 Hz) it sends it once it
 has the truth of the step and its SYNC (so a sample is on the link in the cycle
 of its step, never before the controller has finished the cycle before), then
-says how many bytes it sent (``StepDone``; 0 for a sample a fault dropped): the
+says how many MAVLink datagrams it sent (``StepDone``; 1, or 0 for a sample a
+fault dropped): the
 controller waits for that on those steps only (``ins_due_steps``). Real time: it
 sends as the plant's steps come. Either way on the thread the plant's truth arrives on
 (``Service.run_inline``).
@@ -79,7 +80,7 @@ def run(service: Service) -> int:
         if sample is not None:
             data = encoder.encode(sample)
             link.write(data)
-            sent = len(data)
+            sent = 1  # one datagram: the sample's packets in one write
             writes = service.published.get(link_key, 0) + 1
             service.published[link_key] = writes
             service.count("samples")
