@@ -83,6 +83,16 @@ def clock_done(service: str) -> str:
     return f"{ROOT}/clock/done/{service}"
 
 
+def alive(service: str) -> str:
+    """A service's Zenoh liveliness token: there while its process runs, gone (a
+    DELETE to liveliness subscribers) within milliseconds of its death."""
+    return f"{ROOT}/alive/{service}"
+
+
+def alive_all() -> str:
+    return f"{ROOT}/alive/*"
+
+
 def fault_event() -> str:
     """Injected faults, as they happen."""
     return f"{ROOT}/fault/event"

@@ -24,6 +24,8 @@ import threading
 import time
 from collections.abc import Callable
 
+import zenoh
+
 from bus_schemas import keys, messages
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
@@ -93,6 +95,7 @@ class Service:
         self.t = 0.0
         self._subscribers = []
         self._publishers: dict[str, object] = {}
+        self._alive = session.liveliness().declare_token(keys.alive(name))
         #: Samples this service put on each key (for the recorder's nothing-lost check).
         self.published: dict[str, int] = {}
         self._last_health = 0.0
@@ -150,6 +153,17 @@ class Service:
             post((kind, key_expr, value))
 
         self._subscribers.append(self.session.declare_subscriber(key, on_zenoh_thread(on_sample)))
+
+    def watch_liveliness(self, key: str, kind: str) -> None:
+        """Enqueue (kind, key, alive) when a liveliness token on key appears (True)
+        or goes (False): a process that died, a session that closed."""
+        post = self.post
+
+        def on_sample(sample) -> None:
+            post((kind, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+
+        sub = self.session.liveliness().declare_subscriber(key, on_zenoh_thread(on_sample))
+        self._subscribers.append(sub)
 
     def post(self, event: tuple[str, str, object]) -> None:
         """Take one input (kind, key, payload): queue it, or hand it to the inline
@@ -280,8 +294,6 @@ class Service:
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._publishers.get(key)
         if pub is None:
-            import zenoh
-
             # Blocking congestion control: lockstep must never drop a message.
             pub = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
@@ -331,6 +343,7 @@ class Service:
             sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
+        self._alive.undeclare()
 
 
 def _ignore(kind: str, key: str, payload: object) -> None:

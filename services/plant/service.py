@@ -5,7 +5,8 @@ of step k (latched at SYNC k) is in: it integrates, on the thread the last torqu
 came on, and publishes the truth of step k+1 (and every 100 steps its clock
 tick). Real time: it integrates on the absolute wall-clock schedule
 (``RealTimeSchedule``) with the latest torque of each drive (zero-order hold),
-and counts the steps it could not start in time.
+zero for a drive whose process has died (its Zenoh liveliness token went), and
+counts the steps it could not start in time.
 """
 
 from __future__ import annotations
@@ -156,7 +157,20 @@ class PlantRun:
     def run_realtime(self) -> None:
         s = self.service
         latest = np.zeros(3)
-        s.handle_inline(lambda *event: _take_torque(s, event, latest, self.limit_nm))
+
+        def on_event(kind: str, key: str, payload) -> None:
+            if kind == "alive":
+                if not payload and key.rsplit("/", 1)[-1] in DRIVES:
+                    # A drive process that died has no power stage left: its torque is off.
+                    node = DRIVES.index(key.rsplit("/", 1)[-1]) + 1
+                    latest[node - 1] = 0.0
+                    s.count("drives_lost")
+                    s.warn("drive gone: its torque is off", node=node, t=round(s.t, 4))
+                return
+            _take_torque(s, (kind, key, payload), latest, self.limit_nm)
+
+        s.handle_inline(on_event)
+        s.watch_liveliness(keys.alive_all(), "alive")
         schedule = RealTimeSchedule(self.h)
         late_steps = 0
         while not s.stop.is_set():
