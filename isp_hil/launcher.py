@@ -262,9 +262,20 @@ def main(argv=None) -> int:
         help="the drives' RPDO watchdog (default: the EDS's 3 ms in lockstep, "
         "50 ms in real time on a host that is not real-time)",
     )
+    p.add_argument(
+        "--timeout",
+        type=float,
+        metavar="S",
+        help="give up on a run that has not ended after S s of wall time, start-up "
+        "included (default 600 + 60 x duration; an emulated VM needs more)",
+    )
     args = p.parse_args(argv)
     if not args.duration > 0:
         p.error("--duration must be > 0")
+    if args.timeout is None:
+        args.timeout = 600.0 + 60.0 * args.duration
+    elif not args.timeout > 0:
+        p.error("--timeout must be > 0")
     if args.no_router and (args.hosts or not args.zenoh):
         p.error("--no-router needs --zenoh and no --hosts")
     try:
@@ -371,7 +382,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
     if kills.pending:
         kills.connect(hosts[0].endpoint, certs)
-    deadline = time.monotonic() + 600.0 + 60.0 * args.duration
+    deadline = time.monotonic() + args.timeout
     t0 = time.monotonic()
     next_report = t0 + 5.0
     plant_done_at = None
@@ -388,7 +399,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
                 f"service(s) failed: {', '.join(failed)}; see their logs in {run_dir}"
             )
         if time.monotonic() > deadline:
-            raise LaunchError("the run did not finish in time")
+            raise LaunchError(f"the run did not finish in time (--timeout {args.timeout:.0f} s)")
         kills.poll(procs)
         if procs["plant"].poll() is not None:  # the run's time is over
             plant_done_at = plant_done_at or time.monotonic()

@@ -19,7 +19,8 @@
 #
 # Environment:
 #   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: the
-#                    emulated guest ran the closed loop in 250-480 s on this machine)
+#                    emulated guest took 910 s in all, 800 s of it the closed loop,
+#                    whose services take about 400 s to start there)
 #   VCAN_VM_MEMORY   guest memory (default 2G)
 #   VCAN_VM_CPUS     guest CPUs (default 2)
 #   VCAN_VM_KERNEL   kernel image to boot (default: newest /boot/vmlinuz-* with vcan.ko)

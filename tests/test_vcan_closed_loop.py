@@ -60,6 +60,10 @@ def test_drives_and_controller_on_vcan0_bridged_to_zenoh(tmp_path):
                 "vcan0",
                 "--run-dir",
                 str(tmp_path / "run"),
+                # In the emulated guest the services start in about 400 s and a
+                # step takes about 0.26 s: 800 s for this run.
+                "--timeout",
+                "1400",
                 timeout=1500,
             )
             time.sleep(2.0)
