@@ -160,7 +160,8 @@ class PlantRun:
 
         def on_event(kind: str, key: str, payload) -> None:
             if kind == "alive":
-                if not payload and key.rsplit("/", 1)[-1] in DRIVES:
+                # The drives' tokens also go as the run ends: only a loss during it counts.
+                if not payload and key.rsplit("/", 1)[-1] in DRIVES and self.k < self.n_steps:
                     # A drive process that died has no power stage left: its torque is off.
                     node = DRIVES.index(key.rsplit("/", 1)[-1]) + 1
                     latest[node - 1] = 0.0
