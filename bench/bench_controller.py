@@ -121,7 +121,11 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
             n = fed["cycles"] - 100
             wall = time.monotonic() - fed["t0"]
         controller.terminate()
-        controller.wait(30)
+        try:
+            controller.wait(60)  # it saves its series first
+        except subprocess.TimeoutExpired:
+            log = workdir / "controller.log"
+            raise SystemExit(f"the controller did not stop: see {log}") from None
         bus_rx.shutdown()
         bus.shutdown()
         session.close()
