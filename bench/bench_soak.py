@@ -7,7 +7,7 @@ from /proc; at the end prints, per service, RSS and descriptors at the start
 (once every service is running) and at the end, and, per key, the recorded
 count against the published count (the target: nothing lost, no growth beyond
 start-up).
-Usage: python bench/bench_soak.py [--duration 600] [--keep DIR]
+Usage: python bench/bench_soak.py [--duration 600] [--keep DIR] [--zenoh ENDPOINT]
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--duration", type=float, default=600.0)
     parser.add_argument("--keep", metavar="DIR", help="keep the run folder here")
+    parser.add_argument("--zenoh", metavar="ENDPOINT", help="the run's router endpoint")
     args = parser.parse_args()
     from isp_hil.recording import summary_counts
 
@@ -75,6 +76,7 @@ def main() -> None:
     mcap = run_dir / "soak.mcap"
     cmd = ["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--duration", str(d)]
     cmd += ["--run-dir", str(run_dir / "run"), "--faults", str(plan), "--record", str(mcap)]
+    cmd += ["--zenoh", args.zenoh] if args.zenoh else []
     print(f"soak: lockstep {d:g} s under {plan.name}, recorded to {mcap.name}", flush=True)
     out = open(run_dir / "start_all.out", "w")  # noqa: SIM115 (closed below)
     proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)

@@ -642,9 +642,8 @@ def synthetic_controller_recording(
             )
         if k % 5 == 0:
             data = enc.encode(ins_sample(t, 0.01 * np.sin(t)))
-            put(MAV_KEY, data[:40])
-            put(MAV_KEY, data[40:])
-            for s in dec.feed(data):
+            put(MAV_KEY, data)  # one Zenoh sample: the INS sample's whole packets
+            for s in dec.feed(data, datagram=True):
                 ins = s
         q_meas = np.array([wire.counts_to_rad(c) for c in counts])
         dq_meas = np.array([wire.counts_s_to_rad_s(c) for c in rates])
