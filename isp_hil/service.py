@@ -95,7 +95,6 @@ class Service:
         self.t = 0.0
         self._subscribers = []
         self._publishers: dict[str, object] = {}
-        self._alive = session.liveliness().declare_token(keys.alive(name))
         #: Samples this service put on each key (for the recorder's nothing-lost check).
         self.published: dict[str, int] = {}
         self._last_health = 0.0
@@ -343,7 +342,6 @@ class Service:
             sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
-        self._alive.undeclare()
 
 
 def _ignore(kind: str, key: str, payload: object) -> None:
@@ -416,6 +414,8 @@ def service_main(
         return 3
     service = Service(full_name, config, session, log)
     service.args = args
+    # Held while the process lives: its death is seen by liveliness subscribers at once.
+    alive = session.liveliness().declare_token(keys.alive(full_name))
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(
@@ -442,6 +442,7 @@ def service_main(
         service.health("stopped" if code == 0 else "failed", force=True)
         service.close()
         _save_published(service)
+        alive.undeclare()
         session.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
