@@ -22,15 +22,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_all(*args: str, timeout: float = 900.0) -> tuple[dict, subprocess.CompletedProcess]:
-    """Run ops/start_all.sh --json with args; return (metrics, process)."""
-    proc = subprocess.Popen(
-        ["bash", str(START_ALL), "--json", *args],
+def spawn_start_all(*args: str) -> subprocess.Popen:
+    """ops/start_all.sh with args, in a session of its own, its output piped."""
+    return subprocess.Popen(
+        ["bash", str(START_ALL), *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
         start_new_session=True,
     )
+
+
+def stop_start_all(proc: subprocess.Popen) -> None:
+    """Stop a start_all still running (it stops its services on SIGTERM)."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.communicate(timeout=60)
+
+
+def start_all(*args: str, timeout: float = 900.0) -> tuple[dict, subprocess.CompletedProcess]:
+    """Run ops/start_all.sh --json with args; return (metrics, process)."""
+    proc = spawn_start_all("--json", *args)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:

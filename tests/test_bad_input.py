@@ -12,15 +12,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import struct
 import subprocess
 import time
 
 import can
 import numpy as np
-from e2e import START_ALL, free_port, log_tails, wait_running
+from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_running
 
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
@@ -96,21 +94,13 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
         "--run-dir",
         str(run_dir),
     ]
-    proc = subprocess.Popen(
-        ["bash", str(START_ALL), *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    proc = spawn_start_all(*args)
     try:
         wait_running(run_dir, proc)
         sent = inject(endpoint)
         out, err = proc.communicate(timeout=600)
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)  # start_all stops its services on SIGTERM
-            proc.communicate(timeout=60)
+        stop_start_all(proc)
     assert proc.returncode == 0, err[-3000:] + log_tails(args)
     metrics = json.loads(out)
     assert metrics["cycles"] > 1000  # the controller kept cycling through it all

@@ -12,14 +12,11 @@ clean run of the same seed; each service counted what it refused.
 from __future__ import annotations
 
 import json
-import os
 import random
-import signal
-import subprocess
 import threading
 
 import numpy as np
-from e2e import START_ALL, free_port, log_tails, wait_running
+from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_running
 
 from bus_schemas import can_frame, keys
 from isp_hil.sweep import NONDETERMINISTIC
@@ -70,13 +67,7 @@ def run(tmp_path, name: str, with_garbage: bool) -> tuple[dict, dict, int]:
     run_dir = tmp_path / name
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     args = ["--json", "--duration", "2", "--zenoh", endpoint, "--run-dir", str(run_dir)]
-    proc = subprocess.Popen(
-        ["bash", str(START_ALL), *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-    )
+    proc = spawn_start_all(*args)
     stop, sent, flooder = threading.Event(), [0], None
     try:
         if with_garbage:
@@ -88,9 +79,7 @@ def run(tmp_path, name: str, with_garbage: bool) -> tuple[dict, dict, int]:
         stop.set()
         if flooder is not None:
             flooder.join(30)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)  # start_all stops its services on SIGTERM
-            proc.communicate(timeout=60)
+        stop_start_all(proc)
     assert proc.returncode == 0, err[-3000:] + log_tails(args)
     counters = {p.stem: json.loads(p.read_text()) for p in (run_dir / "counters").glob("*.json")}
     counters["mavlink"] = json.loads((run_dir / "controller_report.json").read_text())["mavlink"]
