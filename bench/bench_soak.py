@@ -47,8 +47,8 @@ def proc_sample(pid: int) -> tuple[int, int] | None:
         fds = len(os.listdir(f"/proc/{pid}/fd"))
     except OSError:
         return None
-    rss = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS"))
-    return rss, fds
+    rss = [int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS")]
+    return (rss[0], fds) if rss else None  # no VmRSS: exiting, a zombie
 
 
 def read_pids(run_dir: Path) -> dict[str, int]:

@@ -110,8 +110,8 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     faults through the state machine, boots the drives and controls again."""
     from e2e import start_all
 
+    from bus_schemas import can_frame, keys
     from bus_schemas import canopen as wire
-    from bus_schemas import keys
     from isp_hil.recording import read_samples
 
     scenario = tmp_path / "rt250.toml"
@@ -149,19 +149,20 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
             recorded_faults.append(json.loads(s.payload))
         if s.key != keys.can_frames("can0"):
             continue
-        cob, data, wall = int.from_bytes(s.payload[3:7], "little"), s.payload[23:], s.log_time_ns
-        node = cob & 0x7F
-        if cob - node == wire.EMCY_BASE and node in emcy and wall / 1e9 > kill["wall"]:
-            emcy[node].append(int.from_bytes(data[:2], "little"))
+        # When a frame was sent (its sender's clock, this host's): the recorder may get
+        # the frames of the outage only once the new controller is up (seen: 3.8 s late).
+        _, _, _, cob, sent, _ = can_frame.HEADER.unpack_from(s.payload)
+        data, node = s.payload[can_frame.HEADER_SIZE :], cob & 0x7F
+        if cob - node == wire.EMCY_BASE and node in emcy and sent > kill["wall"] - 0.5:
+            emcy[node].append(int.from_bytes(data[:2], "little"))  # the kill is logged late
         elif node in states and cob == wire.tpdo_id(node):
-            states[node].append((wall / 1e9, wire.state_from_statusword(data[0] | data[1] << 8)))
+            states[node].append((sent, wire.state_from_statusword(data[0] | data[1] << 8)))
     S = wire.Cia402State
     for n in (1, 2, 3):
         assert wire.EMCY_RPDO_TIMEOUT in emcy[n], n
-        # No SYNC while the master is away, so no TPDO (but those of the last SYNC
-        # before the kill, which may be recorded after it): the first one after the
-        # restart answers the new master's first SYNC, in Fault; the way back to
-        # Operation enabled goes through Fault reset -> Switch on disabled.
+        # No SYNC while the master is away, so no TPDO: the first one after the restart
+        # answers the new master's first SYNC, in Fault; the way back to Operation
+        # enabled goes through Fault reset -> Switch on disabled.
         away = [st for w, st in states[n] if kill["wall"] + 0.5 < w < restart["wall"]]
         assert away == [], (n, away[:5])
         after = [st for w, st in states[n] if w > restart["wall"]]
