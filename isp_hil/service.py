@@ -27,6 +27,7 @@ from collections.abc import Callable
 import zenoh
 
 from bus_schemas import keys, messages
+from bus_schemas.canopen import DRIVE_NODE_IDS
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
 from isp_hil.transport.security import Identity, SecurityError
@@ -342,6 +343,19 @@ class Service:
             sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
+
+
+def torque_key_node(service: Service, key: str) -> int | None:
+    """The drive of a torque key, or None (counted, logged) for a key of no drive."""
+    try:
+        node = keys.node_of_drive_key(key)
+    except ValueError as exc:
+        service.reject("torque", str(exc), key=key)
+        return None
+    if node not in DRIVE_NODE_IDS:
+        service.reject("torque", f"no drive {node}", key=key)
+        return None
+    return node
 
 
 def _ignore(kind: str, key: str, payload: object) -> None:

@@ -34,7 +34,7 @@ from isp_hil import quaternion as quat
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
-from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
@@ -53,19 +53,6 @@ def drive_of(cob_id: int) -> int | None:
         if n in NODES:
             return n
     return None
-
-
-def drive_key_node(service: Service, key: str) -> int | None:
-    """The drive of a torque key, or None (counted, logged) for a key of no drive."""
-    try:
-        node = keys.node_of_drive_key(key)
-    except ValueError as exc:
-        service.reject("torque", str(exc), key=key)
-        return None
-    if node not in NODES:
-        service.reject("torque", f"no drive {node}", key=key)
-        return None
-    return node
 
 
 def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
@@ -268,7 +255,7 @@ class ControllerService:
             self.on_frame(payload, b.k * self.h)
             b.advance()
         elif kind == "torque":
-            node = drive_key_node(self.service, key)
+            node = torque_key_node(self.service, key)
             if node is not None:
                 b.arrive(f"drive{node}", payload.step, payload.frames)
         elif kind == "done":

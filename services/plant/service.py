@@ -20,7 +20,7 @@ import numpy as np
 from bus_schemas import keys, messages
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runconfig import SERVICES
-from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.sim import initial_joints
 from isp_hil.truth import TrueErrors
 from services.plant.model import Plant
@@ -232,13 +232,8 @@ def _take_torque(
     kind, key, msg = event
     if kind != "torque":
         return None
-    try:
-        node = keys.node_of_drive_key(key)
-    except ValueError as exc:
-        service.reject("torque", str(exc), key=key)
-        return None
-    if node not in NODES:
-        service.reject("torque", f"no drive {node}", key=key)
+    node = torque_key_node(service, key)
+    if node is None:
         return None
     if abs(msg.tau_nm) > limit_nm:  # more than the drive can apply: not a torque of its
         service.reject("torque", f"{msg.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key)
