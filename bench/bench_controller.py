@@ -129,12 +129,12 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
         bus_rx.shutdown()
         bus.shutdown()
         session.close()
-        records = np.load(workdir / "controller_series.npz")["records"]
+        active = np.load(workdir / "controller_series.npz")["active"]
         return {
             "cpu_us_per_cycle": cpu / n * 1e6,
             "cycles": n,
             "cycles_per_s": n / wall,
-            "active_fraction": float(records[:, 2].mean()) if len(records) else 0.0,
+            "active_fraction": float(active.mean()) if len(active) else 0.0,
         }
     finally:
         for proc in (controller, router):

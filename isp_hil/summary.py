@@ -14,34 +14,22 @@ import numpy as np
 
 from isp_hil.metrics import compute_metrics
 
-# Columns of the controller's records (services.controller.service.record).
-_CTRL = {
-    "k": 0,
-    "t": 1,
-    "active": 2,
-    "tau_cmd": slice(3, 6),
-    "s_x": slice(6, 9),
-    "s_y": slice(9, 12),
-    "dq_hat": slice(12, 15),
-    "w_int": slice(15, 18),
-    "rpy_err_meas": slice(18, 21),
-}
+# What the controller computed, per step (services.controller.service.SERIES_COLUMNS).
+_CTRL_SERIES = ("tau_cmd", "s_x", "s_y", "dq_hat", "w_int", "rpy_err_meas")
 
 
 def load_run(run_dir: Path) -> tuple[dict, dict]:
     plant = np.load(run_dir / "plant_series.npz")
     ctrl_path = run_dir / "controller_series.npz"  # absent if the controller was killed
-    records = np.load(ctrl_path)["records"] if ctrl_path.exists() else np.zeros((0, 21))
     n = int(plant["steps"])
     series = {name: plant[name][:n] for name in ("t", "q", "dq", "tau", "rpy_err")}
-    nan3 = np.full((n, 3), np.nan)
-    ctrl = {
-        name: nan3.copy() for name in ("tau_cmd", "s_x", "s_y", "dq_hat", "w_int", "rpy_err_meas")
-    }
-    steps = records[:, 0].astype(int) if len(records) else np.zeros(0, int)
-    keep = (steps >= 0) & (steps < n)
-    for name in ctrl:
-        ctrl[name][steps[keep]] = records[keep][:, _CTRL[name]]
+    ctrl = {name: np.full((n, 3), np.nan) for name in _CTRL_SERIES}
+    if ctrl_path.exists():
+        computed = np.load(ctrl_path)
+        steps = computed["k"].astype(int)
+        keep = (steps >= 0) & (steps < n)
+        for name in ctrl:
+            ctrl[name][steps[keep]] = computed[name][keep]
     series["tau_cmd"] = np.nan_to_num(ctrl["tau_cmd"])
     series["rpy_err_meas"] = ctrl["rpy_err_meas"]
     series["s_x_meas"] = ctrl["s_x"]

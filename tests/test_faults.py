@@ -194,8 +194,8 @@ def test_the_distributed_controller_holds_through_ins_and_drive_outages(tmp_path
     log = (run_dir / "controller.log").read_text()
     assert log.count("stale or missing data") == 2
     assert log.count("data back: control law restarted") == 2
-    rec = np.load(run_dir / "controller_series.npz")["records"]
-    t, active, tau = rec[:, 1], rec[:, 2], rec[:, 3:6]
+    computed = np.load(run_dir / "controller_series.npz")
+    t, active, tau = computed["t"], computed["active"], computed["tau_cmd"]
     ins_out = (t > 1.56) & (t < 2.0)  # the INS is stale 50 ms after its last sample
     drive_out = (t > 3.03) & (t < 3.2)  # a drive's data 20 ms after its last TPDO
     assert not active[ins_out].any() and not active[drive_out].any()

@@ -34,6 +34,7 @@ from isp_hil import quaternion as quat
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
+from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
@@ -44,6 +45,19 @@ from services.sensors.ins import InsSample
 from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS
+#: The columns of controller_series.npz, one row per control step (record()).
+SERIES_COLUMNS = {
+    "k": 1,
+    "t": 1,
+    "active": 1,
+    "tau_cmd": 3,
+    "s_x": 3,
+    "s_y": 3,
+    "dq_hat": 3,
+    "w_int": 3,
+    "rpy_err_meas": 3,
+    "cycle_us": 1,
+}
 
 
 def drive_of(cob_id: int) -> int | None:
@@ -121,8 +135,7 @@ class ControllerService:
         )
         self.ins = None
         self.drive_parties = tuple(f"drive{n}" for n in NODES)
-        self.records: list[list[float]] = []
-        self.cycle_us: list[float] = []
+        self.series = SeriesWriter(cfg.run_dir / "controller_series.f64", SERIES_COLUMNS)
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
@@ -184,14 +197,15 @@ class ControllerService:
         for event in self.injector.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
 
-    def record(self) -> None:
+    def record(self, cycle_us: float = float("nan")) -> None:
         """Telemetry of the last control step: published once the RPDOs are out and
-        before the next SYNC, so a recording has it in the cycle it belongs to."""
+        before the next SYNC, so a recording has it in the cycle it belongs to.
+        cycle_us: real time, from the cycle's start to its RPDOs sent."""
         k, t, active, tau, out = self._to_record
         msg = messages.ControllerTelemetry.from_output(k, t, active, tau, out, quat.to_rpy)
         self.service.publish(keys.controller_telemetry(), msg.encode())
-        self.records.append(
-            [
+        self.series.append(
+            (
                 k,
                 t,
                 float(active),
@@ -201,7 +215,8 @@ class ControllerService:
                 *msg.dq_hat,
                 *msg.w_int,
                 *msg.rpy_err_meas,
-            ]
+                cycle_us,
+            )
         )
 
     def supervise(self) -> None:
@@ -336,8 +351,7 @@ class ControllerService:
                 self.awaited = set()
                 self.control(k, t)
                 self.master.send_rpdos(t)
-                self.cycle_us.append((time.monotonic() - cycle_start) * 1e6)
-                self.record()
+                self.record((time.monotonic() - cycle_start) * 1e6)
                 s.step, s.t = k, t
                 s.health()
             cycle += 1
@@ -364,13 +378,13 @@ class ControllerService:
     def save(self) -> None:
         run_dir = self.service.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
-        data = np.array(self.records) if self.records else np.zeros((0, 24))
-        np.savez_compressed(run_dir / "controller_series.npz", records=data)
-        cyc = np.array(self.cycle_us)
+        series = self.series.finish()
+        np.savez_compressed(run_dir / "controller_series.npz", **series)
+        cyc = series["cycle_us"][np.isfinite(series["cycle_us"])]
         report = {
             "kind": self.scenario.controller.kind,
             "active_since_s": self.supervisor.active_since,
-            "cycles": len(self.records),
+            "cycles": len(series["k"]),
             "deadline_misses": self.deadline_misses,
             "drive_faults": self.faults,
             "holds": self.supervisor.holds,

@@ -20,6 +20,7 @@ import numpy as np
 from bus_schemas import keys, messages
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runconfig import SERVICES
+from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.sim import initial_joints
 from isp_hil.truth import TrueErrors
@@ -73,10 +74,11 @@ class PlantRun:
         self.truth_errors = TrueErrors(scenario)
         # A drive saturates at its maximum torque; 1 % above it, for the per-mille rounding.
         self.limit_nm = 1.01 * scenario.plant.torque_limit_nm
-        self.series = {
-            name: np.zeros((self.n_steps, 3)) for name in ("q", "dq", "tau", "rpy_err", "s_y")
-        }
-        self.series["t"] = np.arange(self.n_steps) * self.h
+        self.series = SeriesWriter(
+            cfg.run_dir / "plant_series.f64",
+            {"t": 1, "q": 3, "dq": 3, "rpy_err": 3, "s_y": 3, "tau": 3},
+        )
+        self.row = np.empty(self.series.width)  # step k's: its truth, then its torque
         self.k = 0
         self.scratch = np.zeros(3)  # lockstep: the torques are the barrier's
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
@@ -100,14 +102,13 @@ class PlantRun:
         )
         if k % messages.TICK_EVERY_STEPS == 0:
             self.service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
-        if k < self.n_steps:
-            for name, value in (("q", s.q), ("dq", s.dq), ("rpy_err", rpy_err), ("s_y", s_y)):
-                self.series[name][k] = value
+        self.row[:13] = (t, *s.q, *s.dq, *rpy_err, *s_y)
 
     def integrate(self, tau: np.ndarray) -> None:
         """Step k -> k+1 under tau."""
         k, feed = self.k, self.feed
-        self.series["tau"][k] = tau
+        self.row[13:] = tau
+        self.series.append(self.row)
         self.tau = tau
         self.plant.step(self.h, tau, feed.at(k, 0), feed.at(k, 1), feed.at(k + 1, 0))
         self.k = k + 1
@@ -194,7 +195,7 @@ class PlantRun:
             run_dir / "plant_series.npz",
             wall_s=wall,
             steps=done,
-            **{k_: v[:done] if v.ndim else v for k_, v in self.series.items()},
+            **self.series.finish(),
         )
         self.service.info(
             "finished",
