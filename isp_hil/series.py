@@ -3,7 +3,7 @@
 A run of hours at 1 kHz must not hold its series in memory: rows go into one
 block of float64 and each full block is appended to a raw file in the run
 folder, so a service's memory stays that of one block however long it runs.
-At the end the rows become named arrays for the run's .npz.
+At the end the rows become the named arrays of the run's .npz.
 """
 
 from __future__ import annotations
@@ -45,14 +45,21 @@ class SeriesWriter:
             self._file.write(self._block[: self._filled].tobytes())
             self._filled = 0
 
-    def finish(self) -> dict[str, np.ndarray]:
-        """Close the raw file, remove it, and give each column by name: (rows,) for a
-        column of width 1, else (rows, width)."""
+    def save(self, npz_path: Path, **extra) -> dict[str, np.ndarray]:
+        """Write the columns by name (and ``extra`` arrays) to ``npz_path``, remove the
+        raw file, and give the columns: (rows,) for a column of width 1, else (rows,
+        width). They are read from the file as numpy writes them, through a memory
+        map: saving a long run does not load it all."""
         self._flush()
         self._file.close()
-        data = np.fromfile(self.path, dtype=np.float64).reshape(-1, self.width)
-        self.path.unlink()
-        return {
+        if self.rows:
+            data = np.memmap(self.path, dtype=np.float64, mode="r", shape=(self.rows, self.width))
+        else:
+            data = np.zeros((0, self.width))
+        columns = {
             name: data[:, cols.start] if cols.stop - cols.start == 1 else data[:, cols]
             for name, cols in self.columns.items()
         }
+        np.savez_compressed(npz_path, **extra, **columns)
+        self.path.unlink()  # the map stays readable until the views go
+        return columns

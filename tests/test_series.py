@@ -11,11 +11,19 @@ def test_rows_come_back_by_name_across_blocks(tmp_path):
     for k in range(n):
         writer.append((k, k + 0.25, k + 0.5, -k))
     assert writer.rows == n
-    cols = writer.finish()
-    assert cols["k"].shape == (n,) and cols["q"].shape == (n, 3)
-    np.testing.assert_array_equal(cols["k"], np.arange(n))
-    np.testing.assert_array_equal(cols["q"][:, 2], -np.arange(n))
+    writer.save(tmp_path / "s.npz", steps=n)
     assert not (tmp_path / "s.f64").exists()
+    saved = np.load(tmp_path / "s.npz")
+    assert int(saved["steps"]) == n
+    assert saved["k"].shape == (n,) and saved["q"].shape == (n, 3)
+    np.testing.assert_array_equal(saved["k"], np.arange(n))
+    np.testing.assert_array_equal(saved["q"][:, 2], -np.arange(n))
+
+
+def test_a_run_without_rows_saves_empty_columns(tmp_path):
+    writer = SeriesWriter(tmp_path / "s.f64", {"k": 1, "q": 3})
+    cols = writer.save(tmp_path / "s.npz")
+    assert cols["k"].shape == (0,) and np.load(tmp_path / "s.npz")["q"].shape == (0, 3)
 
 
 def test_memory_stays_one_block(tmp_path):
@@ -25,4 +33,4 @@ def test_memory_stays_one_block(tmp_path):
         if k == SeriesWriter.BLOCK_ROWS:
             on_disk = (tmp_path / "s.f64").stat().st_size
     assert on_disk == SeriesWriter.BLOCK_ROWS * 21 * 8  # the first block is out
-    assert len(writer.finish()["row"]) == 3 * SeriesWriter.BLOCK_ROWS
+    assert len(writer.save(tmp_path / "s.npz")["row"]) == 3 * SeriesWriter.BLOCK_ROWS

@@ -378,9 +378,9 @@ class ControllerService:
     def save(self) -> None:
         run_dir = self.service.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
-        series = self.series.finish()
-        np.savez_compressed(run_dir / "controller_series.npz", **series)
-        cyc = series["cycle_us"][np.isfinite(series["cycle_us"])]
+        series = self.series.save(run_dir / "controller_series.npz")
+        cyc = np.asarray(series["cycle_us"])
+        cyc = cyc[np.isfinite(cyc)]
         report = {
             "kind": self.scenario.controller.kind,
             "active_since_s": self.supervisor.active_since,

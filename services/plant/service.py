@@ -191,12 +191,7 @@ class PlantRun:
         done = min(self.k, self.n_steps)
         run_dir = self.service.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(
-            run_dir / "plant_series.npz",
-            wall_s=wall,
-            steps=done,
-            **self.series.finish(),
-        )
+        self.series.save(run_dir / "plant_series.npz", wall_s=wall, steps=done)
         self.service.info(
             "finished",
             steps=done,
