@@ -4,9 +4,10 @@ Runs ops/start_all.sh --record for --duration simulated seconds (default 600)
 under a plan of 1 % dropped TPDOs, a gyro bias step and a 2 s INS outage. While
 it runs, samples every service's resident memory (VmRSS) and open descriptors
 from /proc; at the end prints, per service, RSS and descriptors at the start
-(once every service is running) and at the end, and, per key, the recorded
-count against the published count (the target: nothing lost, no growth beyond
-start-up).
+(once the run has simulated 10 s, or a fifth of a shorter run) and at the end
+of the loop (the last sample before the plant reported its last step),
+and, per key, the recorded count against the published count (the target:
+nothing lost, no growth beyond start-up).
 Usage: python bench/bench_soak.py [--duration 600] [--keep DIR] [--zenoh ENDPOINT]
 """
 
@@ -51,6 +52,24 @@ def proc_sample(pid: int) -> tuple[int, int] | None:
     return (rss[0], fds) if rss else None  # no VmRSS: exiting, a zombie
 
 
+def plant_progress(run_dir: Path) -> tuple[float | None, bool]:
+    """(the simulated s the plant last reported, None before it runs; whether its
+    loop has finished), from its log."""
+    try:
+        lines = (run_dir / "plant.log").read_text().splitlines()
+    except OSError:
+        return None, False
+    t, finished = None, False
+    for line in lines:
+        msg = json.loads(line).get("msg")
+        if msg == "running":
+            t = 0.0
+        elif msg == "progress":
+            t = float(json.loads(line)["t"])
+        finished = finished or msg == "finished"
+    return t, finished
+
+
 def read_pids(run_dir: Path) -> dict[str, int]:
     try:
         lines = (run_dir / "pids").read_text().splitlines()
@@ -82,21 +101,18 @@ def main() -> None:
     proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
     first: dict[str, tuple[int, int]] = {}
     last: dict[str, tuple[int, int]] = {}
-    started = None
+    # "start" is once the run has simulated warm_s: the services' memory grows in
+    # the first seconds of the loop (kernels, buffers, allocator arenas), then not.
+    warm_s = min(10.0, 0.2 * d)
     t0 = time.monotonic()
     while proc.poll() is None:
         time.sleep(2.0)
         pids = read_pids(run_dir / "run")
         samples = {n: s for n, p in pids.items() if (s := proc_sample(p)) is not None}
-        running = (run_dir / "run" / "plant.log").exists() and '"running"' in (
-            run_dir / "run" / "plant.log"
-        ).read_text()
-        if running and started is None:
-            started = time.monotonic()
-        # "start" is 10 s after the loop started: imports, kernels and buffers are in.
-        if started is not None and time.monotonic() - started > 10.0 and not first:
+        t, finished = plant_progress(run_dir / "run")
+        if not first and (t or 0.0) >= warm_s:
             first = dict(samples)
-        if first:
+        if first and not finished and (t or 0.0) < d:  # saving the series is not the run
             last.update(samples)
         if int(time.monotonic() - t0) % 60 < 2:
             print(f"  {time.monotonic() - t0:5.0f} s wall, {len(samples)} processes", flush=True)
@@ -104,7 +120,8 @@ def main() -> None:
     if proc.returncode != 0:
         sys.exit(f"start_all failed ({proc.returncode}); see {run_dir / 'start_all.out'}")
     header = ("service", "RSS start", "RSS end", "fds start", "fds end")
-    print("\n{:12s} {:>10s} {:>10s} {:>9s} {:>7s}".format(*header))
+    print(f"\nstart: at t = {warm_s:g} s simulated; end: the last sample before the loop ended")
+    print("{:12s} {:>10s} {:>10s} {:>9s} {:>7s}".format(*header))
     for name in sorted(first):
         (r0, f0), (r1, f1) = first[name], last.get(name, first[name])
         print(f"{name:12s} {r0 / 1024:8.1f} M {r1 / 1024:8.1f} M {f0:9d} {f1:7d}")
@@ -113,10 +130,17 @@ def main() -> None:
         for key, n in json.loads(path.read_text()).items():
             published[key] = published.get(key, 0) + n
     recorded = summary_counts(mcap)
-    lost = {k: (n, recorded.get(k, 0)) for k, n in published.items() if recorded.get(k, 0) != n}
+    # Health is periodic: it goes on after the recorder stops, and the recorder does
+    # not record its own. Every other key must be recorded as often as it was put.
+    lost = {
+        k: (n, recorded.get(k, 0))
+        for k, n in published.items()
+        if recorded.get(k, 0) != n and "/health/" not in k
+    }
     print(f"\n{'key':40s} {'published':>10s} {'recorded':>10s}")
     for key in sorted(published):
         print(f"{key:40s} {published[key]:10d} {recorded.get(key, 0):10d}")
+    print("(health keys: periodic, not compared)")
     print("\nnothing lost" if not lost else f"\nLOST on {len(lost)} key(s): {lost}")
 
 
