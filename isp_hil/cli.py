@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from isp_hil.startup import hold_collection
+
 METRIC_ROWS = [
     ("rpy_err_max_deg", "RPY error max, t>=10 s (deg)", "{:.4f}"),
     ("rpy_err_rms_deg", "RPY error RMS, t>=10 s (deg)", "{:.4f}"),
@@ -282,7 +284,11 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["service"] and len(argv) > 1 and argv[1] in SERVICE_MAINS:
         import importlib
 
+        hold_collection()  # service_main ends it
+
         return importlib.import_module(SERVICE_MAINS[argv[1]]).main(argv[2:])
+    if argv[:1] == ["sim"]:
+        hold_collection()  # isp_hil.sim.run ends it where its loop starts
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -30,6 +30,7 @@ from bus_schemas import keys, messages
 from bus_schemas.canopen import DRIVE_NODE_IDS
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
+from isp_hil.startup import startup_done
 from isp_hil.transport.security import Identity, SecurityError
 from isp_hil.transport.zenoh_session import (
     ZenohSessionError,
@@ -441,6 +442,7 @@ def service_main(
             ),
         )
     code = 1
+    startup_done()  # the imports are in (isp_hil.cli held collection off for them)
     try:
         code = run(service)
     except ServiceError as exc:

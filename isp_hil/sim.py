@@ -28,6 +28,7 @@ from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEn
 from isp_hil import quaternion as quat
 from isp_hil.faults import FaultInjector, FaultPlan
 from isp_hil.scenario import Scenario, rng_streams
+from isp_hil.startup import startup_done
 from isp_hil.truth import TrueErrors, true_errors
 from services.controller import kernels as K
 from services.controller.controllers import make_controller
@@ -649,6 +650,7 @@ def run(
     latest_ins: InsSample | None = None
     supervisor_ok, supervisor_step, evaluate = supervisor.ok, supervisor.step, truth_errors.evaluate
 
+    startup_done()
     wall0 = time.perf_counter()
     startup_s = wall0 - started_at
     next_report = wall0 + PROGRESS_EVERY_S
