@@ -99,9 +99,9 @@ def test_garbage_on_every_key_slows_a_lockstep_run_but_changes_nothing(tmp_path)
     assert np.array_equal(dirty["plant_tau"], clean["plant_tau"])
     # Every consumer counted what it refused (the services' counters files).
     for name in ("drive1", "drive2", "drive3", "ins"):
-        assert counters[name].get("rejected_truth", 0) > 0, name
-        if name != "ins":
-            assert counters[name].get("rejected_can_payloads", 0) > 0, name
+        assert counters[name].get("rejected_can_payloads", 0) > 0, name
+        if name != "ins":  # in lockstep SYNC is the INS's clock, not the truth
+            assert counters[name].get("rejected_truth", 0) > 0, name
     assert counters["plant"].get("rejected_torque", 0) > 0
     assert counters["plant"].get("rejected_health", 0) > 0
     ctl = counters["controller"]

@@ -112,8 +112,8 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         ),
         "ins": Access(
             put=(*own("ins"), keys.mavlink_bytes("ins"), keys.fault_event()),
-            # A MAVLink link is two-way: the INS end listens on it too. In lockstep
-            # SYNC tells it the cycle.
+            # A MAVLink link is two-way: the INS end listens on it too. Its clock:
+            # SYNC in lockstep, the plant's truth in real time.
             subscribe=(
                 keys.plant_truth(),
                 keys.clock_tick(),

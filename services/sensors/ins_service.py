@@ -1,13 +1,15 @@
 """The INS as its own process: samples the vessel motion with the INS error model
 and sends standard MAVLink v2 messages on its link (Zenoh, UDP or serial).
 
-Lockstep: at each plant step where a sample is due (200 Hz) it sends it once it
-has the truth of the step and its SYNC (so a sample is on the link in the cycle
-of its step, never before the controller has finished the cycle before), then
-says how many MAVLink datagrams it sent (``StepDone``; 1, or 0 for a sample a
-fault dropped): the
-controller waits for that on those steps only (``ins_due_steps``). Real time: it
-sends as the plant's steps come. Either way on the thread the plant's truth arrives on
+Lockstep: SYNC k opens step k (the controller sends one SYNC a step, from 0).
+At each step where a sample is due (200 Hz) it sends it once that SYNC is out (so
+a sample is on the link in the cycle of its step, never before the controller
+has finished the cycle before) and the step's vessel motion is in, then says how
+many MAVLink datagrams it sent (``StepDone``; 1, or 0 for a sample a fault
+dropped): the controller waits for that on those steps only
+(``ins_due_steps``). The INS measures the vessel, not the gimbal: it needs no
+plant truth there. Real time: the plant's truth is its clock; it samples as the
+plant's steps come. Either way on the thread its clock arrives on
 (``Service.run_inline``).
 """
 
@@ -55,23 +57,28 @@ def run(service: Service) -> int:
         link = open_link(cfg.mavlink.ins_url, session=service.session)
     except (ValueError, LinkError) as exc:
         raise ServiceError(f"cannot open the INS link {cfg.mavlink.ins_url}: {exc}") from exc
-    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
     link_key = (
         keys.mavlink_bytes(cfg.mavlink.ins_url.split(":", 1)[1])
         if (cfg.mavlink.ins_url.startswith("zenoh:"))
         else cfg.mavlink.ins_url
     )
     lockstep = cfg.run.clock == "lockstep"
-    backlog: list[messages.PlantTruthMsg] = []  # steps waiting for their motion or SYNC
-    syncs = [0]  # lockstep: SYNC frames seen; SYNC k opens cycle k
-    bus = open_can_bus(service, [wire.SYNC_ID]) if lockstep else None
+    h = 1.0 / rate
+    backlog: list[int] = []  # steps opened (lockstep: by SYNC; else by the truth) not yet done
+    steps_done = [0]
+    if lockstep:
+        bus = open_can_bus(service, [wire.SYNC_ID])
+    else:
+        bus = None
+        service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
 
-    def on_step(tick: messages.PlantTruthMsg) -> None:
-        service.step, service.t = tick.step, tick.t
-        model.extra_gyro_bias = faults.gyro_bias(tick.t)
-        model.attitude_bias = base_attitude_bias + faults.attitude_bias(tick.t)
-        due = model.due(tick.t)
-        sample = model.sample(feed.at(tick.step, 0)) if due else None
+    def on_step(step: int) -> None:
+        t = step * h
+        service.step, service.t = step, t
+        model.extra_gyro_bias = faults.gyro_bias(t)
+        model.attitude_bias = base_attitude_bias + faults.attitude_bias(t)
+        due = model.due(t)
+        sample = model.sample(feed.at(step, 0)) if due else None
         sent = 0
         if sample is not None and not faults.mavlink_sample(sample.t):
             sample = None
@@ -85,38 +92,45 @@ def run(service: Service) -> int:
             service.published[link_key] = writes
             service.count("samples")
         if lockstep and due:
-            service.publish(keys.clock_done("ins"), messages.StepDone(tick.step, sent).encode())
+            service.publish(keys.clock_done("ins"), messages.StepDone(step, sent).encode())
+        steps_done[0] += 1
         service.health()
 
     def work_through() -> None:
-        while backlog and backlog[0].step < n_steps:
-            tick = backlog[0]
-            if model.due(tick.t):
-                if lockstep and syncs[0] <= tick.step:
-                    return  # SYNC of the step's cycle not yet out
-                if not feed.ready(tick.step):
-                    service.wake.set()  # the waiting thread fetches it
-                    return
+        while backlog and backlog[0] < n_steps:
+            if model.due(backlog[0] * h) and not feed.ready(backlog[0]):
+                service.wake.set()  # the waiting thread fetches it
+                return
             on_step(backlog.pop(0))
 
-    def on_truth(kind: str, key: str, payload) -> None:
+    syncs = [0]  # lockstep: SYNC frames seen
+
+    def on_clock(kind: str, key: str, payload) -> None:
         if kind == "truth":
-            backlog.append(payload)
+            backlog.append(payload.step)
         elif kind == "can" and payload.arbitration_id == wire.SYNC_ID:
+            backlog.append(syncs[0])
             syncs[0] += 1
         work_through()
 
     def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
         if backlog:
-            feed.at(backlog[0].step, 0)
+            feed.at(backlog[0], 0)
             with service.exclusive():
                 work_through()
+
+    def finished() -> bool:
+        # Lockstep: step n - 1 is done (a SYNC n, sent when torque applies on
+        # reception, opens no step). Real time: the plant's truth n has come.
+        if lockstep:
+            return steps_done[0] >= n_steps
+        return bool(backlog) and backlog[0] >= n_steps
 
     service.health("ready")
     try:
         service.run_inline(
-            on_truth,
-            lambda: bool(backlog) and backlog[0].step >= n_steps,
+            on_clock,
+            finished,
             on_wake=fetch_motion,
             stall_timeout=service.step_timeout if lockstep else None,
             describe=lambda: f"after step {service.step}",
