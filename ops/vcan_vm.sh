@@ -21,7 +21,9 @@
 #   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: the
 #                    emulated guest took 910 s in all, 800 s of it the closed loop,
 #                    whose services take about 400 s to start there)
-#   VCAN_VM_MEMORY   guest memory (default 2G)
+#   VCAN_VM_MEMORY   guest memory (default 6G: the closed loop's eleven Python
+#                    processes, each loading numba's kernels, outgrew 2G and the
+#                    guest's OOM killer ended services mid-start; see oom.log)
 #   VCAN_VM_CPUS     guest CPUs (default 2)
 #   VCAN_VM_KERNEL   kernel image to boot (default: newest /boot/vmlinuz-* with vcan.ko)
 #   VCAN_VM_RESULTS  results folder (default: a new /tmp/vcan_vm.XXXXXX); kept afterwards
@@ -39,7 +41,7 @@ die() {
 SCRIPT_DIR=$(cd -- "$(dirname -- "${BASH_SOURCE[0]}")" && pwd -P)
 REPO=$(cd -- "$SCRIPT_DIR/.." && pwd -P)
 TIMEOUT=${VCAN_VM_TIMEOUT:-1800}
-MEMORY=${VCAN_VM_MEMORY:-2G}
+MEMORY=${VCAN_VM_MEMORY:-6G}
 CPUS=${VCAN_VM_CPUS:-2}
 [[ $TIMEOUT =~ ^[0-9]+$ ]] || die "VCAN_VM_TIMEOUT must be a whole number of seconds, not '$TIMEOUT'"
 
@@ -166,10 +168,13 @@ links=$(ls /sys/class/net | sort | tr '\n' ' ')
 [ "$links" = "lo vcan0 " ] || fail "expected only lo and vcan0 in the VM, found: $links"
 cd "$REPO" || fail "cannot cd to $REPO"
 glog "tests start (guest uptime $(cut -d' ' -f1 /proc/uptime) s): $PY -m pytest -m vcan ${PYTEST_ARGS[*]}"
+vmstat -S M 10 >"$RES/vmstat.log" 2>&1 &
 "$PY" -m pytest -m vcan -v -ra -p no:cacheprovider --junitxml="$RES/junit.xml" \
     "${PYTEST_ARGS[@]}" 2>&1 | tee "$RES/pytest.log"
 rc=${PIPESTATUS[0]}
 echo "$rc" >"$RES/pytest.rc"
+# A process the OOM killer ends leaves no word in its own log: the kernel's is kept.
+dmesg | grep -iE 'out of memory|oom-kill|killed process' >"$RES/oom.log" || true
 sync
 glog "pytest exit code $rc (guest uptime $(cut -d' ' -f1 /proc/uptime) s)"
 exit "$rc"
