@@ -103,7 +103,12 @@ class Launcher:
         self.err = quiet_stream
 
     def say(self, text: str) -> None:
-        print(f"[start_all] {text}", file=self.err, flush=True)
+        """To the terminal, and to start_all.log in the run folder, which keeps why
+        a run ended when nobody kept the terminal's output."""
+        line = f"[start_all] {text}"
+        print(line, file=self.err, flush=True)
+        with open(self.run_dir / "start_all.log", "a") as log:
+            log.write(line + "\n")
 
     def start(self, name: str, cmd: list[str], prefix: list[str]) -> subprocess.Popen:
         log = open(self.run_dir / f"{name}.log", "ab")  # noqa: SIM115 (owned by the child)
