@@ -395,7 +395,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         procs["controller"].poll() is None and "controller" not in kills.killed
     ):
         failed = [
-            n
+            f"{n} ({exit_status(pr.returncode)})"
             for n, pr in procs.items()
             if not n.startswith("router") and pr.poll() not in (None, 0) and n not in kills.killed
         ]
@@ -597,6 +597,16 @@ class KillSchedule:
             procs[name] = self.launcher.start(name, cmd, prefix)
             self.killed.discard(name)
             self._log({"kind": "restart", "service": name, "t": t, "wall": time.time()})
+
+
+def exit_status(code: int) -> str:
+    """A child's return code as a person reads it: a signal by its name."""
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def progress(run_dir: Path) -> str:
