@@ -21,9 +21,9 @@
 #   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: the
 #                    emulated guest took 910 s in all, 800 s of it the closed loop,
 #                    whose services take about 400 s to start there)
-#   VCAN_VM_MEMORY   guest memory (default 6G: the closed loop's eleven Python
-#                    processes, each loading numba's kernels, outgrew 2G and the
-#                    guest's OOM killer ended services mid-start; see oom.log)
+#   VCAN_VM_MEMORY   guest memory (default 6G: the closed loop runs eleven Python
+#                    processes, each loading numba's kernels, near what 2G holds;
+#                    the kernel's OOM-killer lines, if any, go to oom.log)
 #   VCAN_VM_CPUS     guest CPUs (default 2)
 #   VCAN_VM_KERNEL   kernel image to boot (default: newest /boot/vmlinuz-* with vcan.ko)
 #   VCAN_VM_RESULTS  results folder (default: a new /tmp/vcan_vm.XXXXXX); kept afterwards

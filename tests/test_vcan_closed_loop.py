@@ -15,12 +15,6 @@ from test_vcan_socketcan import vcan0_unavailable_reason
 pytestmark = pytest.mark.vcan
 
 
-@pytest.mark.xfail(
-    reason="known race, open: in the emulated guest the lockstep stalled in cycle 0 "
-    "'waiting for ins' in 2 of 3 runs (the INS never sent its step-0 sample); one run "
-    "closed the loop",
-    strict=False,
-)
 def test_drives_and_controller_on_vcan0_bridged_to_zenoh(tmp_path):
     reason = vcan0_unavailable_reason()
     if reason:
