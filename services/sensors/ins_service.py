@@ -66,6 +66,7 @@ def run(service: Service) -> int:
     h = 1.0 / rate
     backlog: list[int] = []  # steps opened (lockstep: by SYNC; else by the truth) not yet done
     steps_done = [0]
+    syncs = [0]  # lockstep: SYNC frames seen
     if lockstep:
         bus = open_can_bus(service, [wire.SYNC_ID])
     else:
@@ -102,8 +103,6 @@ def run(service: Service) -> int:
                 service.wake.set()  # the waiting thread fetches it
                 return
             on_step(backlog.pop(0))
-
-    syncs = [0]  # lockstep: SYNC frames seen
 
     def on_clock(kind: str, key: str, payload) -> None:
         if kind == "truth":
