@@ -16,7 +16,7 @@ import numpy as np
 class SeriesWriter:
     """Rows of named float64 columns (name -> width), appended one step at a time."""
 
-    BLOCK_ROWS = 4096  # 4096 rows x 21 columns: 690 kB
+    BLOCK_ROWS = 4096  # 4096 rows x 22 columns (the controller's): 720 kB
 
     def __init__(self, path: Path, columns: dict[str, int]):
         self.path = Path(path)

@@ -384,7 +384,7 @@ class ControllerService:
         report = {
             "kind": self.scenario.controller.kind,
             "active_since_s": self.supervisor.active_since,
-            "cycles": len(series["k"]),
+            "cycles": self.series.rows,
             "deadline_misses": self.deadline_misses,
             "drive_faults": self.faults,
             "holds": self.supervisor.holds,

@@ -79,6 +79,7 @@ class PlantRun:
             {"t": 1, "q": 3, "dq": 3, "rpy_err": 3, "s_y": 3, "tau": 3},
         )
         self.row = np.empty(self.series.width)  # step k's: its truth, then its torque
+        self.tau_cols = self.series.columns["tau"]
         self.k = 0
         self.scratch = np.zeros(3)  # lockstep: the torques are the barrier's
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
@@ -102,12 +103,12 @@ class PlantRun:
         )
         if k % messages.TICK_EVERY_STEPS == 0:
             self.service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
-        self.row[:13] = (t, *s.q, *s.dq, *rpy_err, *s_y)
+        self.row[: self.tau_cols.start] = (t, *s.q, *s.dq, *rpy_err, *s_y)
 
     def integrate(self, tau: np.ndarray) -> None:
         """Step k -> k+1 under tau."""
         k, feed = self.k, self.feed
-        self.row[13:] = tau
+        self.row[self.tau_cols] = tau
         self.series.append(self.row)
         self.tau = tau
         self.plant.step(self.h, tau, feed.at(k, 0), feed.at(k, 1), feed.at(k + 1, 0))
