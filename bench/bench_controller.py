@@ -129,7 +129,11 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
         bus_rx.shutdown()
         bus.shutdown()
         session.close()
-        active = np.load(workdir / "controller_series.npz")["active"]
+        series = workdir / "controller_series.npz"
+        if not series.exists():
+            log = (workdir / "controller.log").read_text()[-3000:]
+            raise SystemExit(f"the controller saved no series; its log ends:\n{log}")
+        active = np.load(series)["active"]
         return {
             "cpu_us_per_cycle": cpu / n * 1e6,
             "cycles": n,

@@ -258,6 +258,7 @@ class DriveTorque:
 # --- controller ------------------------------------------------------------------
 
 _TELEMETRY = struct.Struct("<BQdB" + "d" * 22)
+_NAN_3, _NAN_7, _NAN_19 = [math.nan] * 3, [math.nan] * 7, [math.nan] * 19
 
 
 @dataclass(frozen=True)
@@ -276,34 +277,45 @@ class ControllerTelemetry:
     e: np.ndarray  # quaternion error, 4
 
     @staticmethod
+    def output_values(tau, out, rpy_of) -> list[float]:
+        """The 22 values of a telemetry record in wire order (tau_cmd, s_x, s_y, dq_hat,
+        w_int, rpy_err_meas, e) from a controller's output (None while it holds), NaN
+        where it has no such signal; ``rpy_of`` turns the quaternion error into roll,
+        pitch, yaw. Plain floats, so a cycle packs them without numpy."""
+        values = np.asarray(tau, dtype=float).tolist()
+        if out is None:
+            return values + _NAN_19
+        for x in (out.s_x, out.s_y, out.dq_hat, out.w_int):
+            values += _NAN_3 if x is None else np.asarray(x, dtype=float).tolist()
+        if out.e is None:
+            return values + _NAN_7
+        e = np.asarray(out.e, dtype=float)
+        return values + rpy_of(e).tolist() + e.tolist()
+
+    @staticmethod
+    def pack(step: int, t: float, active: bool, values: list[float]) -> bytes:
+        """The wire bytes of a record from its :meth:`output_values`."""
+        return _TELEMETRY.pack(LAYOUT_VERSION, step, t, int(active), *values)
+
+    @staticmethod
     def from_output(step: int, t: float, active: bool, tau, out, rpy_of) -> ControllerTelemetry:
-        """From a controller's output (None while it holds); ``rpy_of`` turns the
-        quaternion error into roll, pitch, yaw."""
+        """From a controller's output, as :meth:`output_values` reads it."""
+        return ControllerTelemetry.from_values(
+            step, t, active, ControllerTelemetry.output_values(tau, out, rpy_of)
+        )
 
-        def v(name: str, n: int = 3) -> np.ndarray:
-            x = None if out is None else getattr(out, name)
-            return np.full(n, np.nan) if x is None else np.asarray(x, dtype=float)
-
-        e = v("e", 4)
-        rpy = rpy_of(e) if out is not None and out.e is not None else np.full(3, np.nan)
+    @staticmethod
+    def from_values(step: int, t: float, active: bool, values) -> ControllerTelemetry:
+        a = np.array(values, dtype=float)
         return ControllerTelemetry(
-            step,
-            t,
-            active,
-            np.asarray(tau, dtype=float),
-            v("s_x"),
-            v("s_y"),
-            v("dq_hat"),
-            v("w_int"),
-            rpy,
-            e,
+            step, t, active, a[0:3], a[3:6], a[6:9], a[9:12], a[12:15], a[15:18], a[18:22]
         )
 
     def encode(self) -> bytes:
         vals = np.concatenate(
             (self.tau_cmd, self.s_x, self.s_y, self.dq_hat, self.w_int, self.rpy_err_meas, self.e)
         )
-        return _TELEMETRY.pack(LAYOUT_VERSION, self.step, self.t, int(self.active), *vals)
+        return ControllerTelemetry.pack(self.step, self.t, self.active, vals.tolist())
 
     @staticmethod
     def decode(payload: bytes) -> ControllerTelemetry:
@@ -311,10 +323,7 @@ class ControllerTelemetry:
         if len(view) != _TELEMETRY.size:
             raise MessageError(f"ControllerTelemetry: {len(view)} bytes")
         v = _TELEMETRY.unpack(view)
-        a = np.array(v[4:])
-        return ControllerTelemetry(
-            v[1], v[2], bool(v[3]), a[0:3], a[3:6], a[6:9], a[9:12], a[12:15], a[15:18], a[18:22]
-        )
+        return ControllerTelemetry.from_values(v[1], v[2], bool(v[3]), v[4:])
 
     def to_json(self) -> dict:
         def clean(x):

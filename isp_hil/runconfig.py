@@ -27,8 +27,8 @@ class RunSettings:
     run_dir: str = "runs/latest"
     faults: str = ""  # fault plan TOML (isp_hil.faults); empty: none
     record: str = ""  # MCAP file a recorder service writes; empty: no recording
-    #: Real time: the controller sends its RPDOs at the latest this long after SYNC;
-    #: 0: 90 % of the control period (0.9 ms at 1 kHz).
+    #: Real time: a cycle whose TPDOs did not all come this long after SYNC runs with
+    #: what came (a deadline miss); 0: just before the next SYNC.
     cycle_deadline_ms: float = 0.0
     #: The emulated drives' RPDO watchdog (0x1400 sub5), ms; 0 keeps the EDS's 3 ms.
     rpdo_timeout_ms: int = 0
@@ -80,7 +80,7 @@ class RunConfig:
             raise ScenarioError(f"run.duration_s must be > 0, got {r.duration_s}")
         if not (r.cycle_deadline_ms == 0 or 0.05 <= r.cycle_deadline_ms <= 100):
             raise ScenarioError(
-                f"run.cycle_deadline_ms must be 0 (90 % of the period) or within 0.05..100, "
+                f"run.cycle_deadline_ms must be 0 (the next SYNC) or within 0.05..100, "
                 f"got {r.cycle_deadline_ms}"
             )
         if not 0 <= r.rpdo_timeout_ms <= 65535:

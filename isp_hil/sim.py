@@ -261,9 +261,7 @@ class Recording:
         self.write(
             t,
             keys.controller_telemetry(),
-            m.ControllerTelemetry.from_output(
-                k, t, active, result.tau, result.out, quat.to_rpy
-            ).encode(),
+            m.ControllerTelemetry.pack(k, t, active, self.telemetry_values(result)),
         )
         for n in NODES:
             self.write(t, keys.drive_torque(n), m.DriveTorque(k, t, float(tau[n - 1])).encode())
@@ -273,6 +271,9 @@ class Recording:
         self._tau = tau
 
     _tau = np.zeros(3)
+
+    def telemetry_values(self, result) -> list[float]:
+        return self.messages.ControllerTelemetry.output_values(result.tau, result.out, quat.to_rpy)
 
 
 class _CanMessage:

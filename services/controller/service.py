@@ -136,6 +136,7 @@ class ControllerService:
         self.ins = None
         self.drive_parties = tuple(f"drive{n}" for n in NODES)
         self.series = SeriesWriter(cfg.run_dir / "controller_series.f64", SERIES_COLUMNS)
+        self.telemetry_key = keys.controller_telemetry()
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
@@ -202,22 +203,11 @@ class ControllerService:
         before the next SYNC, so a recording has it in the cycle it belongs to.
         cycle_us: real time, from the cycle's start to its RPDOs sent."""
         k, t, active, tau, out = self._to_record
-        msg = messages.ControllerTelemetry.from_output(k, t, active, tau, out, quat.to_rpy)
-        self.service.publish(keys.controller_telemetry(), msg.encode())
-        self.series.append(
-            (
-                k,
-                t,
-                float(active),
-                *tau,
-                *msg.s_x,
-                *msg.s_y,
-                *msg.dq_hat,
-                *msg.w_int,
-                *msg.rpy_err_meas,
-                cycle_us,
-            )
+        values = messages.ControllerTelemetry.output_values(tau, out, quat.to_rpy)
+        self.service.publish(
+            self.telemetry_key, messages.ControllerTelemetry.pack(k, t, active, values)
         )
+        self.series.append((k, t, float(active), *values[:18], cycle_us))  # SERIES_COLUMNS
 
     def supervise(self) -> None:
         """Boot the drives: NMT start any drive heard from (boot-up or heartbeat) that
@@ -318,10 +308,16 @@ class ControllerService:
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
+        """SYNC on an absolute schedule. A cycle's control runs on the thread that
+        brings its last TPDO, as it comes: one thread runs Python per cycle (on two
+        cores, handing the GIL to a waiting thread and back cost more than the law).
+        A cycle whose TPDOs did not all come runs with what it has at its deadline:
+        ``run.cycle_deadline_ms`` after SYNC, by default just before the next SYNC."""
         s = self.service
-        deadline_s = s.config.run.cycle_deadline_ms / 1000.0 or 0.9 * self.h
+        deadline_s = s.config.run.cycle_deadline_ms / 1000.0
         self.offset = None  # plant time - wall time, from the plant's clock ticks
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
+        self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
         tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
         s.handle_inline(self.on_realtime_event)
         s.health("ready")
@@ -335,30 +331,45 @@ class ControllerService:
             schedule.wait(cycle)
             cycle_start = schedule.start_of(cycle)
             with s.exclusive():
+                if s.failure is not None:  # raised by a cycle run on a receiving thread
+                    raise s.failure
+                self.close_late_cycle()
                 t = time.monotonic() + self.offset
                 if t >= self.scenario.duration_s:
                     break
                 k = int(round(t / self.h))
                 self.faulty.advance(k, t)
                 self.supervise()
-                s.wake.clear()
                 self.awaited = set(tpdos)
+                self.open_cycle = (k, t, cycle_start)
                 self.master.sync(t)
-            # The TPDOs are handled as they come; the last one wakes this thread.
-            if not s.wake.wait(max(0.0, cycle_start + deadline_s - time.monotonic())):
-                self.deadline_misses += 1
-            with s.exclusive():
-                self.awaited = set()
-                self.control(k, t)
-                self.master.send_rpdos(t)
-                self.record((time.monotonic() - cycle_start) * 1e6)
-                s.step, s.t = k, t
-                s.health()
+            if deadline_s:
+                time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
+                with s.exclusive():
+                    self.close_late_cycle()
             cycle += 1
             now = schedule.current()
             if now > cycle:  # a whole period behind: skip to the grid, do not burst
                 self.skipped_cycles += now - cycle
                 cycle = now + 1
+
+    def close_late_cycle(self) -> None:
+        """At the deadline: a cycle still open missed it, and runs with what came."""
+        if self.open_cycle is not None:
+            self.deadline_misses += 1
+            self.close_cycle()
+
+    def close_cycle(self) -> None:
+        """The open cycle's control step, RPDOs and telemetry."""
+        k, t, cycle_start = self.open_cycle
+        self.open_cycle = None
+        self.awaited = set()
+        self.control(k, t)
+        self.master.send_rpdos(t)
+        self.record((time.monotonic() - cycle_start) * 1e6)
+        s = self.service
+        s.step, s.t = k, t
+        s.health()
 
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.service
@@ -366,8 +377,8 @@ class ControllerService:
             self.on_frame(payload, s.t)
             if self.awaited:
                 self.awaited.discard(payload.arbitration_id)
-                if not self.awaited:
-                    s.wake.set()
+                if not self.awaited and self.open_cycle is not None:
+                    self.close_cycle()
         elif kind == "mavlink":
             self.on_mavlink(payload)
         elif kind == "tick":
