@@ -261,9 +261,14 @@ class Service:
                 elif stall_timeout is not None and now - since >= stall_timeout():
                     raise ServiceError(f"lockstep stalled in cycle {step} ({describe()})")
         finally:
-            with self._lock:
-                self._pending.clear()
-                self._handler = _ignore
+            self.end_inline()
+
+    def end_inline(self) -> None:
+        """Stop handling events inline: what comes from now on is dropped (the run is
+        over; what it saves must not change meanwhile)."""
+        with self._lock:
+            self._pending.clear()
+            self._handler = _ignore
 
     def run_lockstep(
         self,

@@ -314,7 +314,6 @@ class ControllerService:
         A cycle whose TPDOs did not all come runs with what it has at its deadline:
         ``run.cycle_deadline_ms`` after SYNC, by default just before the next SYNC."""
         s = self.service
-        deadline_s = s.config.run.cycle_deadline_ms / 1000.0
         self.offset = None  # plant time - wall time, from the plant's clock ticks
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
@@ -326,6 +325,13 @@ class ControllerService:
             s.wake.wait(1.0)
             s.health()
         schedule = self.schedule = RealTimeSchedule(self.h)
+        try:
+            self.cycle_realtime(schedule, tpdos, s.config.run.cycle_deadline_ms / 1000.0)
+        finally:
+            s.end_inline()  # no cycle closes while the series is saved
+
+    def cycle_realtime(self, schedule: RealTimeSchedule, tpdos: set[int], deadline_s: float):
+        s = self.service
         cycle = 0
         while not s.stop.is_set():
             schedule.wait(cycle)
