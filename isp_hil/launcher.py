@@ -190,6 +190,11 @@ def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
     raise LaunchError(f"the Zenoh router at {endpoint} did not come up in {timeout:g} s")
 
 
+#: A peer's listen endpoint on one host: loopback, on a port the system picks (the
+#: router's gossip tells the other peers which).
+PEER_LISTEN = ["tcp/127.0.0.1:0"]
+
+
 def write_run_config(
     path: Path, args, run_dir: Path, connect: list[str], certs: Path | None = None
 ) -> None:
@@ -206,7 +211,8 @@ def write_run_config(
         f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
         f"connect = {json.dumps(connect)}\n"
-        'mode = "client"\n'
+        f'mode = "{args.zenoh_mode}"\n'
+        f"listen = {json.dumps(PEER_LISTEN if args.zenoh_mode == 'peer' else [])}\n"
         f"certs = {json.dumps(str(certs) if certs else '')}\n"
         "[can]\n"
         f"interface = {json.dumps(args.can_interface)}\n"
@@ -255,6 +261,13 @@ def main(argv=None) -> int:
         help="one host: use the router already listening at --zenoh",
     )
     p.add_argument(
+        "--zenoh-mode",
+        choices=("peer", "client"),
+        help="peer (the default on one host): the services meet through the router and "
+        "then send to each other directly; client (across hosts, --secure, --no-router, "
+        "--record): every sample goes through the routers",
+    )
+    p.add_argument(
         "--can-interface",
         default="zenoh",
         help="python-can interface of the drives and the controller (zenoh, socketcan)",
@@ -283,6 +296,17 @@ def main(argv=None) -> int:
         p.error("--timeout must be > 0")
     if args.no_router and (args.hosts or not args.zenoh):
         p.error("--no-router needs --zenoh and no --hosts")
+    routed = args.hosts or args.secure or args.no_router or args.record
+    if args.zenoh_mode is None:
+        args.zenoh_mode = "client" if routed else "peer"
+    elif args.zenoh_mode == "peer" and routed:
+        p.error(
+            "--zenoh-mode peer is for one host and its own router, unrecorded: across "
+            "hosts the routers carry the samples, --secure needs them for the access "
+            "control, a router of --no-router may not gossip, and --record needs the "
+            "bus order of each cycle, which one router gives (peers send to each other "
+            "directly, and the recorder hears their links in any order)"
+        )
     try:
         plan = load_fault_plan(args.faults)
     except ValueError as exc:
@@ -345,6 +369,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         cmd = isp + ["router", "--listen", host.endpoint]
         for ep in others:
             cmd += ["--connect", ep]
+        if args.zenoh_mode == "peer":
+            cmd.append("--gossip")
         if certs is not None:
             cmd += ["--certs", str(certs), "--name", f"{ROUTER_PREFIX}{host.name}"]
         launcher.start(f"router-{host.name}", cmd, host.prefix)

@@ -44,7 +44,11 @@ class RunSettings:
 @dataclass
 class ZenohSettings:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    #: client: every sample through the router. peer: a mesh of peers, each listening
+    #: on ``listen`` and meeting the others through the router's gossip (its
+    #: ``isp-hil router --gossip``); samples then go straight from peer to peer.
     mode: str = "client"
+    listen: list[str] = field(default_factory=list)
     #: A secured run's certificate folder (isp-hil certs): mutual TLS, each service
     #: presenting the certificate of its own name. Empty: plain TCP.
     certs: str = ""
@@ -98,9 +102,15 @@ class RunConfig:
         if self.zenoh.certs and self.zenoh.mode != "client":
             # A peer link bypasses the routers, and with them the access control.
             raise ScenarioError("zenoh.certs (a secured run) needs zenoh.mode client")
+        if (self.zenoh.mode == "peer") != bool(self.zenoh.listen):
+            raise ScenarioError(
+                "zenoh.listen: a peer needs listen endpoints (the other peers connect to "
+                "them), a client has none"
+            )
         from isp_hil.transport.zenoh_session import ZenohConfigError, parse_endpoints
 
         try:
+            parse_endpoints(self.zenoh.listen)
             parse_endpoints(self.zenoh.connect)
         except ZenohConfigError as exc:
             raise ScenarioError(f"zenoh.connect: {exc}") from exc

@@ -424,7 +424,12 @@ def service_main(
     try:
         identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
         session = open_session(
-            config.zenoh.mode, config.zenoh.connect, wait=ROUTER_WAIT_S, identity=identity
+            config.zenoh.mode,
+            config.zenoh.connect,
+            config.zenoh.listen or None,
+            gossip=config.zenoh.mode == "peer",  # a mesh of peers meets through gossip
+            wait=ROUTER_WAIT_S,
+            identity=identity,
         )
     except SecurityError as exc:
         log.error(f"bad config: {exc}")

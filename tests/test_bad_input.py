@@ -146,6 +146,7 @@ def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
         ("drive", ["--node-id", "1"], '[run]\nclock = "sometimes"\n', "run.clock"),
         ("drive", ["--node-id", "7"], "", "--node-id"),
         ("controller", [], '[zenoh]\nconnect = ["nonsense"]\n', "zenoh.connect"),
+        ("controller", [], '[zenoh]\nmode = "peer"\n', "zenoh.listen"),
         ("ins", [], '[run]\ncontroller = "pid"\n', "controller"),
         ("vessel", [], "[run\n", "not valid TOML"),
     ]

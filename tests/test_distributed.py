@@ -41,6 +41,20 @@ def test_lockstep_closed_loop_through_every_service_agrees_with_embedded(tmp_pat
         assert all(json.loads(line)["service"] == f for line in log if line.startswith("{"))
 
 
+def test_peer_to_peer_and_through_the_router_close_the_same_loop(tmp_path):
+    """On one host the services link to each other directly by default (fewer hops,
+    no router in the path); through the router (client sessions) the lockstep run is
+    the same, torque for torque."""
+    taus = []
+    for mode in ("peer", "client"):
+        run_dir = tmp_path / mode
+        start_all("--duration", "1", "--zenoh-mode", mode, "--run-dir", str(run_dir))
+        assert f'mode = "{mode}"' in (run_dir / "run-local.toml").read_text()
+        taus.append(np.load(run_dir / "plant_series.npz")["tau"])
+    assert len(taus[0]) == 1000 and np.abs(taus[0]).max() > 0
+    np.testing.assert_array_equal(taus[0], taus[1])
+
+
 def bus_traffic(mcap) -> tuple[list[tuple[int, bytes]], bytes]:
     """The CAN frames (identifier, data) of a recording in its file order, which is the
     bus's (a cycle: SYNC, then its frames by identifier), and the MAVLink bytes."""

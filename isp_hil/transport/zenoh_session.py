@@ -353,10 +353,13 @@ def run_router(
     on_ready: Callable[[zenoh.Session, list[str]], None] | None = None,
     identity: Identity | None = None,
     access: dict | None = None,
+    gossip: bool = False,
 ) -> None:
     """Run a Zenoh router in this process (a Python session in router mode) until ``stop``.
 
-    Without ``stop``, runs until SIGINT or SIGTERM (main thread only).
+    Without ``stop``, runs until SIGINT or SIGTERM (main thread only). ``gossip``: the
+    router tells the peers connected to it where the others listen, so they link
+    to each other directly.
     """
     listen_eps = parse_endpoints(listen_endpoints) if listen_endpoints else [DEFAULT_ENDPOINT]
     own_stop = stop is None
@@ -367,7 +370,12 @@ def run_router(
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
         session = open_session(
-            "router", connect=connect or [], listen=listen_eps, identity=identity, access=access
+            "router",
+            connect=connect or [],
+            listen=listen_eps,
+            gossip=gossip,
+            identity=identity,
+            access=access,
         )
         try:
             if on_ready is not None:
@@ -410,7 +418,15 @@ def router_main(argv: Sequence[str] | None = None) -> int:
         default=f"{ROUTER_PREFIX}local",
         help="this router's certificate, with --certs (default %(default)s)",
     )
+    parser.add_argument(
+        "--gossip",
+        action="store_true",
+        help="tell the peers connected here where the others listen, so that they link "
+        "to each other directly (a mesh of peers on one host)",
+    )
     args = parser.parse_args(argv)
+    if args.gossip and args.certs:
+        parser.error("--gossip with --certs: a peer link would bypass the access control")
     identity = access = None
     try:
         listen_eps = parse_endpoints(args.listen) or [DEFAULT_ENDPOINT]
@@ -427,7 +443,14 @@ def router_main(argv: Sequence[str] | None = None) -> int:
         print(f"isp-hil router: listening on {', '.join(eps)} (zid {session.zid()})", flush=True)
 
     try:
-        run_router(listen_eps, connect_eps, on_ready=ready, identity=identity, access=access)
+        run_router(
+            listen_eps,
+            connect_eps,
+            on_ready=ready,
+            identity=identity,
+            access=access,
+            gossip=args.gossip,
+        )
     except ZenohSessionError as exc:
         print(f"isp-hil router: {exc}", file=sys.stderr, flush=True)
         return 1
