@@ -12,8 +12,11 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
   jitter p50/p99 (the period error of the SYNC schedule).
 - start-up: launch to control on (target <= 5 s warm).
 
+--zenoh-mode peer,client puts the two session layouts side by side (one host:
+peer to peer is start_all's default, client goes through the router).
+
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
-       [--repeat 3] [--skip-realtime]
+       [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]]
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start_all(*args: str) -> dict:
+def run_start_all(*args: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         p = subprocess.run(
             ["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--run-dir", tmp, *args],
@@ -61,20 +64,37 @@ def main() -> None:
     parser.add_argument("--rt-duration", type=float, default=30.0)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--skip-realtime", action="store_true")
+    parser.add_argument("--zenoh-mode", default="peer", help="peer, client or peer,client")
     args = parser.parse_args()
     lines = ["| figure | median | runs |", "| --- | --- | --- |"]
+    for mode in args.zenoh_mode.split(","):
+        lines += measure(args, mode)
+    print("\n".join(lines))
+
+
+def measure(args, mode: str) -> list[str]:
+    """The table's rows for one session layout (start_all --zenoh-mode)."""
+
+    def start_all(*more: str) -> dict:
+        return run_start_all("--zenoh-mode", mode, *more)
+
+    lines = []
     long_runs, short_runs = [], []
     for _ in range(args.repeat):
         long_runs.append(start_all("--duration", str(args.duration)))
         short_runs.append(start_all("--duration", str(args.short)))
     lines.append(
         row(
-            f"lockstep {args.duration:g} s: real_time_factor",
+            f"{mode}, lockstep {args.duration:g} s: real_time_factor",
             [m["real_time_factor"] for m in long_runs],
         )
     )
     lines.append(
-        row("lockstep: startup_s (launch to control on)", [m["startup_s"] for m in long_runs], "s")
+        row(
+            f"{mode}, lockstep: startup_s (launch to control on)",
+            [m["startup_s"] for m in long_runs],
+            "s",
+        )
     )
     simulated = args.duration - args.short
     per_run = [
@@ -82,8 +102,12 @@ def main() -> None:
         for lg, sh in zip(long_runs, short_runs, strict=True)
     ]
     for p in sorted(per_run[0]):
-        lines.append(row(f"lockstep CPU s per simulated s: {p}", [r.get(p) for r in per_run]))
-    lines.append(row("lockstep CPU s per simulated s: all", [sum(r.values()) for r in per_run]))
+        lines.append(
+            row(f"{mode}, lockstep CPU s per simulated s: {p}", [r.get(p) for r in per_run])
+        )
+    lines.append(
+        row(f"{mode}, lockstep CPU s per simulated s: all", [sum(r.values()) for r in per_run])
+    )
     if not args.skip_realtime:
         for rate in (1000, 500):
             runs = [
@@ -100,14 +124,17 @@ def main() -> None:
                 ("sync_jitter_p99_us", "us"),
                 ("skipped_cycles", ""),
             ):
-                lines.append(row(f"real time {rate} Hz: {key}", [m.get(key) for m in runs], unit))
+                lines.append(
+                    row(f"{mode}, real time {rate} Hz: {key}", [m.get(key) for m in runs], unit)
+                )
             lines.append(
                 row(
-                    f"real time {rate} Hz: max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
+                    f"{mode}, real time {rate} Hz: "
+                    f"max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
                     [max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None for m in runs],
                 )
             )
-    print("\n".join(lines))
+    return lines
 
 
 if __name__ == "__main__":
