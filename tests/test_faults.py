@@ -114,8 +114,11 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     from bus_schemas import canopen as wire
     from isp_hil.recording import read_samples
 
-    scenario = tmp_path / "rt250.toml"
-    scenario.write_text("[controller]\nrate_hz = 250.0\n")  # what two cores sustain
+    # 100 Hz: at 250 Hz the eight processes keep two cores so busy that the drives'
+    # 50 ms RPDO watchdogs also fire now and then with the controller alive (19-31
+    # drive faults a run here), and a run could end in one of those recoveries.
+    scenario = tmp_path / "rt100.toml"
+    scenario.write_text("[controller]\nrate_hz = 100.0\n")
     faults = tmp_path / "kill.toml"
     faults.write_text(
         '[[fault]]\nkind = "kill"\nservice = "controller"\nstart_s = 6.0\nrestart_after_s = 1.5\n'
