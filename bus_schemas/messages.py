@@ -298,13 +298,6 @@ class ControllerTelemetry:
         return _TELEMETRY.pack(LAYOUT_VERSION, step, t, int(active), *values)
 
     @staticmethod
-    def from_output(step: int, t: float, active: bool, tau, out, rpy_of) -> ControllerTelemetry:
-        """From a controller's output, as :meth:`output_values` reads it."""
-        return ControllerTelemetry.from_values(
-            step, t, active, ControllerTelemetry.output_values(tau, out, rpy_of)
-        )
-
-    @staticmethod
     def from_values(step: int, t: float, active: bool, values) -> ControllerTelemetry:
         a = np.array(values, dtype=float)
         return ControllerTelemetry(
