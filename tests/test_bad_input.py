@@ -18,6 +18,7 @@ import time
 
 import can
 import numpy as np
+import pytest
 from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_running
 
 from bus_schemas import keys, messages
@@ -162,3 +163,19 @@ def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
         out = p.stdout + p.stderr
         assert needle in out and "Traceback" not in out, (name, out)
         assert p.returncode == 2, (name, p.returncode, out)
+
+
+def test_peer_sessions_are_refused_where_the_routers_must_carry_the_samples(capsys):
+    """start_all --zenoh-mode peer only on one host with its own router, unrecorded:
+    elsewhere it says why and starts nothing."""
+    from isp_hil import launcher
+
+    for extra, reason in (
+        (["--record", "x.mcap"], "--record needs the bus order"),
+        (["--secure"], "--secure needs them for the access"),
+        (["--no-router", "--zenoh", "tcp/127.0.0.1:7447"], "--no-router may not gossip"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            launcher.main(["--zenoh-mode", "peer", *extra])
+        assert exc.value.code == 2
+        assert reason in " ".join(capsys.readouterr().err.split())
