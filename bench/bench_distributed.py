@@ -33,6 +33,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_start_all(*args: str) -> dict:
+    # start_all's sessions come from isp_hil.transport.zenoh_session: multicast
+    # scouting off, explicit loopback endpoints (peers gossip through the router).
     with tempfile.TemporaryDirectory() as tmp:
         p = subprocess.run(
             ["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--run-dir", tmp, *args],

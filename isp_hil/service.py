@@ -423,6 +423,7 @@ def service_main(
         return 2
     try:
         identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
+        # open_session disables multicast scouting; the endpoints are the run config's.
         session = open_session(
             config.zenoh.mode,
             config.zenoh.connect,

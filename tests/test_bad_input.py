@@ -47,6 +47,7 @@ def inject(endpoint: str) -> dict[str, list[bytes]]:
     torque_huge = messages.DriveTorque(10, 0.01, 1.0e6).encode()
     torque_nobody = messages.DriveTorque(10, 0.01, 1.0).encode()
     sent: dict[str, list[bytes]] = {}
+    # open_session disables multicast scouting and uses the explicit endpoint.
     with zs.open_session("client", [endpoint]) as session:
         bus = can.Bus(interface="zenoh", channel="can0", session=session)
         assert bus.wait_for_receivers(10.0)

@@ -17,6 +17,8 @@ from isp_hil.scenario import Scenario
 from isp_hil.sim import run as run_embedded
 
 pytestmark = pytest.mark.slow
+# Every session start_all opens comes from isp_hil.transport.zenoh_session:
+# multicast scouting off, explicit loopback endpoints.
 
 
 def test_lockstep_closed_loop_through_every_service_agrees_with_embedded(tmp_path):
