@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from services.controller.config import ControllerConfig
-from services.plant.model import FrictionConfig
-from services.sensors.encoder import EncoderConfig
-from services.sensors.ins import InsConfig
-from services.vessel.model import VesselConfig
+from services.plant.config import FrictionConfig
+from services.sensors.config import EncoderConfig, InsConfig
+from services.vessel.config import VesselConfig
 
 if sys.version_info >= (3, 11):
     import tomllib

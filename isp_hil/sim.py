@@ -316,6 +316,10 @@ PROGRESS_EVERY_S = 1.0  # wall time between progress lines
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 
+#: The encoder's formula, compiled for the fused loop (the drives run it as Python).
+_counts = njit(cache=True)(encoder_model.counts)
+
+
 @njit(cache=True)
 def _joint_feedback(x, rad_per_count, bias, noise_counts, velocity_noise_cps, z, r):
     """(q, dq) as the master decodes the drives' TPDOs: each drive's encoder counts
@@ -323,7 +327,7 @@ def _joint_feedback(x, rad_per_count, bias, noise_counts, velocity_noise_cps, z,
     q = np.empty(3)
     dq = np.empty(3)
     for j in range(3):
-        pos, vel = encoder_model.counts(
+        pos, vel = _counts(
             x[j], x[3 + j], rad_per_count, bias[j], 0.0, noise_counts, velocity_noise_cps,
             z[j, r, 0], z[j, r, 1],
         )  # fmt: skip
@@ -550,7 +554,6 @@ def _warm_up(scenario: Scenario, plant: Plant, feed: VesselFeed, truth_errors) -
         plant.body, plant.friction_params, plant.enable_friction, plant.torque_limit, 1e-3,
         feed.base_rows, i, x,
     )  # fmt: skip
-    EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(q[:1], dq[:1])
     plan_rows, plan_valid = np.zeros((1, ins_model.OUT_COLUMNS)), np.zeros(1, dtype=np.bool_)
     _fused_steps(
         0, 0, 1e-3, LAW_CODES[c.kind], law.law.cfg, law.law.body, law.law.state,
@@ -565,7 +568,7 @@ _KERNELS = (
     chain.rk4_step,
     chain.base_inputs,
     ins_model.measure,
-    encoder_model._read,
+    _counts,
     _joint_feedback,
     _through_mavlink,
     _record_and_step,

@@ -17,4 +17,10 @@ if [[ ! -f "$stamp" || "$ISP_HIL_ROOT/pyproject.toml" -nt "$stamp" ]]; then
     "$VENV/bin/python" -m pip install --quiet -e "$ISP_HIL_ROOT[dev]" >&2
     touch "$stamp"
 fi
+# Byte-compile the project's own modules, as pip does for installed packages: an
+# editable install leaves them as sources, and where PYTHONDONTWRITEBYTECODE is set
+# every process would compile them again (about 0.2 s of CPU each, eight processes a
+# distributed run). Only sources newer than their .pyc are compiled.
+"$VENV/bin/python" -m compileall -q "$ISP_HIL_ROOT/isp_hil" "$ISP_HIL_ROOT/services" \
+    "$ISP_HIL_ROOT/bus_schemas" >/dev/null
 export PATH="$VENV/bin:$PATH"

@@ -116,3 +116,21 @@ def test_ins_draws_are_the_same_stream_as_one_normal_call_per_quantity():
         for got, want in zip((s.q, s.gyro, s.accel, s.position, s.velocity), ref, strict=True):
             # the same draws; the kernel's R^T (a - g) may round differently in the last bit
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_the_drives_python_encoder_and_the_embedded_runs_compiled_one_agree_bit_for_bit():
+    """A drive process runs the encoder formula as Python (no compiler there); the
+    embedded run's fused loop compiles the same function: the counts must agree,
+    halfway cases (round half to even) included."""
+    from isp_hil.sim import _counts
+    from services.sensors.encoder import counts
+
+    rng = np.random.default_rng(3)
+    per_count = 2 * np.pi / 2**22
+    for _ in range(5000):
+        args = (rng.uniform(-7, 7), rng.normal(0, 2), per_count, 1.25, 0.5, 0.7, 1.3,
+                rng.normal(), rng.normal())  # fmt: skip
+        assert counts(*args) == _counts(*args)
+    for half in (2.5, 3.5, -2.5, 0.5):  # exact halves of a count, no noise
+        args = (half * per_count, half * per_count, per_count, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        assert counts(*args) == _counts(*args) == (round(half), round(half))

@@ -8,34 +8,12 @@ arithmetic is in services/controller/kernels.py; these are its Python faces.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from services.controller import kernels as K
-
-
-@dataclass
-class TargetConfig:
-    """Eq. (56): a circular pattern on the horizontal plane."""
-
-    radius_m: float = 25.0
-    omega: float = 0.0628  # rad/s
-    center_m: list[float] = field(default_factory=lambda: [0.0, 100.0])
-    z_m: float = 0.0
-
-    def validate(self) -> None:
-        if not (np.isfinite(self.radius_m) and self.radius_m >= 0):
-            raise ValueError(f"target.radius_m must be >= 0, got {self.radius_m}")
-        if not np.isfinite(self.omega):
-            raise ValueError(f"target.omega must be finite, got {self.omega}")
-        if len(self.center_m) != 2 or not np.all(np.isfinite(self.center_m)):
-            raise ValueError(f"target.center_m must be 2 finite numbers, got {self.center_m}")
-
-    def vector(self) -> np.ndarray:
-        """The kernels' form: radius, omega, centre x, centre y, z."""
-        c = self.center_m
-        return np.array([self.radius_m, self.omega, c[0], c[1], self.z_m], dtype=float)
+from services.controller.config import TargetConfig
 
 
 def target_state(t: float, c: TargetConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

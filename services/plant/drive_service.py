@@ -104,10 +104,6 @@ class DriveService:
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
         )
-        # Compile (or load) the encoder's kernels now, on a scratch stream, not in cycle 0.
-        EncoderModel(scenario.encoder, np.random.default_rng(0), joints=1).read(
-            np.zeros(1), np.zeros(1)
-        )
         # What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's heartbeat.
         self.bus = open_can_bus(
             service,

@@ -17,6 +17,7 @@ import pinocchio as pin
 
 from isp_hil import quaternion as quat
 from services.plant import chain
+from services.plant.config import FrictionConfig
 from services.vessel.motion import BaseMotion
 
 URDF_NAME = "isp3dof.urdf"
@@ -95,26 +96,6 @@ class IspDynamics:
 
 def _xyzw(q: np.ndarray) -> tuple[float, float, float, float]:
     return q[1], q[2], q[3], q[0]
-
-
-@dataclass
-class FrictionConfig:
-    """Stribeck + Coulomb + viscous, as Simscape's Rotational Friction block."""
-
-    breakaway_nm: float = 0.4
-    coulomb_nm: float = 0.3
-    viscous_nms: float = 0.05
-    breakaway_velocity: float = 0.1  # rad/s
-
-    def validate(self) -> None:
-        for name in ("breakaway_nm", "coulomb_nm", "viscous_nms", "breakaway_velocity"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"friction.{name} must be a finite value >= 0, got {value}")
-        if self.breakaway_velocity == 0:
-            raise ValueError("friction.breakaway_velocity must be > 0")
-        if self.breakaway_nm < self.coulomb_nm:
-            raise ValueError("friction.breakaway_nm must be >= friction.coulomb_nm")
 
 
 def friction_torque(dq: np.ndarray, c: FrictionConfig) -> np.ndarray:

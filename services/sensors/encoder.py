@@ -1,11 +1,12 @@
 """Joint encoders as a drive reports them: integer counts and counts per second.
 
-Plain code around one compiled kernel (``counts``). The same quantization is
-applied in the embedded run and by the drive emulators, so both agree
-(bus_schemas.canopen uses the same units). The noise is drawn from the
-encoder's own stream in blocks: the same numbers, in the same order, as one
-``normal`` call per reading would give (numpy's Generator fills arrays with the
-draws of successive calls), so every process reading one encoder agrees.
+Plain Python, one formula (``counts``): a drive process runs it as it is, with no
+compiler in the process; the embedded run compiles the same function into its
+fused loop (isp_hil.sim), so both quantize alike, bit for bit (bus_schemas.canopen
+uses the same units). The noise is drawn from the encoder's own stream in
+blocks: the same numbers, in the same order, as one ``normal`` call per reading
+would give (numpy's Generator fills arrays with the draws of successive calls),
+so every process reading one encoder agrees.
 """
 
 from __future__ import annotations
@@ -13,34 +14,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
-from bus_schemas.canopen import COUNTS_PER_REV
-
-
-@dataclass
-class EncoderConfig:
-    counts_per_rev: int = COUNTS_PER_REV
-    noise_counts: float = 0.5  # 1 sigma, position
-    bias_counts: float = 2.0  # magnitude of a constant offset per joint
-    velocity_noise_cps: float = 1.0  # 1 sigma, counts per second
-
-    def validate(self) -> None:
-        if int(self.counts_per_rev) != self.counts_per_rev or self.counts_per_rev < 16:
-            raise ValueError(
-                f"encoder.counts_per_rev must be an integer >= 16, got {self.counts_per_rev}"
-            )
-        for name in ("noise_counts", "bias_counts", "velocity_noise_cps"):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"encoder.{name} must be a finite value >= 0, got {value}")
-
+from services.sensors.config import EncoderConfig
 
 #: Readings' worth of noise drawn at a time.
 NOISE_BLOCK = 1024
 
 
-@njit(cache=True)
 def counts(
     angle, rate, rad_per_count, bias, offset, noise_counts, velocity_noise_cps, z_pos, z_vel
 ):
@@ -50,16 +30,6 @@ def counts(
     position = position + noise_counts * z_pos
     velocity = rate / rad_per_count + velocity_noise_cps * z_vel
     return int(np.rint(position)), int(np.rint(velocity))
-
-
-@njit(cache=True)
-def _read(q, dq, rad_per_count, bias, offset, noise_counts, velocity_noise_cps, z, pos, vel):
-    n = len(q)
-    for j in range(n):
-        pos[j], vel[j] = counts(
-            q[j], dq[j], rad_per_count, bias[j], offset[j], noise_counts, velocity_noise_cps,
-            z[j], z[n + j],
-        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -102,12 +72,15 @@ class EncoderModel:
             self._next = 0
         z = self._noise[self._next]
         self._next += 1
-        pos = np.empty(self.joints, dtype=np.int64)
-        vel = np.empty(self.joints, dtype=np.int64)
-        _read(
-            np.asarray(q, dtype=float), np.asarray(dq, dtype=float), self.rad_per_count,
-            self.bias, self.offset_counts, c.noise_counts, c.velocity_noise_cps, z, pos, vel,
-        )  # fmt: skip
+        n = self.joints
+        pos = np.empty(n, dtype=np.int64)
+        vel = np.empty(n, dtype=np.int64)
+        q, dq = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
+        for j in range(n):
+            pos[j], vel[j] = counts(
+                q[j], dq[j], self.rad_per_count, self.bias[j], self.offset_counts[j],
+                c.noise_counts, c.velocity_noise_cps, z[j], z[n + j],
+            )  # fmt: skip
         return EncoderReading(pos, vel)
 
     def to_joint(self, reading: EncoderReading) -> tuple[np.ndarray, np.ndarray]:

@@ -9,12 +9,13 @@ quantity and sample would give, so every process running the model agrees.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from isp_hil import quaternion as quat
+from services.sensors.config import InsConfig
 from services.vessel.motion import (
     MOTION_A,
     MOTION_P,
@@ -74,37 +75,6 @@ class InsSample:
     accel: np.ndarray  # body specific force (a - g), m/s^2
     position: np.ndarray  # world, m
     velocity: np.ndarray  # world, m/s
-
-
-@dataclass
-class InsConfig:
-    rate_hz: float = 200.0
-    attitude_noise_deg: float = 0.01  # 1 sigma per axis
-    # 1 sigma per sample at 200 Hz: a FOG-grade marine INS (ARW ~0.004 deg/sqrt(h));
-    # the 0.01 of a MEMS unit raises the sliding accuracy from ~4e-4 to ~1e-3.
-    gyro_noise_dps: float = 0.001
-    gyro_bias_dph: float = 0.1  # magnitude of the constant bias per axis
-    accel_noise: float = 0.01  # m/s^2, 1 sigma
-    position_noise: float = 0.002  # m, 1 sigma
-    velocity_noise: float = 0.002  # m/s, 1 sigma
-    gyro_resolution: float = 1e-6  # rad/s per LSB
-    attitude_bias_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-
-    def validate(self) -> None:
-        if not np.isfinite(self.rate_hz) or self.rate_hz <= 0:
-            raise ValueError(f"ins.rate_hz must be > 0, got {self.rate_hz}")
-        for name in (
-            "attitude_noise_deg",
-            "gyro_noise_dps",
-            "gyro_bias_dph",
-            "accel_noise",
-            "position_noise",
-            "velocity_noise",
-            "gyro_resolution",
-        ):
-            value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise ValueError(f"ins.{name} must be a finite value >= 0, got {value}")
 
 
 class InsModel:

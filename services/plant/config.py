@@ -1,0 +1,28 @@
+"""The plant's configuration: plain values, no model (the scenario loads it in
+every process, the plant's dynamics only in the plant's)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class FrictionConfig:
+    """Stribeck + Coulomb + viscous, as Simscape's Rotational Friction block."""
+
+    breakaway_nm: float = 0.4
+    coulomb_nm: float = 0.3
+    viscous_nms: float = 0.05
+    breakaway_velocity: float = 0.1  # rad/s
+
+    def validate(self) -> None:
+        for name in ("breakaway_nm", "coulomb_nm", "viscous_nms", "breakaway_velocity"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"friction.{name} must be a finite value >= 0, got {value}")
+        if self.breakaway_velocity == 0:
+            raise ValueError("friction.breakaway_velocity must be > 0")
+        if self.breakaway_nm < self.coulomb_nm:
+            raise ValueError("friction.breakaway_nm must be >= friction.coulomb_nm")
