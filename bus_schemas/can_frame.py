@@ -154,14 +154,15 @@ def unpack(payload: bytes | bytearray | memoryview) -> tuple[int, int, int, floa
     return flags, dlc, arbitration_id, timestamp, sender, raw[HEADER_SIZE:]
 
 
-def peek_sender(payload: bytes | bytearray | memoryview) -> int | None:
-    """The sender id of a version-1 payload without decoding it, or None if it has none."""
-    if len(payload) < HEADER_SIZE or payload[0] != VERSION:
-        return None
-    return HEADER.unpack_from(payload)[5]
-
-
 def _check(flags: int, dlc: int, arbitration_id: int, timestamp: float, sender: int) -> None:
+    if (
+        not flags
+        and 0 <= dlc <= CLASSIC_MAX_DLC
+        and 0 <= arbitration_id <= MAX_STANDARD_ID
+        and 0 <= sender <= MAX_SENDER
+        and math.isfinite(timestamp)
+    ):
+        return  # a classic 11-bit data frame: nearly every frame, checked in one test
     if flags & ~_KNOWN_FLAGS:
         raise CanFrameError(f"unknown CAN frame flags 0x{flags:02x}")
     fd = bool(flags & FLAG_FD)

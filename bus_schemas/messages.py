@@ -36,7 +36,7 @@ def _unpack(name: str, fmt: struct.Struct, payload: bytes) -> tuple:
     if len(view) != fmt.size:
         raise MessageError(f"{name}: {len(view)} bytes, expected {fmt.size}")
     values = fmt.unpack(view)
-    if not all(math.isfinite(v) for v in values if isinstance(v, float)):
+    if not all(map(math.isfinite, values)):  # integers are always finite
         raise MessageError(f"{name}: non-finite value")
     return values[1:]
 

@@ -77,7 +77,7 @@ class StepBarrier:
         while self.k < self.n_steps:
             k = self.k
             got = self._arrived.get(k)
-            if got is None or any(p not in got for p in self._parties(k)):
+            if got is None or not all(map(got.__contains__, self._parties(k))):
                 return
             if self._ready is not None and not self._ready(k, got):
                 return

@@ -387,18 +387,18 @@ class ZenohCanBus(can.BusABC):
 
     def _deliver(self, payload: bytes) -> None:
         """Decode a payload and put it in the receive queue (or count why not)."""
-        if not self.receive_own_messages and can_frame.peek_sender(payload) == self._sender:
-            return
         try:
             msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
         except can_frame.CanFrameError as exc:
             self._reject(str(exc), payload)
             return
+        if sender == self._sender:
+            if not self.receive_own_messages:
+                return
+            msg.is_rx = False
         if msg.is_fd and not self._fd:
             self._reject("CAN FD frame on a classic channel (open it with fd=True)", payload)
             return
-        if sender == self._sender:
-            msg.is_rx = False
         if self._filters and not self._exact_keys and not self._matches_filters(msg):
             return
         if self._on_receive is not None:

@@ -92,7 +92,7 @@ class DriveParameters:
                 raise ValueError(f"{name} must be a finite value >= 0, got {value}")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: made twice a cycle, and a frozen one costs 2.5x
 class DriveInputs:
     """What the drive's firmware sees in one cycle."""
 
@@ -113,7 +113,7 @@ class Emcy:
     data: bytes = bytes(5)
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen, as DriveInputs
 class DriveOutputs:
     t: float
     state: S
@@ -249,7 +249,9 @@ class CiA402Drive:
             self.state = S.SWITCH_ON_DISABLED  # transition 1: initialisation done
 
         self._monitor(t, inputs)
-        pending, self._pending = self._pending, _Pending()
+        pending = self._pending
+        if pending.faults or pending.disable_voltage or pending.quick_stop:
+            self._pending = _Pending()
         for fault in pending.faults:
             emcy.append(self._enter_fault(t, fault))
 

@@ -73,11 +73,14 @@ def run(service: Service) -> int:
         bus = None
         service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
 
+    biased = bool(faults.plan.of("gyro_bias", "attitude_bias"))  # else the biases stay
+
     def on_step(step: int) -> None:
         t = step * h
         service.step, service.t = step, t
-        model.extra_gyro_bias = faults.gyro_bias(t)
-        model.attitude_bias = base_attitude_bias + faults.attitude_bias(t)
+        if biased:
+            model.extra_gyro_bias = faults.gyro_bias(t)
+            model.attitude_bias = base_attitude_bias + faults.attitude_bias(t)
         due = model.due(t)
         sample = model.sample(feed.at(step, 0)) if due else None
         sent = 0

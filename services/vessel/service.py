@@ -56,6 +56,9 @@ class VesselFeedClient:
         self._asked: set[int] = set()
         self._lock = threading.Condition()
         self._current = -1
+        #: The last motion handed out, (half-step index, motion): a step asks for the
+        #: same instants more than once (its truth, then its integration).
+        self._last = (-1, None)
 
     def _ask(self, n: int) -> None:
         if n in self._asked:
@@ -128,12 +131,17 @@ class VesselFeedClient:
 
     def at(self, k: int, half: int):
         i = 2 * k + half
+        last_i, motion = self._last  # one tuple: read and replaced atomically
+        if last_i == i:
+            return motion
         n = i // self.per
         rows = self._chunk(n)
         if i - n * self.per >= len(rows):  # pragma: no cover - chunks overlap by one row
             rows = self._chunk(n + 1)
             n += 1
-        return messages.motion_from_row(rows[i - n * self.per])
+        motion = messages.motion_from_row(rows[i - n * self.per])
+        self._last = (i, motion)
+        return motion
 
 
 def run(service: Service) -> int:
