@@ -8,7 +8,11 @@ median of ``--runs`` runs. A baseline does the same with bare Zenoh
 publishers and subscribers (same payload bytes, same callback -> queue -> loop
 hand-off, no python-can), to show what the plugin adds.
 
-    python bench/bench_can_zenoh.py [--rounds 2000] [--runs 3]
+``--pause`` waits that long (ms) before each round trip, one table row per
+pause: a loop that cycles at 100 Hz leaves both processes idle between frames,
+and on a VM waking an idle CPU costs more than a hop (see the closing notes).
+
+    python bench/bench_can_zenoh.py [--rounds 2000] [--runs 3] [--pause 0,1,10]
 """
 
 from __future__ import annotations
@@ -73,7 +77,7 @@ def echo_raw(connect: str) -> None:
 # --- ping side ---------------------------------------------------------------------------
 
 
-def ping_plugin(connect: str, rounds: int, warmup: int) -> list[float]:
+def ping_plugin(connect: str, rounds: int, warmup: int, pause_s: float) -> list[float]:
     import can
 
     bus = can.Bus(interface="zenoh", channel=CHANNEL, connect=connect)
@@ -84,6 +88,8 @@ def ping_plugin(connect: str, rounds: int, warmup: int) -> list[float]:
         out = []
         for i in range(warmup + rounds):
             ping.data = i.to_bytes(8, "little")
+            if pause_s:
+                time.sleep(pause_s)
             t0 = time.perf_counter()
             bus.send(ping)
             while True:
@@ -99,7 +105,7 @@ def ping_plugin(connect: str, rounds: int, warmup: int) -> list[float]:
         bus.shutdown()
 
 
-def ping_raw(connect: str, rounds: int, warmup: int) -> list[float]:
+def ping_raw(connect: str, rounds: int, warmup: int, pause_s: float) -> list[float]:
     import can
 
     from bus_schemas import can_frame, keys
@@ -122,6 +128,8 @@ def ping_raw(connect: str, rounds: int, warmup: int) -> list[float]:
         for i in range(warmup + rounds):
             ping.data = i.to_bytes(8, "little")
             payload = can_frame.encode(ping, timestamp=0.0)
+            if pause_s:
+                time.sleep(pause_s)
             t0 = time.perf_counter()
             pub.put(payload)
             while inbox.get(timeout=2.0) != payload:
@@ -162,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=2000, help="round trips per run")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument(
+        "--pause", default="0", help="ms before each round trip; several: 0,1,10 (default 0)"
+    )
     parser.add_argument("--echo", choices=("plugin", "raw"), help=argparse.SUPPRESS)
     parser.add_argument("--connect", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -169,6 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         (echo_plugin if args.echo == "plugin" else echo_raw)(args.connect)
         return 0
 
+    try:
+        pauses = [float(p) for p in args.pause.split(",")]
+    except ValueError:
+        parser.error(f"--pause: comma-separated milliseconds, got {args.pause!r}")
+    if any(p < 0 or p != p for p in pauses):
+        parser.error("--pause: milliseconds >= 0")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ)
     router = start(
@@ -176,30 +193,36 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         print(f"router {endpoint}; {args.runs} runs x {args.rounds} round trips, 8-byte frame")
+        table = []
         for mode, ping in (("zenoh plugin", ping_plugin), ("bare zenoh", ping_raw)):
             echo_mode = "plugin" if ping is ping_plugin else "raw"
             echo = start(
                 [sys.executable, __file__, "--echo", echo_mode, "--connect", endpoint], env
             )
             try:
-                stats = []
-                for run in range(args.runs):
-                    rtt = sorted(ping(endpoint, args.rounds, args.warmup))
-                    p50, p99 = percentile(rtt, 0.50), percentile(rtt, 0.99)
-                    stats.append((p50, p99, rtt[-1]))
-                    print(
-                        f"  {mode:12s} run {run + 1}: p50 {p50 * 1e6:7.1f} us  "
-                        f"p99 {p99 * 1e6:7.1f} us  max {rtt[-1] * 1e6:8.1f} us"
-                    )
-                med = [statistics.median(s[k] for s in stats) for k in range(3)]
-                print(
-                    f"{mode:12s} median of {args.runs}: p50 {med[0] * 1e6:.1f} us, "
-                    f"p99 {med[1] * 1e6:.1f} us, max {med[2] * 1e6:.1f} us"
-                )
+                for pause_ms in pauses:
+                    stats = []
+                    for run in range(args.runs):
+                        rtt = ping(endpoint, args.rounds, args.warmup, pause_ms / 1000.0)
+                        rtt.sort()
+                        p50, p99 = percentile(rtt, 0.50), percentile(rtt, 0.99)
+                        stats.append((p50, p99, rtt[-1]))
+                        print(
+                            f"  {mode:12s} pause {pause_ms:g} ms run {run + 1}: "
+                            f"p50 {p50 * 1e6:7.1f} us  p99 {p99 * 1e6:7.1f} us  "
+                            f"max {rtt[-1] * 1e6:8.1f} us"
+                        )
+                    med = [statistics.median(s[k] for s in stats) for k in range(3)]
+                    table.append((mode, pause_ms, med))
             finally:
                 stop(echo)
     finally:
         stop(router)
+    print(f"\nround trip, median of {args.runs} runs")
+    print(f"{'link':12s}  {'pause':>8s}  {'p50':>9s}  {'p99':>9s}  {'max':>9s}")
+    for mode, pause_ms, med in table:
+        p50, p99, top = (f"{v * 1e6:.0f} us" for v in med)
+        print(f"{mode:12s}  {pause_ms:>5g} ms  {p50:>9s}  {p99:>9s}  {top:>9s}")
     return 0
 
 
