@@ -154,10 +154,6 @@ class VesselChunk:
     )
 
 
-def motion_row(m) -> list[float]:
-    return [m.t, *m.R.ravel(), *m.p, *m.v, *m.a, *m.w, *m.dw]
-
-
 def motion_from_row(row: np.ndarray):
     from services.vessel.motion import BaseMotion
 

@@ -34,8 +34,7 @@ def build_chunk(model: VesselModel, n: int, h: float) -> messages.VesselChunk:
     per = chunk_half_steps(1.0 / h)
     first = n * per
     times = (first + np.arange(per + 1)) * (h / 2)
-    rows = np.array([messages.motion_row(m) for m in model.evaluate_many(times)])
-    return messages.VesselChunk(first, rows)
+    return messages.VesselChunk(first, model.motion_rows(times))
 
 
 class VesselFeedClient:
