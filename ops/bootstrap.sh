@@ -22,5 +22,6 @@ fi
 # every process would compile them again (about 0.2 s of CPU each, eight processes a
 # distributed run). Only sources newer than their .pyc are compiled.
 "$VENV/bin/python" -m compileall -q "$ISP_HIL_ROOT/isp_hil" "$ISP_HIL_ROOT/services" \
-    "$ISP_HIL_ROOT/bus_schemas" >/dev/null
+    "$ISP_HIL_ROOT/bus_schemas" >/dev/null ||
+    echo "bootstrap: could not byte-compile the project (read-only?); it runs, compiled at each start" >&2
 export PATH="$VENV/bin:$PATH"
