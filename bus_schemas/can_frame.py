@@ -155,14 +155,6 @@ def unpack(payload: bytes | bytearray | memoryview) -> tuple[int, int, int, floa
 
 
 def _check(flags: int, dlc: int, arbitration_id: int, timestamp: float, sender: int) -> None:
-    if (
-        not flags
-        and 0 <= dlc <= CLASSIC_MAX_DLC
-        and 0 <= arbitration_id <= MAX_STANDARD_ID
-        and 0 <= sender <= MAX_SENDER
-        and math.isfinite(timestamp)
-    ):
-        return  # a classic 11-bit data frame: nearly every frame, checked in one test
     if flags & ~_KNOWN_FLAGS:
         raise CanFrameError(f"unknown CAN frame flags 0x{flags:02x}")
     fd = bool(flags & FLAG_FD)
