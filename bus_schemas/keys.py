@@ -93,6 +93,16 @@ def alive_all() -> str:
     return f"{ROOT}/alive/*"
 
 
+def ready(service: str) -> str:
+    """A service's liveliness token from the moment it is ready to run: a service
+    that waits for the others sees the tokens already there as it subscribes."""
+    return f"{ROOT}/ready/{service}"
+
+
+def ready_all() -> str:
+    return f"{ROOT}/ready/*"
+
+
 def fault_event() -> str:
     """Injected faults, as they happen."""
     return f"{ROOT}/fault/event"

@@ -119,7 +119,7 @@ def run(service: Service) -> int:
 
     try:
         update_counters()
-        service.health("ready")
+        service.ready()
         last_sample = time.monotonic()
         while not service.stop.is_set():
             event = service.next_event(0.25)

@@ -20,6 +20,7 @@ A file cut short (no footer) cannot be opened by mcap's seeking reader;
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import warnings
@@ -50,51 +51,82 @@ METADATA_NAME = "isp_hil"
 _CAN_KEYS = keys.can_frames("")  # the channels' keys, as the recorder gathers frames
 
 
+class _Cycle:
+    """One bus cycle being gathered: its SYNC (None before the first) and the
+    sender's stamp of it, its CAN frames as (id, arrival, stamp, item), its other samples."""
+
+    __slots__ = ("sync", "stamp", "frames", "others")
+
+    def __init__(self, sync: tuple | None, stamp: float) -> None:
+        self.sync, self.stamp = sync, stamp
+        self.frames: list[tuple[int, int, float, tuple]] = []
+        self.others: list[tuple] = []
+
+    def items(self) -> list[tuple]:
+        self.frames.sort(key=lambda f: f[:2])
+        out = [] if self.sync is None else [self.sync]
+        return out + [f[3] for f in self.frames] + self.others
+
+
 class CycleOrder:
     """The samples of a run in the order a real bus defines it, whatever order they
     arrived in: cycle by cycle (a SYNC frame opens a cycle and stays its first
     frame), the cycle's other CAN frames by arbitration identifier, lowest first
     (frames of one identifier in arrival order), then its other samples in arrival
-    order. ``push`` holds a cycle until the next SYNC and returns what is complete;
-    ``flush`` returns the rest. Items are (key, payload, log_time_ns)."""
+    order. Items are (key, payload, log_time_ns).
+
+    A frame belongs to the cycle of the last SYNC sent before it, by the senders'
+    stamps (``bus_schemas.can_frame``): a router that forwards SYNC k to a drive
+    before it forwards it here (it was preempted in between, or a queue was full)
+    lets that drive's answer arrive first, and a frame of cycle k may arrive after
+    SYNC k+1 the same way. So a cycle is held until the SYNC after next, and
+    arrival order decides only between equal stamps. The stamps are the hosts'
+    clocks: across hosts they must agree to within a cycle. ``push`` returns what
+    is complete; ``flush`` returns the rest."""
 
     def __init__(self, sync_id: int = 0x080):
         self._sync_id = sync_id
-        self._sync: tuple | None = None
-        self._frames: list[tuple[int, int, tuple]] = []  # (id, arrival, item)
-        self._others: list[tuple] = []
+        self._cycles = [_Cycle(None, -math.inf)]  # oldest first; at most two held
+        self._arrivals = 0
 
     def push(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple]:
         item = (key, payload, log_time_ns)
-        can_id = self._can_id(key, payload)
-        if can_id is None:
-            self._others.append(item)
+        frame = self._frame(key, payload)
+        cycles = self._cycles
+        if frame is None:
+            cycles[-1].others.append(item)
             return []
+        can_id, stamp = frame
         if can_id == self._sync_id:
-            done = self.flush()
-            self._sync = item
-            return done
-        self._frames.append((can_id, len(self._frames), item))
+            cycle, last = _Cycle(item, stamp), cycles[-1]
+            cycle.frames = [f for f in last.frames if f[2] > stamp]  # sent after this SYNC
+            if cycle.frames:
+                last.frames = [f for f in last.frames if f[2] <= stamp]
+            cycles.append(cycle)
+            return cycles.pop(0).items() if len(cycles) > 2 else []
+        self._arrivals += 1
+        i = len(cycles) - 1
+        while i and stamp < cycles[i].stamp:  # sent before that SYNC: in a cycle before
+            i -= 1
+        cycles[i].frames.append((can_id, self._arrivals, stamp, item))
         return []
 
     def flush(self) -> list[tuple]:
-        self._frames.sort()
-        out = [] if self._sync is None else [self._sync]
-        out += [item for _, _, item in self._frames]
-        out += self._others
-        self._sync, self._frames, self._others = None, [], []
+        out = [item for cycle in self._cycles for item in cycle.items()]
+        self._cycles = [_Cycle(None, -math.inf)]
         return out
 
     @staticmethod
-    def _can_id(key: str, payload: bytes) -> int | None:
-        """The identifier of a CAN frame sample (bus_schemas.can_frame), else None."""
+    def _frame(key: str, payload: bytes) -> tuple[int, float] | None:
+        """(identifier, sender's stamp) of a CAN frame sample (bus_schemas.can_frame), else None."""
         if (
             not key.startswith(_CAN_KEYS)
             or len(payload) < can_frame.HEADER_SIZE
             or payload[0] != can_frame.VERSION
         ):
             return None
-        return can_frame.HEADER.unpack_from(payload)[3]
+        header = can_frame.HEADER.unpack_from(payload)
+        return header[3], header[4]
 
 
 class RecordingError(RuntimeError):

@@ -100,6 +100,7 @@ class Service:
         #: Samples this service put on each key (for the recorder's nothing-lost check).
         self.published: dict[str, int] = {}
         self._last_health = 0.0
+        self._ready_token = None
         #: Inline handling (run_inline): the handler, its lock, the events that came
         #: while it ran, what it raised, and the event that wakes the waiting thread.
         self._lock = threading.RLock()
@@ -155,15 +156,18 @@ class Service:
 
         self._subscribers.append(self.session.declare_subscriber(key, on_zenoh_thread(on_sample)))
 
-    def watch_liveliness(self, key: str, kind: str) -> None:
+    def watch_liveliness(self, key: str, kind: str, history: bool = False) -> None:
         """Enqueue (kind, key, alive) when a liveliness token on key appears (True)
-        or goes (False): a process that died, a session that closed."""
+        or goes (False): a process that died, a session that closed. ``history``:
+        the tokens already there come first."""
         post = self.post
 
         def on_sample(sample) -> None:
             post((kind, str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
-        sub = self.session.liveliness().declare_subscriber(key, on_zenoh_thread(on_sample))
+        sub = self.session.liveliness().declare_subscriber(
+            key, on_zenoh_thread(on_sample), history=history
+        )
         self._subscribers.append(sub)
 
     def post(self, event: tuple[str, str, object]) -> None:
@@ -320,6 +324,14 @@ class Service:
                 messages.encode_health(self.name, self.state, self.step, self.t, self.counters),
             )
 
+    def ready(self) -> None:
+        """Health "ready", and a ``keys.ready`` liveliness token held from now on:
+        the plant waits for the others' tokens, which it gets as it subscribes, not
+        at their next health a second later."""
+        self.health("ready")
+        if self._ready_token is None:
+            self._ready_token = self.session.liveliness().declare_token(keys.ready(self.name))
+
     def next_event(self, timeout: float | None):
         """The next event, or None after timeout; publishes health meanwhile, so a
         service blocked waiting still shows it is alive."""
@@ -349,6 +361,8 @@ class Service:
             sub.undeclare()
         for pub in self._publishers.values():
             pub.undeclare()
+        if self._ready_token is not None:
+            self._ready_token.undeclare()
 
 
 def torque_key_node(service: Service, key: str) -> int | None:

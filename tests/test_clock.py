@@ -79,10 +79,11 @@ def test_the_real_time_schedule_is_absolute_and_does_not_drift():
     assert max(schedule.errors_s) >= 0.002  # cycle 11 started late, and it says so
 
 
-def frame(cob_id: int, data: bytes = b"") -> bytes:
+def frame(cob_id: int, data: bytes = b"", stamp: float = 0.0) -> bytes:
     import can
 
-    return can_frame.encode(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+    msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, timestamp=stamp)
+    return can_frame.encode(msg)
 
 
 def test_a_cycle_is_recorded_in_arbitration_order_after_its_sync():
@@ -106,6 +107,40 @@ def test_a_cycle_is_recorded_in_arbitration_order_after_its_sync():
     ids = [can_frame.unpack(p)[2] if k == can_key else p.decode() for k, p, _ in out]
     assert ids == [0x080, 0x000, 0x181, 0x181, 0x183, 0x201, "telemetry", 0x080, 0x182]
     assert [can_frame.unpack(p)[5] for k, p, _ in out if k == can_key][2:4] == [b"a", b"b"]
+
+
+def test_a_frame_that_overtook_its_sync_or_lagged_behind_the_next_is_in_its_own_cycle():
+    """A router may hand SYNC k to a drive before it hands it to the recorder, or a
+    frame of cycle k to the master before the recorder: the senders' stamps say
+    which cycle each frame was sent in."""
+    can_key = keys.can_frames("can0")
+    order = CycleOrder()
+    arrivals = [
+        frame(0x080, stamp=1.0),
+        frame(0x181, b"0", stamp=1.1),
+        frame(0x182, b"1", stamp=2.2),  # answers SYNC 2, which comes after it
+        frame(0x080, stamp=2.0),
+        frame(0x183, b"0", stamp=1.2),  # cycle 1's, after SYNC 2
+        frame(0x181, b"1", stamp=2.1),
+        frame(0x080, stamp=3.0),
+        frame(0x181, b"2", stamp=3.1),
+    ]
+    out = []
+    for i, payload in enumerate(arrivals):
+        out += order.push(can_key, payload, i)
+    assert len(out) == 3  # cycle 1 is complete once SYNC 3 is in
+    out += order.flush()
+    frames = [can_frame.unpack(p) for _, p, _ in out]
+    assert [(f[2], f[5]) for f in frames] == [
+        (0x080, b""),
+        (0x181, b"0"),
+        (0x183, b"0"),
+        (0x080, b""),
+        (0x181, b"1"),
+        (0x182, b"1"),
+        (0x080, b""),
+        (0x181, b"2"),
+    ]
 
 
 def test_the_controller_expects_the_ins_on_the_steps_it_samples():

@@ -192,22 +192,27 @@ def access_control(access: dict[str, Access], routers: Iterable[str]) -> dict:
     discovery = rule(
         "discovery", ["declare_subscriber", "declare_queryable"], ["egress"], [keys.ALL]
     )
-    # Who is alive is no secret: anyone may watch the liveliness tokens; each service
-    # declares its own only.
+    # Who is alive and ready is no secret: anyone may watch the liveliness tokens;
+    # each service declares its own only.
     liveliness = rule(
         "liveliness-out",
         ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
         ["egress"],
-        [keys.alive_all()],
+        [keys.alive_all(), keys.ready_all()],
     )
     watch = rule(
         "liveliness-watch",
         ["declare_liveliness_subscriber", "liveliness_query"],
         ["ingress"],
-        [keys.alive_all()],
+        [keys.alive_all(), keys.ready_all()],
     )
     for name, a in sorted(access.items()):
-        alive = rule(f"{name}-alive", ["liveliness_token"], ["ingress"], [keys.alive(name)])
+        alive = rule(
+            f"{name}-alive",
+            ["liveliness_token"],
+            ["ingress"],
+            [keys.alive(name), keys.ready(name)],
+        )
         ids = [discovery, liveliness, watch, alive]
         if a.put:
             ids.append(rule(f"{name}-put", ["put", "delete"], ["ingress"], a.put))

@@ -244,7 +244,7 @@ class ControllerService:
         #: Frames received from each drive, and MAVLink datagrams, not yet in a finished cycle.
         self.frames = {n: 0 for n in NODES}
         self.mav_datagrams = 0
-        s.health("ready")
+        s.ready()
         s.run_lockstep(
             self.on_lockstep_event,
             self.barrier,
@@ -319,7 +319,7 @@ class ControllerService:
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
         tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
         s.handle_inline(self.on_realtime_event)
-        s.health("ready")
+        s.ready()
         # Wait for the plant's clock before starting to cycle.
         while self.offset is None and not s.stop.is_set():
             s.wake.wait(1.0)

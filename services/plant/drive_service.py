@@ -163,7 +163,7 @@ class DriveService:
         self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
         self.sent_before = 0  # frames put on the bus before this cycle's
         self.barrier = StepBarrier(self.n_steps, lambda k: ("truth", "sync"), self.on_step)
-        s.health("ready")
+        s.ready()
         # On reception, the last step's torque goes with the master's last SYNC.
         s.run_lockstep(
             self.on_lockstep_event,
@@ -219,7 +219,7 @@ class DriveService:
         s = self.service
         self.wall0 = time.monotonic()
         self.node.start(0.0)
-        s.health("ready")
+        s.ready()
         self.last_torque = None
         self.finished = False
 

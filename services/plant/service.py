@@ -33,7 +33,8 @@ READY_TIMEOUT_S = 300.0  # slow machines (an emulated VM) start seven Pythons sl
 
 
 def wait_until_ready(service: Service, names) -> None:
-    """Block until every named service has published a health other than 'starting'."""
+    """Block until every named service holds its ready token (``Service.ready``);
+    the tokens come in as they are declared, or at once if they already are."""
     waiting = set(names)
     deadline = time.monotonic() + READY_TIMEOUT_S
     while waiting:
@@ -42,12 +43,15 @@ def wait_until_ready(service: Service, names) -> None:
             raise ServiceError(
                 f"services not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(waiting))}"
             )
-        kind, _, health = event
+        kind, key, present = event
         if kind == "stop":
             raise ServiceError("stopped while waiting for the other services")
-        if kind == "health":
-            if health["state"] in ("ready", "running"):
-                waiting.discard(health["service"])
+        if kind == "ready":
+            name = key.rsplit("/", 1)[-1]
+            if present:
+                waiting.discard(name)
+            elif name in names:  # gone again: its process died before the run began
+                waiting.add(name)
         else:
             service.events.put(event)  # keep torques for later
 
@@ -207,9 +211,9 @@ def run(service: Service) -> int:
     cfg = service.config
     plant = PlantRun(service)
     service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
-    service.subscribe(keys.health_all(), "health", messages.decode_health)
+    service.watch_liveliness(keys.ready_all(), "ready", history=True)
     plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
-    service.health("ready")
+    service.ready()
     wait_until_ready(
         service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
     )

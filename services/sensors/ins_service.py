@@ -128,7 +128,7 @@ def run(service: Service) -> int:
             return steps_done[0] >= n_steps
         return bool(backlog) and backlog[0] >= n_steps
 
-    service.health("ready")
+    service.ready()
     try:
         service.run_inline(
             on_clock,

@@ -157,7 +157,7 @@ def run(service: Service) -> int:
         "serving vessel motion",
         significant_roll_pitch_deg=list(np.rad2deg(model.significant_amplitudes()[:2])),
     )
-    service.health("ready")
+    service.ready()
     try:
         while not service.stop.is_set():
             event = service.next_event(HEALTH_TIMEOUT)
