@@ -593,7 +593,7 @@ class KillSchedule:
             f.write(json.dumps(event) + "\n")
         if self.session is not None:
             from bus_schemas import keys
-            from isp_hil.faults import fault_event_payload
+            from isp_hil.fault_injector import fault_event_payload
 
             announced = {k: v for k, v in event.items() if k != "service"}
             announced["target"] = event["service"]  # "service" names the announcer

@@ -14,8 +14,6 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from services.controller.config import ControllerConfig
 from services.plant.config import FrictionConfig
 from services.sensors.config import EncoderConfig, InsConfig
@@ -194,14 +192,6 @@ def _convert(hint, value, path):
             raise ScenarioError(f"{path} must be a string, got {value!r}")
         return value
     raise ScenarioError(f"{path}: unsupported type {hint}")  # pragma: no cover
-
-
-def rng_streams(seed: int) -> dict[str, np.random.Generator]:
-    """Independent, named random streams, the same in every process of a run: one
-    model's draws never shift another's, and embedded and distributed runs agree."""
-    names = ("vessel", "ins", "encoder1", "encoder2", "encoder3")
-    children = np.random.SeedSequence(seed).spawn(len(names))
-    return {n: np.random.default_rng(s) for n, s in zip(names, children, strict=True)}
 
 
 def merge(base: dict, top: dict) -> dict:

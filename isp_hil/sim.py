@@ -26,8 +26,10 @@ from numba import njit
 
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
-from isp_hil.faults import FaultInjector, FaultPlan
-from isp_hil.scenario import Scenario, rng_streams
+from isp_hil.fault_injector import FaultInjector
+from isp_hil.faults import FaultPlan
+from isp_hil.random_streams import rng_streams
+from isp_hil.scenario import Scenario
 from isp_hil.startup import startup_done
 from isp_hil.truth import TrueErrors, true_errors
 from services.controller import kernels as K
@@ -233,7 +235,7 @@ class Recording:
 
     def __init__(self, recorder, buses: EmbeddedBuses):
         from bus_schemas import can_frame, keys, messages
-        from isp_hil.faults import fault_event_payload
+        from isp_hil.fault_injector import fault_event_payload
 
         self.recorder, self.keys, self.messages = recorder, keys, messages
         self.can_key = keys.can_frames("can0")

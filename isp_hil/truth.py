@@ -26,7 +26,7 @@ class TrueErrors:
     """The errors a user cares about, from the plant's truth."""
 
     def __init__(self, scenario):
-        self.target = scenario.controller.target.vector()
+        self.target = np.array(scenario.controller.target.vector(), dtype=float)
         self.k_c = float(scenario.controller.stc.k_c)
 
     def evaluate(

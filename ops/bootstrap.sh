@@ -20,8 +20,17 @@ fi
 # Byte-compile the project's own modules, as pip does for installed packages: an
 # editable install leaves them as sources, and where PYTHONDONTWRITEBYTECODE is set
 # every process would compile them again (about 0.2 s of CPU each, eight processes a
-# distributed run). Only sources newer than their .pyc are compiled.
-"$VENV/bin/python" -m compileall -q "$ISP_HIL_ROOT/isp_hil" "$ISP_HIL_ROOT/services" \
-    "$ISP_HIL_ROOT/bus_schemas" >/dev/null ||
-    echo "bootstrap: could not byte-compile the project (read-only?); it runs, compiled at each start" >&2
+# distributed run). Only sources newer than their .pyc are compiled, and compileall
+# (0.3 s before a run can start) is skipped when no source is newer than its last pass.
+compiled="$VENV/.isp-hil-compiled"
+sources=("$ISP_HIL_ROOT/isp_hil" "$ISP_HIL_ROOT/services" "$ISP_HIL_ROOT/bus_schemas")
+if [[ ! -f "$compiled" || -n "$(find "${sources[@]}" -name '*.py' -newer "$compiled" -print -quit)" ]]; then
+    # Stamped as of before the pass: a source edited during it is newer.
+    touch "$compiled.new" 2>/dev/null || true
+    if "$VENV/bin/python" -m compileall -q "${sources[@]}" >/dev/null; then
+        mv "$compiled.new" "$compiled" 2>/dev/null || true
+    else
+        echo "bootstrap: could not byte-compile the project (read-only?); it runs, compiled at each start" >&2
+    fi
+fi
 export PATH="$VENV/bin:$PATH"

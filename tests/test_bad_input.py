@@ -59,7 +59,7 @@ def inject(endpoint: str) -> dict[str, list[bytes]]:
             keys.drive_torque(2): torque_huge,
             keys.drive_torque(9): torque_nobody,
             keys.clock_tick(): GARBAGE,  # to the controller
-            keys.health("plant"): GARBAGE,  # to the plant
+            keys.health("plant"): GARBAGE,  # read by no service: recorded, as it came
             keys.mavlink_bytes("ins"): bad_crc_packet(),  # to the controller
         }
         for _ in range(3):
@@ -116,7 +116,6 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
     assert counters(run_dir, "ins")["rejected_truth"] >= 3
     plant = counters(run_dir, "plant")
     assert plant["rejected_torque"] >= 9  # NaN, 1e6 N m, drive 9
-    assert plant["rejected_health"] >= 3
     ctl = counters(run_dir, "controller")
     assert ctl["rejected_tick"] >= 3 and ctl["rejected_can_payloads"] >= 3
     report = json.loads((run_dir / "controller_report.json").read_text())

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from isp_hil.faults import FaultInjector, can_object, load_fault_plan
+from isp_hil.fault_injector import FaultInjector
+from isp_hil.faults import can_object, load_fault_plan
 from isp_hil.scenario import Scenario, ScenarioError
 from isp_hil.sim import run
 

@@ -107,7 +107,7 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         "vessel": Access(put=own("vessel"), answer=(keys.vessel_motion(),)),
         "plant": Access(
             put=(*own("plant"), keys.plant_truth(), keys.clock_tick()),
-            subscribe=(keys.drive_torque_all(), keys.health_all()),
+            subscribe=(keys.drive_torque_all(),),
             query=(keys.vessel_motion(),),
         ),
         "ins": Access(

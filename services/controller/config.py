@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-
-import numpy as np
 
 KINDS = ("stc", "stc-hosmo", "ppi", "ctpid")
 
@@ -19,17 +18,17 @@ class TargetConfig:
     z_m: float = 0.0
 
     def validate(self) -> None:
-        if not (np.isfinite(self.radius_m) and self.radius_m >= 0):
+        if not (math.isfinite(self.radius_m) and self.radius_m >= 0):
             raise ValueError(f"target.radius_m must be >= 0, got {self.radius_m}")
-        if not np.isfinite(self.omega):
+        if not math.isfinite(self.omega):
             raise ValueError(f"target.omega must be finite, got {self.omega}")
-        if len(self.center_m) != 2 or not np.all(np.isfinite(self.center_m)):
+        if len(self.center_m) != 2 or not all(map(math.isfinite, self.center_m)):
             raise ValueError(f"target.center_m must be 2 finite numbers, got {self.center_m}")
 
-    def vector(self) -> np.ndarray:
-        """The kernels' form: radius, omega, centre x, centre y, z."""
+    def vector(self) -> tuple[float, ...]:
+        """The kernels' form (as a float array): radius, omega, centre x, centre y, z."""
         c = self.center_m
-        return np.array([self.radius_m, self.omega, c[0], c[1], self.z_m], dtype=float)
+        return (self.radius_m, self.omega, c[0], c[1], self.z_m)
 
 
 @dataclass
@@ -85,24 +84,24 @@ class ControllerConfig:
             raise ValueError(
                 f"controller.kind must be one of {', '.join(KINDS)}, got {self.kind!r}"
             )
-        if not (np.isfinite(self.rate_hz) and 10 <= self.rate_hz <= 20000):
+        if not (math.isfinite(self.rate_hz) and 10 <= self.rate_hz <= 20000):
             raise ValueError(f"controller.rate_hz must be within 10..20000, got {self.rate_hz}")
-        if not (np.isfinite(self.parametric_error_pct) and self.parametric_error_pct > -100):
+        if not (math.isfinite(self.parametric_error_pct) and self.parametric_error_pct > -100):
             raise ValueError(
                 f"controller.parametric_error_pct must be > -100, got {self.parametric_error_pct}"
             )
-        if not (np.isfinite(self.misalignment_deg) and abs(self.misalignment_deg) < 45):
+        if not (math.isfinite(self.misalignment_deg) and abs(self.misalignment_deg) < 45):
             raise ValueError(
                 f"controller.misalignment_deg must be within +/-45, got {self.misalignment_deg}"
             )
-        if not (np.isfinite(self.torque_limit_nm) and self.torque_limit_nm > 0):
+        if not (math.isfinite(self.torque_limit_nm) and self.torque_limit_nm > 0):
             raise ValueError(f"controller.torque_limit_nm must be > 0, got {self.torque_limit_nm}")
-        if not (np.isfinite(self.attitude_filter_tau_s) and self.attitude_filter_tau_s >= 0):
+        if not (math.isfinite(self.attitude_filter_tau_s) and self.attitude_filter_tau_s >= 0):
             raise ValueError("controller.attitude_filter_tau_s must be >= 0")
         if self.actuation_delay_steps not in (0, 1):
             raise ValueError("controller.actuation_delay_steps must be 0 or 1")
         for group in (self.stc, self.ppi, self.ctpid):
             for name, value in vars(group).items():
-                if not (np.isfinite(value) and value > 0):
+                if not (math.isfinite(value) and value > 0):
                     raise ValueError(f"controller gain {name} must be > 0, got {value}")
         self.target.validate()

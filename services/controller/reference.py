@@ -18,7 +18,7 @@ from services.controller.config import TargetConfig
 
 def target_state(t: float, c: TargetConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Position, velocity and acceleration of the target (eq. 56), world frame."""
-    return K.target_state(float(t), c.vector())
+    return K.target_state(float(t), np.array(c.vector(), dtype=float))
 
 
 @dataclass(frozen=True)
@@ -40,5 +40,7 @@ def reference_at(
 ) -> Reference:
     f = np.asarray
     return Reference(
-        *K.reference_at(float(t), target.vector(), f(p_c, float), f(v_c, float), f(a_c, float))
+        *K.reference_at(
+            float(t), f(target.vector(), float), f(p_c, float), f(v_c, float), f(a_c, float)
+        )
     )

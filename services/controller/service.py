@@ -33,7 +33,8 @@ from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil import quaternion as quat
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.fault_bus import FaultyBus
-from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
+from isp_hil.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.faults import load_fault_plan
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link

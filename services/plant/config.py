@@ -3,9 +3,8 @@ every process, the plant's dynamics only in the plant's)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-
-import numpy as np
 
 
 @dataclass
@@ -20,7 +19,7 @@ class FrictionConfig:
     def validate(self) -> None:
         for name in ("breakaway_nm", "coulomb_nm", "viscous_nms", "breakaway_velocity"):
             value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
+            if not math.isfinite(value) or value < 0:
                 raise ValueError(f"friction.{name} must be a finite value >= 0, got {value}")
         if self.breakaway_velocity == 0:
             raise ValueError("friction.breakaway_velocity must be > 0")

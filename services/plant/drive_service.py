@@ -30,8 +30,9 @@ from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
 from isp_hil.clock import StepBarrier
 from isp_hil.fault_bus import FaultyBus
-from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
-from isp_hil.scenario import rng_streams
+from isp_hil.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.faults import load_fault_plan
+from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from services.plant.cia402 import CiA402Drive
 from services.plant.drive_node import DriveNode

@@ -3,9 +3,8 @@ every process, the error models only where they run)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-
-import numpy as np
 
 from bus_schemas.canopen import COUNTS_PER_REV
 
@@ -24,7 +23,7 @@ class EncoderConfig:
             )
         for name in ("noise_counts", "bias_counts", "velocity_noise_cps"):
             value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
+            if not math.isfinite(value) or value < 0:
                 raise ValueError(f"encoder.{name} must be a finite value >= 0, got {value}")
 
 
@@ -43,7 +42,7 @@ class InsConfig:
     attitude_bias_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
     def validate(self) -> None:
-        if not np.isfinite(self.rate_hz) or self.rate_hz <= 0:
+        if not math.isfinite(self.rate_hz) or self.rate_hz <= 0:
             raise ValueError(f"ins.rate_hz must be > 0, got {self.rate_hz}")
         for name in (
             "attitude_noise_deg",
@@ -55,5 +54,5 @@ class InsConfig:
             "gyro_resolution",
         ):
             value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
+            if not math.isfinite(value) or value < 0:
                 raise ValueError(f"ins.{name} must be a finite value >= 0, got {value}")

@@ -20,8 +20,9 @@ import sys
 from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
-from isp_hil.faults import FaultInjector, fault_event_payload, load_fault_plan
-from isp_hil.scenario import rng_streams
+from isp_hil.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.faults import load_fault_plan
+from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.mavlink_link import LinkError, open_link
 from services.plant.drive_service import close_can_bus, open_can_bus

@@ -3,9 +3,8 @@ every process, the sea model only in the vessel service and the embedded run).""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
-
-import numpy as np
 
 
 @dataclass
@@ -59,9 +58,9 @@ class VesselConfig:
             "hull.roll_damping": h.roll_damping,
         }
         for name, value in positive.items():
-            if not np.isfinite(value) or value <= 0:
+            if not math.isfinite(value) or value <= 0:
                 raise ValueError(f"vessel.{name} must be a finite value > 0, got {value}")
         if not (s.harmonics >= 1 and s.w_max > s.w_min):
             raise ValueError("vessel.sea needs harmonics >= 1 and w_max > w_min")
-        if len(self.mount_m) != 3 or not np.all(np.isfinite(self.mount_m)):
+        if len(self.mount_m) != 3 or not all(map(math.isfinite, self.mount_m)):
             raise ValueError(f"vessel.mount_m must be 3 finite numbers, got {self.mount_m}")

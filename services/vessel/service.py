@@ -16,7 +16,7 @@ import numpy as np
 import zenoh
 
 from bus_schemas import keys, messages
-from isp_hil.scenario import rng_streams
+from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from services.vessel.model import VesselModel
 
