@@ -13,10 +13,13 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 - start-up: launch to control on (target <= 5 s warm).
 
 --zenoh-mode peer,client puts the two session layouts side by side (one host:
-peer to peer is start_all's default, client goes through the router).
+peer to peer is start_all's default, client goes through the router); --sync
+controller,cyclic the two SYNC producers (the controller's schedule, the bus's
+cyclic task); --rates the real-time rates.
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
        [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]]
+       [--sync controller[,cyclic]] [--rates 1000,500]
 """
 
 from __future__ import annotations
@@ -67,6 +70,12 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--zenoh-mode", default="peer", help="peer, client or peer,client")
+    parser.add_argument(
+        "--sync",
+        default="controller",
+        help="real time: who times SYNC, controller, cyclic or controller,cyclic",
+    )
+    parser.add_argument("--rates", default="1000,500", help="real-time rates, Hz")
     args = parser.parse_args()
     lines = ["| figure | median | runs |", "| --- | --- | --- |"]
     for mode in args.zenoh_mode.split(","):
@@ -111,13 +120,16 @@ def measure(args, mode: str) -> list[str]:
         row(f"{mode}, lockstep CPU s per simulated s: all", [sum(r.values()) for r in per_run])
     )
     if not args.skip_realtime:
-        for rate in (1000, 500):
+        for sync, rate in [
+            (s, int(r)) for s in args.sync.split(",") for r in args.rates.split(",")
+        ]:
             runs = [
                 start_all(
-                    "--duration", str(args.rt_duration), "--clock", "realtime", "--rate", str(rate)
+                    "--duration", str(args.rt_duration), "--clock", "realtime",
+                    "--rate", str(rate), "--sync", sync,
                 )
                 for _ in range(args.repeat)
-            ]
+            ]  # fmt: skip
             for key, unit in (
                 ("deadline_miss_rate", ""),
                 ("sync_to_torque_p50_us", "us"),
@@ -127,11 +139,15 @@ def measure(args, mode: str) -> list[str]:
                 ("skipped_cycles", ""),
             ):
                 lines.append(
-                    row(f"{mode}, real time {rate} Hz: {key}", [m.get(key) for m in runs], unit)
+                    row(
+                        f"{mode}, sync {sync}, real time {rate} Hz: {key}",
+                        [m.get(key) for m in runs],
+                        unit,
+                    )
                 )
             lines.append(
                 row(
-                    f"{mode}, real time {rate} Hz: "
+                    f"{mode}, sync {sync}, real time {rate} Hz: "
                     f"max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
                     [max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None for m in runs],
                 )

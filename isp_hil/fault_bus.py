@@ -55,6 +55,11 @@ class FaultyBus:
                 sent += 1
         return sent
 
+    def send_periodic(self, msg: can.Message, period: float, duration: float | None = None):
+        """The bus's own cyclic task (on SocketCAN the kernel's broadcast manager): its
+        frames never pass the injector, and are not counted in ``sent``."""
+        return self.bus.send_periodic(msg, period, duration)
+
     def advance(self, cycle: int, t: float) -> int:
         """Enter a cycle: send the delayed frames that are due; returns how many."""
         self.cycle, self.t = cycle, t

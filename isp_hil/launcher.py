@@ -34,8 +34,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from isp_hil.faults import load_fault_plan
-from isp_hil.runconfig import CLOCKS, SERVICES
+from isp_hil.faults import CAN_KINDS, load_fault_plan
+from isp_hil.runconfig import CLOCKS, SERVICES, SYNC_PRODUCERS
 from isp_hil.scenario import PRESETS
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
 from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
@@ -217,6 +217,7 @@ def write_run_config(
         "[can]\n"
         f"interface = {json.dumps(args.can_interface)}\n"
         f"channel = {json.dumps(args.can_channel)}\n"
+        f'sync = "{args.sync}"\n'
     )
 
 
@@ -274,6 +275,13 @@ def main(argv=None) -> int:
     )
     p.add_argument("--can-channel", default="can0", help="CAN channel (can0, vcan0, ...)")
     p.add_argument(
+        "--sync",
+        choices=SYNC_PRODUCERS,
+        default="controller",
+        help="real time: who times SYNC; cyclic: the bus's cyclic send task, on SocketCAN "
+        "the kernel's broadcast manager (CAN_BCM) (default: the controller's schedule)",
+    )
+    p.add_argument(
         "--rpdo-timeout-ms",
         type=int,
         metavar="MS",
@@ -323,6 +331,13 @@ def main(argv=None) -> int:
         p.error(
             f"{', '.join(sorted(set(sync_faults)))} of SYNC frames need --clock realtime: "
             "in lockstep SYNC is the clock of every step (give the fault objects without SYNC)"
+        )
+    if args.sync == "cyclic" and args.clock != "realtime":
+        p.error("--sync cyclic needs --clock realtime: in lockstep SYNC is the step")
+    if args.sync == "cyclic" and any("SYNC" in f.objects for _, f in plan.of(*CAN_KINDS)):
+        p.error(
+            "CAN faults on SYNC need --sync controller: a cyclic SYNC is the bus's own "
+            "(the kernel's, on SocketCAN) and never passes the fault injector"
         )
     if args.rpdo_timeout_ms is None:
         args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0

@@ -54,10 +54,18 @@ class ZenohSettings:
     certs: str = ""
 
 
+SYNC_PRODUCERS = ("controller", "cyclic")
+
+
 @dataclass
 class CanSettings:
     interface: str = "zenoh"  # any python-can interface: zenoh, socketcan, virtual, ...
     channel: str = "can0"
+    #: Real time: who times SYNC. controller: the controller's absolute schedule.
+    #: cyclic: the bus's cyclic send task (canopen's SyncProducer, python-can's
+    #: send_periodic), which on SocketCAN is the kernel's broadcast manager (CAN_BCM),
+    #: as Linux masters do; the controller opens each cycle as the SYNC comes.
+    sync: str = "controller"
 
 
 @dataclass
@@ -96,6 +104,19 @@ class RunConfig:
         if not (r.rate_hz == 0 or 1 <= r.rate_hz <= 10000):
             raise ScenarioError(
                 f"run.rate_hz must be 0 (the scenario's) or 1..10000, got {r.rate_hz}"
+            )
+        if self.can.sync not in SYNC_PRODUCERS:
+            raise ScenarioError(
+                f"can.sync must be one of {', '.join(SYNC_PRODUCERS)}, got {self.can.sync!r}"
+            )
+        if self.can.sync == "cyclic" and r.clock != "realtime":
+            raise ScenarioError(
+                "can.sync = cyclic needs run.clock realtime: in lockstep SYNC is the step"
+            )
+        if self.can.sync == "cyclic" and r.cycle_deadline_ms:
+            raise ScenarioError(
+                "run.cycle_deadline_ms needs can.sync controller: with a cyclic SYNC a "
+                "cycle closes at the next SYNC"
             )
         if self.zenoh.mode not in ("client", "peer"):
             raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")

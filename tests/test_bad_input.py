@@ -150,6 +150,8 @@ def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
         ("controller", [], '[zenoh]\nmode = "peer"\n', "zenoh.listen"),
         ("ins", [], '[run]\ncontroller = "pid"\n', "controller"),
         ("vessel", [], "[run\n", "not valid TOML"),
+        ("controller", [], '[can]\nsync = "bcm"\n', "can.sync"),
+        ("controller", [], '[can]\nsync = "cyclic"\n', "can.sync = cyclic needs run.clock"),
     ]
     for name, extra, text, needle in cases:
         config = tmp_path / f"{name}.toml"
@@ -177,5 +179,22 @@ def test_peer_sessions_are_refused_where_the_routers_must_carry_the_samples(caps
     ):
         with pytest.raises(SystemExit) as exc:
             launcher.main(["--zenoh-mode", "peer", *extra])
+        assert exc.value.code == 2
+        assert reason in " ".join(capsys.readouterr().err.split())
+
+
+def test_a_cyclic_sync_is_refused_where_it_cannot_be_the_bus_clock(tmp_path, capsys):
+    """start_all --sync cyclic: real time only (in lockstep SYNC is the step), and
+    never with CAN faults on SYNC, which a kernel-sent SYNC never passes."""
+    from isp_hil import launcher
+
+    plan = tmp_path / "sync_drop.toml"
+    plan.write_text('[[fault]]\nkind = "can_drop"\nobjects = ["SYNC"]\nfraction = 0.1\n')
+    for extra, reason in (
+        ([], "--sync cyclic needs --clock realtime"),
+        (["--clock", "realtime", "--faults", str(plan)], "CAN faults on SYNC need --sync"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            launcher.main(["--sync", "cyclic", *extra])
         assert exc.value.code == 2
         assert reason in " ".join(capsys.readouterr().err.split())

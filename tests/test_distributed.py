@@ -129,6 +129,26 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
     )
 
 
+def test_a_cyclic_sync_opens_the_controllers_cycles_in_real_time(tmp_path):
+    """--sync cyclic: the bus's cyclic task sends SYNC (CAN_BCM on SocketCAN; on this
+    Zenoh bus python-can's thread), the controller opens a cycle as each comes, and
+    the loop closes as with the controller's own schedule."""
+    run_dir = tmp_path / "rt"
+    metrics, _ = start_all(
+        "--duration", "4", "--clock", "realtime", "--rate", "100", "--sync", "cyclic",
+        "--run-dir", str(run_dir),
+    )  # fmt: skip
+    assert 'sync = "cyclic"' in (run_dir / "run-local.toml").read_text()
+    assert metrics["control_on_at_s"] is not None
+    report = json.loads((run_dir / "controller_report.json").read_text())
+    assert report["cycles"] >= 300  # of 400 SYNCs, one cycle each
+    drives = [json.loads((run_dir / f"drive{n}_report.json").read_text()) for n in (1, 2, 3)]
+    assert all(d["cycles"] >= 300 for d in drives)
+    assert metrics["sync_jitter_p50_us"] is not None and metrics["sync_jitter_p50_us"] < 5000
+    plant = np.load(run_dir / "plant_series.npz")
+    assert np.any(plant["tau"] != 0)
+
+
 def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
     run_dir, mcap = tmp_path / "run", tmp_path / "run.mcap"
     metrics, _ = start_all("--duration", "1", "--record", str(mcap), "--run-dir", str(run_dir))

@@ -123,3 +123,31 @@ def test_receive_filters(open_bus):
     # A bus without filters sees every frame, in order.
     everything = [_recv(unfiltered).arbitration_id for _ in range(len(sent) + 1)]
     assert everything == sent + [0x123]
+
+
+def test_the_masters_cyclic_sync_is_timed_by_the_kernels_broadcast_manager(open_bus):
+    """``[can] sync = "cyclic"``: on SocketCAN the master's SYNC is a CAN_BCM task, sent
+    by the kernel at the period whatever the process does, and it stops when told."""
+    from can.interfaces.socketcan.socketcan import CyclicSendTask
+
+    from services.controller.canopen_master import CanopenMaster
+
+    master = CanopenMaster(open_bus(), (1, 2, 3), notifier=False)
+    listener = open_bus()
+    task = master.start_sync(0.01)
+    try:
+        assert isinstance(task, CyclicSendTask)  # the BCM's, not python-can's thread
+        stamps = []
+        while len(stamps) < 50:
+            msg = _recv(listener)
+            if msg.arbitration_id == 0x080:
+                assert msg.dlc == 0
+                stamps.append(msg.timestamp)
+    finally:
+        master.stop_sync()
+    period = sorted(b - a for a, b in zip(stamps, stamps[1:], strict=False))[len(stamps) // 2]
+    assert 0.008 < period < 0.012, period
+    late = 0
+    while listener.recv(timeout=0.1) is not None:  # what was sent before the stop
+        late += 1
+        assert late < 5, "SYNC kept coming after stop_sync"

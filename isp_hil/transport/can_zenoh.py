@@ -170,6 +170,10 @@ class ZenohCanBus(can.BusABC):
         self._key = keys.can_frames(self._channel)
         self.receive_own_messages = bool(receive_own_messages)
         self._preserve_timestamps = bool(preserve_timestamps)
+        #: send() may be called from several threads (python-can's cyclic tasks, canopen's
+        #: SYNC producer): one at a time declares a publisher and counts. Not held over
+        #: the put, which may hand the frame to a subscriber of this session at once.
+        self._send_lock = threading.Lock()
         self._fd = bool(fd)
         self._can_protocol = CanProtocol.CAN_FD if self._fd else CanProtocol.CAN_20
         self._rx_limit = max(0, int(rx_queue_size))
@@ -250,11 +254,14 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
+        with self._send_lock:
+            publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
         try:
-            self._publisher_for(msg.arbitration_id, msg.is_extended_id).put(payload)
+            publisher.put(payload)
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
-        self.sent_frames += 1
+        with self._send_lock:
+            self.sent_frames += 1
         if self._own_session and self.receive_own_messages:
             self._deliver(payload)
 

@@ -173,6 +173,7 @@ class CanopenMaster:
         self._lock = threading.RLock()
         self._clock = clock
         self._now = 0.0
+        self._sync_task: can.broadcastmanager.CyclicSendTaskABC | None = None
         self._next_hb_t: float | None = None
 
         self.network = CountingNetwork(bus, self.counters)
@@ -311,6 +312,19 @@ class CanopenMaster:
         with self._lock:
             self.tick(t)
             self.network.sync.transmit()
+
+    def start_sync(self, period_s: float) -> can.broadcastmanager.CyclicSendTaskABC:
+        """SYNC from the bus's cyclic send task from now on, python-can's
+        ``send_periodic``: on SocketCAN a CAN_BCM task, the kernel's broadcast manager
+        timing it, elsewhere a thread. The heartbeat stays ``tick``'s. Returns the task."""
+        sync = can.Message(arbitration_id=wire.SYNC_ID, data=b"", is_extended_id=False)
+        self._sync_task = self.network.bus.send_periodic(sync, period_s)
+        return self._sync_task
+
+    def stop_sync(self) -> None:
+        if self._sync_task is not None:
+            self._sync_task.stop()
+            self._sync_task = None
 
     def send_rpdos(self, t: float | None = None) -> None:
         """RPDO1 to every started node: next controlword and the target torque."""

@@ -12,8 +12,9 @@ plant's first clock tick; cycle k runs once every drive's message of step k
 (its torque, with the frames it sent in the cycle) and, on the steps the INS
 samples, the INS's are in, and those frames and bytes have arrived: control,
 RPDOs, telemetry, then SYNC k+1. Real time: SYNC on the absolute 1 kHz schedule
-(``RealTimeSchedule``); the RPDOs go out once the TPDOs are in or at the cycle
-deadline with the last data. Either way every input is
+(``RealTimeSchedule``), or from the bus's cyclic task (``[can] sync = "cyclic"``:
+the kernel's CAN_BCM on SocketCAN); the RPDOs go out once the TPDOs are in or at
+the cycle deadline with the last data. Either way every input is
 handled on the thread it arrives on (``Service.run_inline``).
 """
 
@@ -101,7 +102,10 @@ class ControllerService:
         self.scenario = cfg.scenario()
         self.h = 1.0 / self.scenario.controller.rate_hz
         self.n_steps = int(round(self.scenario.duration_s / self.h))
-        # What the master consumes: each drive's EMCY, TPDOs, SDO answers, heartbeat.
+        #: Real time: SYNC from the bus's cyclic task (CAN_BCM on SocketCAN), not the schedule.
+        self.cyclic_sync = cfg.can.sync == "cyclic"
+        # What the master consumes: each drive's EMCY, TPDOs, SDO answers, heartbeat;
+        # and a cyclic SYNC, which opens the cycle (the Zenoh bus's task is this bus).
         self.bus = open_can_bus(
             service,
             [
@@ -114,7 +118,9 @@ class ControllerService:
                     wire.sdo_tx_id,
                     wire.heartbeat_id,
                 )
-            ],
+            ]
+            + ([wire.SYNC_ID] if self.cyclic_sync else []),
+            receive_own=self.cyclic_sync,
         )
         self.injector = FaultInjector(
             load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"
@@ -141,6 +147,7 @@ class ControllerService:
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
+        self.sync_stamps: list[float] = []  # cyclic SYNC: when each came (the bus's stamps)
         self.faults = 0
 
     def warm_up(self) -> None:
@@ -325,9 +332,14 @@ class ControllerService:
         while self.offset is None and not s.stop.is_set():
             s.wake.wait(1.0)
             s.health()
-        schedule = self.schedule = RealTimeSchedule(self.h)
+        self.tpdos = tpdos
         try:
-            self.cycle_realtime(schedule, tpdos, s.config.run.cycle_deadline_ms / 1000.0)
+            if self.cyclic_sync:
+                self.cycle_on_cyclic_sync()
+            else:
+                self.schedule = RealTimeSchedule(self.h)
+                deadline_s = s.config.run.cycle_deadline_ms / 1000.0
+                self.cycle_realtime(self.schedule, tpdos, deadline_s)
         finally:
             s.end_inline()  # no cycle closes while the series is saved
 
@@ -360,6 +372,49 @@ class ControllerService:
                 self.skipped_cycles += now - cycle
                 cycle = now + 1
 
+    def cycle_on_cyclic_sync(self) -> None:
+        """The bus's cyclic task sends SYNC (the kernel's CAN_BCM on SocketCAN): each
+        SYNC that comes opens a cycle on the thread it comes on (``open_cycle_at_sync``);
+        this thread only starts and stops the task."""
+        s = self.service
+        with s.exclusive():
+            self.master.start_sync(self.h)
+        try:
+            while not s.stop.wait(0.05):
+                with s.exclusive():
+                    if s.failure is not None:  # raised by a cycle run on a receiving thread
+                        raise s.failure
+                if time.monotonic() + self.offset >= self.scenario.duration_s:
+                    break
+        finally:
+            self.master.stop_sync()
+
+    def open_cycle_at_sync(self, msg) -> None:
+        """A cyclic SYNC came: a cycle still open missed its deadline, and the next one
+        opens, with the master's heartbeat when due."""
+        self.sync_stamps.append(msg.timestamp)
+        self.close_late_cycle()
+        now = time.monotonic()
+        t = now + self.offset
+        if t >= self.scenario.duration_s:
+            return
+        k = int(round(t / self.h))
+        self.faulty.advance(k, t)
+        self.supervise()
+        self.master.tick(t)
+        self.awaited = set(self.tpdos)
+        self.open_cycle = (k, t, now)
+
+    def cyclic_jitter_us(self) -> dict[str, float | None]:
+        """p50 and p99 of the cyclic SYNCs' period error as they came, us."""
+        if len(self.sync_stamps) < 2:
+            return {"sync_jitter_p50_us": None, "sync_jitter_p99_us": None}
+        e = np.abs(np.diff(self.sync_stamps) - self.h) * 1e6
+        return {
+            "sync_jitter_p50_us": float(np.percentile(e, 50)),
+            "sync_jitter_p99_us": float(np.percentile(e, 99)),
+        }
+
     def close_late_cycle(self) -> None:
         """At the deadline: a cycle still open missed it, and runs with what came."""
         if self.open_cycle is not None:
@@ -381,6 +436,10 @@ class ControllerService:
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.service
         if kind == "can":
+            if self.cyclic_sync and payload.arbitration_id == wire.SYNC_ID:
+                if self.offset is not None:
+                    self.open_cycle_at_sync(payload)
+                return
             self.on_frame(payload, s.t)
             if self.awaited:
                 self.awaited.discard(payload.arbitration_id)
@@ -411,6 +470,7 @@ class ControllerService:
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
             "skipped_cycles": self.skipped_cycles,
+            **(self.cyclic_jitter_us() if self.cyclic_sync else {}),
             **(self.schedule.jitter_us() if self.schedule else {}),
             "mavlink": self.decoder.counters(),
             "can": self.master.counters.as_dict(),

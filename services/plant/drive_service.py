@@ -39,15 +39,16 @@ from services.plant.drive_node import DriveNode
 from services.sensors.encoder import EncoderModel
 
 
-def open_can_bus(service: Service, ids: list[int]) -> can.BusABC:
+def open_can_bus(service: Service, ids: list[int], receive_own: bool = False) -> can.BusABC:
     """The CAN bus of the run config, receiving only the frames with these ids into
-    the service's event queue: any python-can interface; the Zenoh one shares the
-    service's session and filters in its callback, others get a reader thread."""
+    the service's event queue (and, with ``receive_own``, the ones it sends itself
+    that pass them): any python-can interface; the Zenoh one shares the service's
+    session and filters in its callback, others get a reader thread."""
     c = service.config.can
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
-    kwargs = {}
+    kwargs = {"receive_own_messages": True} if receive_own else {}
     if c.interface == "zenoh":
-        kwargs = {
+        kwargs |= {
             "session": service.session,
             "on_receive": lambda msg: service.post(("can", "", msg)),
         }
