@@ -43,6 +43,7 @@ from services.sensors import encoder as encoder_model
 from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel, InsSample
+from services.vessel import kernels as vessel_kernels
 from services.vessel.model import VesselModel
 from services.vessel.motion import (
     MOTION_A,
@@ -92,7 +93,7 @@ class VesselFeed:
     def _fill(self, k: int) -> None:
         self._start = k
         times = (k + 0.5 * np.arange(2 * self._per_chunk + 1)) * self.h
-        self.motions = self.model.motion_rows_uniform(times)
+        self.motions = vessel_kernels.motion_rows_uniform(self.model, times)
         self.base_rows = np.empty((len(times), chain.BASE_COLUMNS))
         chain.base_inputs(self.motions, chain.GRAVITY, self.base_rows)
         self._bases = None  # made when asked for: the compiled loop reads the rows

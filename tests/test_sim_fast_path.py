@@ -9,14 +9,15 @@ from isp_hil.scenario import load_scenario
 from isp_hil.sim import _through_mavlink, run
 from services.sensors import ins as ins_model
 from services.sensors.ins import InsModel
+from services.vessel.kernels import motion_rows_uniform
 from services.vessel.model import VesselModel
 
 
 @pytest.mark.parametrize("preset", ["hardware", "paper"])
 def test_ins_fast_path_gives_exactly_what_the_mavlink_wire_gives(preset):
     scenario = load_scenario(preset=preset)
-    rows = VesselModel(scenario.vessel, np.random.default_rng(1)).motion_rows_uniform(
-        (0.5 * np.arange(4001)) * 1e-3
+    rows = motion_rows_uniform(
+        VesselModel(scenario.vessel, np.random.default_rng(1)), (0.5 * np.arange(4001)) * 1e-3
     )
     ins = InsModel(scenario.ins, np.random.default_rng(2))
     ins.extra_gyro_bias = np.array([1e-4, -2e-5, 3e-6])

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from isp_hil import quaternion as quat
+from services.vessel.kernels import motion_rows_uniform
 from services.vessel.model import VesselConfig, VesselModel, jonswap
 
 
@@ -83,7 +84,7 @@ def test_uniform_motion_rows_stay_within_1e_12_of_the_exact_sums_over_a_chunk():
     model = VesselModel(VesselConfig(), np.random.default_rng(4))
     times = (123000 + 0.5 * np.arange(2001)) * 1e-3
     np.testing.assert_allclose(
-        model.motion_rows_uniform(times), model.motion_rows(times), rtol=0, atol=1e-12
+        motion_rows_uniform(model, times), model.motion_rows(times), rtol=0, atol=1e-12
     )
     with pytest.raises(ValueError, match="evenly"):
-        model.motion_rows_uniform(np.array([0.0, 0.1, 0.3]))
+        motion_rows_uniform(model, np.array([0.0, 0.1, 0.3]))

@@ -9,14 +9,21 @@ and acceleration are exact derivatives of one another.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-from numba import njit
 
-from isp_hil.quaternion import cross
 from services.vessel.config import HullConfig, VesselConfig
-from services.vessel.motion import MOTION_COLUMNS, BaseMotion, motions_from_rows
+from services.vessel.motion import (
+    MOTION_A,
+    MOTION_COLUMNS,
+    MOTION_DW,
+    MOTION_P,
+    MOTION_R,
+    MOTION_T,
+    MOTION_V,
+    MOTION_W,
+    BaseMotion,
+    motions_from_rows,
+)
 
 G = 9.81
 
@@ -80,20 +87,20 @@ class VesselModel:
         roll = h.roll_excitation * k * roll_h
         # Complex amplitude per DOF: x(t) = Re(c exp(i (w t + phase))).
         # Heave in phase with the wave, pitch a quarter period behind it (head seas).
-        self._c = np.stack([roll, -1j * pitch, heave + 0j]) * self.amplitude
+        self.complex_amplitude = np.stack([roll, -1j * pitch, heave + 0j]) * self.amplitude
         self.mount = np.asarray(config.mount_m, dtype=float)
 
     def significant_amplitudes(self) -> np.ndarray:
         """2 sqrt(m0) of roll (rad), pitch (rad) and heave (m) of this realisation."""
-        return 2 * np.sqrt(0.5 * np.sum(np.abs(self._c) ** 2, axis=1))
+        return 2 * np.sqrt(0.5 * np.sum(np.abs(self.complex_amplitude) ** 2, axis=1))
 
     def dof(self, t: np.ndarray | float) -> np.ndarray:
         """[value, rate, acceleration] x [roll, pitch, heave] at times t: shape (3, 3, n)."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         e = np.exp(1j * (np.outer(t, self.w) + self.phase))  # (n, harmonics)
-        x = (e @ self._c.T).T  # (3, n)
-        dx = (e @ (1j * self.w * self._c).T).T
-        ddx = (e @ (-(self.w**2) * self._c).T).T
+        x = (e @ self.complex_amplitude.T).T  # (3, n)
+        dx = (e @ (1j * self.w * self.complex_amplitude).T).T
+        ddx = (e @ (-(self.w**2) * self.complex_amplitude).T).T
         return np.stack([x.real, dx.real, ddx.real])
 
     def evaluate(self, t: float) -> BaseMotion:
@@ -106,101 +113,37 @@ class VesselModel:
     def motion_rows(self, times: np.ndarray) -> np.ndarray:
         """The motions at many times as rows (services.vessel.motion layout)."""
         times = np.asarray(times, dtype=float)
-        out = np.empty((len(times), MOTION_COLUMNS))
-        _motion_rows(times, np.ascontiguousarray(self.dof(times)), self.mount, out)
-        return out
-
-    def motion_rows_uniform(self, times: np.ndarray) -> np.ndarray:
-        """``motion_rows`` at evenly spaced times, with each harmonic's phasor
-        advanced by one complex multiplication a sample instead of an exp: within
-        1e-12 of ``motion_rows`` over a chunk of a few thousand samples."""
-        times = np.asarray(times, dtype=float)
-        n = len(times)
-        dt = (times[-1] - times[0]) / (n - 1) if n > 1 else 0.0
-        if n > 2 and not np.allclose(np.diff(times), dt, rtol=1e-9, atol=0.0):
-            raise ValueError("motion_rows_uniform needs evenly spaced times")
-        d = np.zeros((3, 3, n))
-        _dof_uniform(times[0], dt, self.w, self.phase, self._c, d)
-        out = np.empty((n, MOTION_COLUMNS))
-        _motion_rows(times, d, self.mount, out)
-        return out
+        return motion_rows_from_dof(times, self.dof(times), self.mount)
 
 
 def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
     """Base motion at the ISP mount from [value, rate, accel] x [roll, pitch, heave]."""
+    return motions_from_rows(motion_rows_from_dof(np.array([t]), d[:, :, np.newaxis], mount))[0]
+
+
+def motion_rows_from_dof(times: np.ndarray, d: np.ndarray, mount: np.ndarray) -> np.ndarray:
+    """Motion rows (t, R, p, v, a, w, dw) at the ISP mount from each time's [value,
+    rate, accel] x [roll, pitch, heave], ``d`` of shape (3, 3, n)."""
     (phi, th, z), (dphi, dth, dz), (ddphi, ddth, ddz) = d
-    cp, sp, ct, st = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
+    cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
+    n = len(times)
+    out = np.empty((n, MOTION_COLUMNS))
+    out[:, MOTION_T] = times
     # R = Ry(pitch) Rx(roll), yaw zero in head seas.
-    R = np.array([[ct, st * sp, st * cp], [0.0, cp, -sp], [-st, ct * sp, ct * cp]])
-    w = np.array([dphi, cp * dth, -sp * dth])
-    dw = np.array([ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth])
-    wr = cross(w, mount)
-    p = np.array([0.0, 0.0, z]) + R @ mount
-    v = np.array([0.0, 0.0, dz]) + R @ wr
-    a = np.array([0.0, 0.0, ddz]) + R @ (cross(dw, mount) + cross(w, wr))
-    return BaseMotion(t, R, p, v, a, w, dw)
-
-
-# fastmath: lets the sums over the harmonics be vectorised (reassociated); every
-# value is finite, and the test holds the result to 1e-12 of the exact sums.
-@njit(cache=True, fastmath=True)
-def _dof_uniform(t0, dt, w, phase, c, d) -> None:
-    """``VesselModel.dof`` at t0 + j dt into d, (3, 3, n): x = Re(c e^(i (w t + phase))),
-    dx/dt = -w Im(...), d2x/dt2 = -w^2 x, summed over the harmonics."""
-    harmonics, n = len(w), d.shape[2]
-    zr, zi = np.empty(harmonics), np.empty(harmonics)  # each harmonic's phasor at t
-    sr, si = np.empty(harmonics), np.empty(harmonics)  # its turn in dt
-    cr, ci = np.ascontiguousarray(c.real), np.ascontiguousarray(c.imag)
-    for h in range(harmonics):
-        zr[h], zi[h] = math.cos(w[h] * t0 + phase[h]), math.sin(w[h] * t0 + phase[h])
-        sr[h], si[h] = math.cos(w[h] * dt), math.sin(w[h] * dt)
-    for j in range(n):
-        for k in range(3):
-            x = dx = ddx = 0.0
-            for h in range(harmonics):
-                re = zr[h] * cr[k, h] - zi[h] * ci[k, h]
-                im = zr[h] * ci[k, h] + zi[h] * cr[k, h]
-                x += re
-                dx -= w[h] * im
-                ddx -= w[h] * w[h] * re
-            d[0, k, j], d[1, k, j], d[2, k, j] = x, dx, ddx
-        for h in range(harmonics):  # independent across harmonics: no serial chain
-            zr[h], zi[h] = zr[h] * sr[h] - zi[h] * si[h], zr[h] * si[h] + zi[h] * sr[h]
-
-
-@njit(cache=True)
-def _motion_rows(times, d, mount, out) -> None:
-    """``motion_from_dof`` for every time, into motion rows (t, R, p, v, a, w, dw)."""
-    mx, my, mz = mount[0], mount[1], mount[2]
-    for n in range(len(times)):
-        phi, th, z = d[0, 0, n], d[0, 1, n], d[0, 2, n]
-        dphi, dth, dz = d[1, 0, n], d[1, 1, n], d[1, 2, n]
-        ddphi, ddth, ddz = d[2, 0, n], d[2, 1, n], d[2, 2, n]
-        cp, sp, ct, st = math.cos(phi), math.sin(phi), math.cos(th), math.sin(th)
-        R = (ct, st * sp, st * cp, 0.0, cp, -sp, -st, ct * sp, ct * cp)  # Ry(pitch) Rx(roll)
-        w = (dphi, cp * dth, -sp * dth)
-        dw = (ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth)
-        wr = (w[1] * mz - w[2] * my, w[2] * mx - w[0] * mz, w[0] * my - w[1] * mx)
-        dwr = (dw[1] * mz - dw[2] * my, dw[2] * mx - dw[0] * mz, dw[0] * my - dw[1] * mx)
-        wwr = (
-            w[1] * wr[2] - w[2] * wr[1],
-            w[2] * wr[0] - w[0] * wr[2],
-            w[0] * wr[1] - w[1] * wr[0],
-        )
-        row = out[n]
-        row[0] = times[n]
-        for r in range(3):
-            Rm = R[3 * r] * mx + R[3 * r + 1] * my + R[3 * r + 2] * mz
-            Rwr = R[3 * r] * wr[0] + R[3 * r + 1] * wr[1] + R[3 * r + 2] * wr[2]
-            acc = (
-                R[3 * r] * (dwr[0] + wwr[0])
-                + R[3 * r + 1] * (dwr[1] + wwr[1])
-                + R[3 * r + 2] * (dwr[2] + wwr[2])
-            )
-            row[10 + r] = Rm + (z if r == 2 else 0.0)
-            row[13 + r] = Rwr + (dz if r == 2 else 0.0)
-            row[16 + r] = acc + (ddz if r == 2 else 0.0)
-            row[19 + r] = w[r]
-            row[22 + r] = dw[r]
-        for i in range(9):
-            row[1 + i] = R[i]
+    R = np.stack([ct, st * sp, st * cp, np.zeros(n), cp, -sp, -st, ct * sp, ct * cp], axis=1)
+    out[:, MOTION_R : MOTION_R + 9] = R
+    R = R.reshape(n, 3, 3)
+    w = np.stack([dphi, cp * dth, -sp * dth], axis=1)
+    dw = np.stack([ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth], axis=1)
+    wr = np.cross(w, mount)
+    out[:, MOTION_P : MOTION_P + 3] = R @ mount
+    out[:, MOTION_V : MOTION_V + 3] = np.einsum("nij,nj->ni", R, wr)
+    out[:, MOTION_A : MOTION_A + 3] = np.einsum(
+        "nij,nj->ni", R, np.cross(dw, mount) + np.cross(w, wr)
+    )
+    out[:, MOTION_P + 2] += z
+    out[:, MOTION_V + 2] += dz
+    out[:, MOTION_A + 2] += ddz
+    out[:, MOTION_W : MOTION_W + 3] = w
+    out[:, MOTION_DW : MOTION_DW + 3] = dw
+    return out
