@@ -123,27 +123,33 @@ def motion_from_dof(t: float, d: np.ndarray, mount: np.ndarray) -> BaseMotion:
 
 def motion_rows_from_dof(times: np.ndarray, d: np.ndarray, mount: np.ndarray) -> np.ndarray:
     """Motion rows (t, R, p, v, a, w, dw) at the ISP mount from each time's [value,
-    rate, accel] x [roll, pitch, heave], ``d`` of shape (3, 3, n)."""
+    rate, accel] x [roll, pitch, heave], ``d`` of shape (3, 3, n): one array
+    operation per term, over every time at once."""
     (phi, th, z), (dphi, dth, dz), (ddphi, ddth, ddz) = d
+    mx, my, mz = (float(c) for c in mount)
     cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
-    n = len(times)
-    out = np.empty((n, MOTION_COLUMNS))
+    out = np.empty((len(times), MOTION_COLUMNS))
     out[:, MOTION_T] = times
-    # R = Ry(pitch) Rx(roll), yaw zero in head seas.
-    R = np.stack([ct, st * sp, st * cp, np.zeros(n), cp, -sp, -st, ct * sp, ct * cp], axis=1)
-    out[:, MOTION_R : MOTION_R + 9] = R
-    R = R.reshape(n, 3, 3)
-    w = np.stack([dphi, cp * dth, -sp * dth], axis=1)
-    dw = np.stack([ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth], axis=1)
-    wr = np.cross(w, mount)
-    out[:, MOTION_P : MOTION_P + 3] = R @ mount
-    out[:, MOTION_V : MOTION_V + 3] = np.einsum("nij,nj->ni", R, wr)
-    out[:, MOTION_A : MOTION_A + 3] = np.einsum(
-        "nij,nj->ni", R, np.cross(dw, mount) + np.cross(w, wr)
+    # R = Ry(pitch) Rx(roll), yaw zero in head seas; row-major.
+    R = (ct, st * sp, st * cp, 0.0, cp, -sp, -st, ct * sp, ct * cp)
+    w = (dphi, cp * dth, -sp * dth)
+    dw = (ddphi, -sp * dphi * dth + cp * ddth, -cp * dphi * dth - sp * ddth)
+    wr = (w[1] * mz - w[2] * my, w[2] * mx - w[0] * mz, w[0] * my - w[1] * mx)  # w x mount
+    acc = (  # dw x mount + w x (w x mount)
+        dw[1] * mz - dw[2] * my + w[1] * wr[2] - w[2] * wr[1],
+        dw[2] * mx - dw[0] * mz + w[2] * wr[0] - w[0] * wr[2],
+        dw[0] * my - dw[1] * mx + w[0] * wr[1] - w[1] * wr[0],
     )
+    for i, value in enumerate(R):
+        out[:, MOTION_R + i] = value
+    for r in range(3):
+        R0, R1, R2 = R[3 * r : 3 * r + 3]
+        out[:, MOTION_P + r] = R0 * mx + R1 * my + R2 * mz
+        out[:, MOTION_V + r] = R0 * wr[0] + R1 * wr[1] + R2 * wr[2]
+        out[:, MOTION_A + r] = R0 * acc[0] + R1 * acc[1] + R2 * acc[2]
+        out[:, MOTION_W + r] = w[r]
+        out[:, MOTION_DW + r] = dw[r]
     out[:, MOTION_P + 2] += z
     out[:, MOTION_V + 2] += dz
     out[:, MOTION_A + 2] += ddz
-    out[:, MOTION_W : MOTION_W + 3] = w
-    out[:, MOTION_DW : MOTION_DW + 3] = dw
     return out
