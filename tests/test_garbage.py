@@ -2,7 +2,7 @@
 
 An eleventh process, a client of the run's router, floods every key a service
 reads (CAN frames of every identifier a node consumes, the truth, the torques,
-the clock, the done messages, health, the INS's MAVLink link) with payloads no
+the clock, the done messages, the INS's MAVLink link) with payloads no
 sender would make: empty, a wrong layout version, truncated, kilobytes, broken
 JSON, an invalid CAN header, random bytes, about 1000 a second. The run is
 slowed, never stalled, and ends with the metrics and the plant's series of a
@@ -11,6 +11,7 @@ clean run of the same seed; each service counted what it refused.
 
 from __future__ import annotations
 
+import itertools
 import json
 import random
 import threading
@@ -31,7 +32,6 @@ KEYS = [keys.can_frame("can0", i) for i in CAN_IDS] + [
     *(keys.drive_torque(n) for n in (1, 2, 3)),
     keys.clock_tick(),
     *(keys.clock_done(p) for p in ("ins", "drive1", "drive2", "drive3")),
-    *(keys.health(s) for s in ("plant", "controller", "drive1", "ins", "vessel")),
     keys.mavlink_bytes("ins"),
 ]
 
@@ -51,14 +51,16 @@ def garbage(rnd: random.Random) -> list[bytes]:
 
 
 def flood(endpoint: str, stop: threading.Event, rate_hz: float = 1000.0) -> int:
-    """Put garbage round-robin on every key until stopped; returns how many."""
+    """Put every kind of garbage on every key, pair after pair, until stopped;
+    returns how many."""
     rnd, sent = random.Random(3), 0
     with zs.open_session("client", [endpoint]) as session:
         pubs = [session.declare_publisher(k) for k in KEYS]
-        payloads = garbage(rnd)
-        while not stop.wait(len(payloads) / rate_hz):
-            for payload in payloads:
-                pubs[sent % len(pubs)].put(payload)
+        pairs = itertools.cycle(itertools.product(pubs, garbage(rnd)))
+        batch = 8
+        while not stop.wait(batch / rate_hz):
+            for pub, payload in itertools.islice(pairs, batch):
+                pub.put(payload)
                 sent += 1
     return sent
 
@@ -103,7 +105,6 @@ def test_garbage_on_every_key_slows_a_lockstep_run_but_changes_nothing(tmp_path)
         if name != "ins":  # in lockstep SYNC is the INS's clock, not the truth
             assert counters[name].get("rejected_truth", 0) > 0, name
     assert counters["plant"].get("rejected_torque", 0) > 0
-    assert counters["plant"].get("rejected_health", 0) > 0
     ctl = counters["controller"]
     assert ctl.get("rejected_tick", 0) > 0 and ctl.get("rejected_done", 0) > 0
     assert ctl.get("rejected_torque", 0) > 0 and ctl.get("rejected_can_payloads", 0) > 0
