@@ -62,9 +62,9 @@ class CanSettings:
     interface: str = "zenoh"  # any python-can interface: zenoh, socketcan, virtual, ...
     channel: str = "can0"
     #: Real time: who times SYNC. controller: the controller's absolute schedule.
-    #: cyclic: the bus's cyclic send task (canopen's SyncProducer, python-can's
-    #: send_periodic), which on SocketCAN is the kernel's broadcast manager (CAN_BCM),
-    #: as Linux masters do; the controller opens each cycle as the SYNC comes.
+    #: cyclic: the bus's cyclic send task (python-can's send_periodic), which on
+    #: SocketCAN is the kernel's broadcast manager (CAN_BCM), as Linux masters use;
+    #: the controller opens each cycle as the SYNC comes.
     sync: str = "controller"
 
 
