@@ -34,7 +34,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from isp_hil.faults import CAN_KINDS, load_fault_plan
+from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import CLOCKS, SERVICES, SYNC_PRODUCERS
 from isp_hil.scenario import PRESETS
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
@@ -334,7 +334,7 @@ def main(argv=None) -> int:
         )
     if args.sync == "cyclic" and args.clock != "realtime":
         p.error("--sync cyclic needs --clock realtime: in lockstep SYNC is the step")
-    if args.sync == "cyclic" and any("SYNC" in f.objects for _, f in plan.of(*CAN_KINDS)):
+    if args.sync == "cyclic" and sync_faults:
         p.error(
             "CAN faults on SYNC need --sync controller: a cyclic SYNC is the bus's own "
             "(the kernel's, on SocketCAN) and never passes the fault injector"

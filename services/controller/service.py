@@ -325,25 +325,25 @@ class ControllerService:
         self.offset = None  # plant time - wall time, from the plant's clock ticks
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
-        tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
+        #: The TPDOs each cycle waits for.
+        self.tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
         s.handle_inline(self.on_realtime_event)
         s.ready()
         # Wait for the plant's clock before starting to cycle.
         while self.offset is None and not s.stop.is_set():
             s.wake.wait(1.0)
             s.health()
-        self.tpdos = tpdos
         try:
             if self.cyclic_sync:
                 self.cycle_on_cyclic_sync()
             else:
                 self.schedule = RealTimeSchedule(self.h)
                 deadline_s = s.config.run.cycle_deadline_ms / 1000.0
-                self.cycle_realtime(self.schedule, tpdos, deadline_s)
+                self.cycle_realtime(self.schedule, deadline_s)
         finally:
             s.end_inline()  # no cycle closes while the series is saved
 
-    def cycle_realtime(self, schedule: RealTimeSchedule, tpdos: set[int], deadline_s: float):
+    def cycle_realtime(self, schedule: RealTimeSchedule, deadline_s: float):
         s = self.service
         cycle = 0
         while not s.stop.is_set():
@@ -359,7 +359,7 @@ class ControllerService:
                 k = int(round(t / self.h))
                 self.faulty.advance(k, t)
                 self.supervise()
-                self.awaited = set(tpdos)
+                self.awaited = set(self.tpdos)
                 self.open_cycle = (k, t, cycle_start)
                 self.master.sync(t)
             if deadline_s:

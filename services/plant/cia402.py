@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
+from services.checks import require_finite_non_negative
 
 _EPS = 1e-9
 
@@ -80,16 +81,16 @@ class DriveParameters:
             raise ValueError(
                 f"abort_connection_option must be 0..3, got {self.abort_connection_option}"
             )
-        for name in (
-            "rpdo_timeout_s",
-            "heartbeat_consumer_s",
-            "brake_damping_nm_s_per_rad",
-            "standstill_rad_s",
-            "brake_timeout_s",
-        ):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"{name} must be a finite value >= 0, got {value}")
+        require_finite_non_negative(
+            self,
+            (
+                "rpdo_timeout_s",
+                "heartbeat_consumer_s",
+                "brake_damping_nm_s_per_rad",
+                "standstill_rad_s",
+                "brake_timeout_s",
+            ),
+        )
 
 
 @dataclass(slots=True)  # not frozen: made twice a cycle, and a frozen one costs 2.5x

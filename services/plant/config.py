@@ -3,8 +3,9 @@ every process, the plant's dynamics only in the plant's)."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+
+from services.checks import require_finite_non_negative
 
 
 @dataclass
@@ -17,10 +18,9 @@ class FrictionConfig:
     breakaway_velocity: float = 0.1  # rad/s
 
     def validate(self) -> None:
-        for name in ("breakaway_nm", "coulomb_nm", "viscous_nms", "breakaway_velocity"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"friction.{name} must be a finite value >= 0, got {value}")
+        require_finite_non_negative(
+            self, ("breakaway_nm", "coulomb_nm", "viscous_nms", "breakaway_velocity"), "friction."
+        )
         if self.breakaway_velocity == 0:
             raise ValueError("friction.breakaway_velocity must be > 0")
         if self.breakaway_nm < self.coulomb_nm:

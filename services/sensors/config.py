@@ -7,6 +7,7 @@ import math
 from dataclasses import dataclass, field
 
 from bus_schemas.canopen import COUNTS_PER_REV
+from services.checks import require_finite_non_negative
 
 
 @dataclass
@@ -21,10 +22,9 @@ class EncoderConfig:
             raise ValueError(
                 f"encoder.counts_per_rev must be an integer >= 16, got {self.counts_per_rev}"
             )
-        for name in ("noise_counts", "bias_counts", "velocity_noise_cps"):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"encoder.{name} must be a finite value >= 0, got {value}")
+        require_finite_non_negative(
+            self, ("noise_counts", "bias_counts", "velocity_noise_cps"), "encoder."
+        )
 
 
 @dataclass
@@ -44,15 +44,16 @@ class InsConfig:
     def validate(self) -> None:
         if not math.isfinite(self.rate_hz) or self.rate_hz <= 0:
             raise ValueError(f"ins.rate_hz must be > 0, got {self.rate_hz}")
-        for name in (
-            "attitude_noise_deg",
-            "gyro_noise_dps",
-            "gyro_bias_dph",
-            "accel_noise",
-            "position_noise",
-            "velocity_noise",
-            "gyro_resolution",
-        ):
-            value = getattr(self, name)
-            if not math.isfinite(value) or value < 0:
-                raise ValueError(f"ins.{name} must be a finite value >= 0, got {value}")
+        require_finite_non_negative(
+            self,
+            (
+                "attitude_noise_deg",
+                "gyro_noise_dps",
+                "gyro_bias_dph",
+                "accel_noise",
+                "position_noise",
+                "velocity_noise",
+                "gyro_resolution",
+            ),
+            "ins.",
+        )
