@@ -75,6 +75,19 @@ def encode(msg: can.Message, *, sender: int = 0, timestamp: float | None = None)
     (identifier out of range, data length not matching ``dlc``, FD length not
     allowed, remote FD frame).
     """
+    ts = msg.timestamp if timestamp is None else timestamp
+    if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd):
+        # A classic data frame with an 11-bit id, nearly every frame: the same checks, fewer steps.
+        data = bytes(msg.data) if msg.data is not None else b""
+        dlc = msg.dlc if msg.dlc is not None else len(data)
+        arbitration_id = msg.arbitration_id
+        if (
+            dlc == len(data) <= CLASSIC_MAX_DLC
+            and 0 <= arbitration_id <= MAX_STANDARD_ID
+            and ts - ts == 0.0  # finite
+            and 0 <= sender <= MAX_SENDER
+        ):
+            return HEADER.pack(VERSION, 0, dlc, arbitration_id, ts, sender) + data
     flags = 0
     if msg.is_extended_id:
         flags |= FLAG_EXTENDED
@@ -95,7 +108,6 @@ def encode(msg: can.Message, *, sender: int = 0, timestamp: float | None = None)
             raise CanFrameError("a remote frame carries no data")
     elif dlc != len(data):
         raise CanFrameError(f"dlc {dlc} does not match {len(data)} data bytes")
-    ts = msg.timestamp if timestamp is None else timestamp
     _check(flags, dlc, msg.arbitration_id, ts, sender)
     return HEADER.pack(VERSION, flags, dlc, msg.arbitration_id, ts, sender) + data
 
@@ -110,6 +122,16 @@ def decode_with_sender(
 ) -> tuple[can.Message, int]:
     """``(message, sender)`` of wire bytes; raises :class:`CanFrameError` on anything else."""
     flags, dlc, arbitration_id, timestamp, sender, data = unpack(payload)
+    if not flags:  # a classic data frame with an 11-bit id: python-can's defaults for the rest
+        return _message_class()(
+            timestamp=timestamp,
+            arbitration_id=arbitration_id,
+            is_extended_id=False,
+            channel=channel,
+            dlc=dlc,
+            data=data,
+            is_rx=True,
+        ), sender
     msg = _message_class()(
         timestamp=timestamp,
         arbitration_id=arbitration_id,
@@ -145,6 +167,14 @@ def unpack(payload: bytes | bytearray | memoryview) -> tuple[int, int, int, floa
     if raw[0] != VERSION:
         raise CanFrameError(f"unsupported CAN frame layout version {raw[0]} (expected {VERSION})")
     _, flags, dlc, arbitration_id, timestamp, sender = HEADER.unpack_from(raw)
+    if (
+        not flags
+        and len(raw) == HEADER_SIZE + dlc
+        and dlc <= CLASSIC_MAX_DLC
+        and arbitration_id <= MAX_STANDARD_ID
+        and timestamp - timestamp == 0.0  # finite
+    ):  # a classic data frame with an 11-bit id, nearly every frame: the checks in short
+        return flags, dlc, arbitration_id, timestamp, sender, raw[HEADER_SIZE:]
     _check(flags, dlc, arbitration_id, timestamp, sender)
     expected = HEADER_SIZE + (0 if flags & FLAG_REMOTE else dlc)
     if len(raw) != expected:

@@ -296,6 +296,11 @@ def test_layout_refuses_impossible_messages():
         can_frame.encode(can.Message(arbitration_id=1, is_extended_id=False, dlc=3, data=b"\x01"))
     with pytest.raises(can_frame.CanFrameError):
         can_frame.encode(msg(1, bytes(9)))
+    for stamp in (float("nan"), float("inf")):
+        with pytest.raises(can_frame.CanFrameError, match="finite"):
+            can_frame.encode(msg(1), timestamp=stamp)
+    with pytest.raises(can_frame.CanFrameError, match="u64"):
+        can_frame.encode(msg(1), sender=-1)
 
 
 # --- session helper -------------------------------------------------------------------

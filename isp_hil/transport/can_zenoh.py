@@ -254,8 +254,10 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
-        with self._send_lock:
-            publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
+        publisher = self._publishers.get((msg.arbitration_id, msg.is_extended_id))
+        if publisher is None:
+            with self._send_lock:
+                publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:

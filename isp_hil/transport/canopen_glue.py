@@ -23,6 +23,14 @@ class CountingNetwork(canopen.Network):
         super().send_message(can_id, data, remote)
         self._counters.sent += 1
 
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """A frame of the cycle (SYNC, a PDO, a heartbeat; an 11-bit id): one
+        ``can.Message`` straight to the bus. Without canopen's send lock, which the
+        caller's own lock makes redundant (python-can buses take sends from several
+        threads), and its check for a Notifier's error, left to the next SDO or NMT."""
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self._counters.sent += 1
+
 
 class HandleListener(can.Listener):
     """Hands every received frame to ``endpoint.handle`` (for a python-can Notifier)."""

@@ -123,6 +123,16 @@ def _codec(remote: canopen.RemoteNode, pdo_map) -> tuple[struct.Struct, tuple[in
     return codec_of(remote.object_dictionary, objects), tuple(i for i, _, _ in objects)
 
 
+def _rpdo1_packer(codec: struct.Struct, indices: tuple[int, ...]) -> Callable[[int, int], bytes]:
+    """``pack(controlword, target_torque)``: RPDO1's data in the EDS's mapping order."""
+    fields = (wire.OD_CONTROLWORD, wire.OD_TARGET_TORQUE)
+    if sorted(indices) != sorted(fields):
+        raise ValueError(f"RPDO1 maps {[hex(i) for i in indices]}, not controlword and torque")
+    if indices == fields:
+        return codec.pack
+    return lambda cw, torque: codec.pack(torque, cw)
+
+
 def next_controlword(state: S | None, target: str, fault_reset: bool, previous: int) -> int:
     """The controlword that moves a drive one step from ``state`` towards ``target``.
 
@@ -140,13 +150,17 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
         return wire.CMD_QUICK_STOP
     if target == DISABLED:
         return wire.CMD_SHUTDOWN
-    return {
-        S.SWITCH_ON_DISABLED: wire.CMD_SHUTDOWN,
-        S.READY_TO_SWITCH_ON: wire.CMD_SWITCH_ON,
-        S.SWITCHED_ON: wire.CMD_ENABLE_OPERATION,
-        S.OPERATION_ENABLED: wire.CMD_ENABLE_OPERATION,
-        S.QUICK_STOP_ACTIVE: wire.CMD_ENABLE_OPERATION,  # 16 if the drive allows it
-    }[state]
+    return _TOWARDS_ENABLED[state]
+
+
+#: The controlword that moves a drive one step towards Operation enabled.
+_TOWARDS_ENABLED = {
+    S.SWITCH_ON_DISABLED: wire.CMD_SHUTDOWN,
+    S.READY_TO_SWITCH_ON: wire.CMD_SWITCH_ON,
+    S.SWITCHED_ON: wire.CMD_ENABLE_OPERATION,
+    S.OPERATION_ENABLED: wire.CMD_ENABLE_OPERATION,
+    S.QUICK_STOP_ACTIVE: wire.CMD_ENABLE_OPERATION,  # 16 if the drive allows it
+}
 
 
 class CanopenMaster:
@@ -183,7 +197,7 @@ class CanopenMaster:
         #: The fast path, codecs from the EDS's PDO mapping: TPDO COB-ID -> (node state,
         #: TPDO number, codec, mapped indices); node id -> RPDO1 (COB-ID, codec, indices).
         self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple[int, ...]]] = {}
-        self._rpdo_codecs: dict[int, tuple[int, struct.Struct, tuple[int, ...]]] = {}
+        self._rpdo_codecs: dict[int, tuple[int, Callable[[int, int], bytes]]] = {}
         for n in self.node_ids:
             remote = canopen.RemoteNode(n, str(eds))
             self.network.add_node(remote)
@@ -197,7 +211,7 @@ class CanopenMaster:
                     self._tpdo_codecs[pdo_map.cob_id] = (st, number, codec, indices)
                     self._rx[pdo_map.cob_id] = ((codec.size,), self._on_tpdo)
             rpdo1 = remote.rpdo[1]
-            self._rpdo_codecs[n] = (rpdo1.cob_id, *_codec(remote, rpdo1))
+            self._rpdo_codecs[n] = (rpdo1.cob_id, _rpdo1_packer(*_codec(remote, rpdo1)))
             self._rx[wire.emcy_id(n)] = ((wire.EMCY_DLC,), self._on_emcy)
             self._rx[wire.sdo_tx_id(n)] = ((wire.SDO_DLC,), self._notify)
             self._rx[wire.heartbeat_id(n)] = ((wire.HEARTBEAT_DLC,), self._on_heartbeat)
@@ -301,7 +315,7 @@ class CanopenMaster:
             if self.heartbeat_period_s <= 0:
                 return
             if self._next_hb_t is None or t + _EPS >= self._next_hb_t:
-                self.network.send_message(
+                self.network.send_frame(
                     wire.heartbeat_id(self.node_id), bytes((wire.NMT_OPERATIONAL,))
                 )
                 nxt = (self._next_hb_t or t) + self.heartbeat_period_s
@@ -311,7 +325,7 @@ class CanopenMaster:
         """Send SYNC (drives sample and send TPDOs, apply the last RPDO); heartbeat when due."""
         with self._lock:
             self.tick(t)
-            self.network.sync.transmit()
+            self.network.send_frame(wire.SYNC_ID, b"")
 
     def start_sync(self, period_s: float) -> can.broadcastmanager.CyclicSendTaskABC:
         """SYNC from the bus's cyclic send task from now on, python-can's
@@ -338,9 +352,8 @@ class CanopenMaster:
                 torque = 0
                 if st.target == ENABLED and st.state == S.OPERATION_ENABLED:
                     torque = wire.torque_nm_to_permille(st.torque_command_nm, self.rated_torque_nm)
-                cob_id, codec, indices = self._rpdo_codecs[n]
-                values = {wire.OD_CONTROLWORD: cw, wire.OD_TARGET_TORQUE: torque}
-                self.network.send_message(cob_id, codec.pack(*[values[i] for i in indices]))
+                cob_id, pack = self._rpdo_codecs[n]
+                self.network.send_frame(cob_id, pack(cw, torque))
                 st.controlword = cw
                 st.target_torque = torque
 
@@ -391,8 +404,9 @@ class CanopenMaster:
             if isinstance(torques, Mapping)
             else zip(self.node_ids, torques, strict=True)
         )
-        for n, tau in items:
-            self.set_torque(n, tau)
+        with self._lock:
+            for n, tau in items:
+                self.set_torque(n, tau)
 
     def _set_target(self, node_ids: Iterable[int] | None, target: str) -> None:
         with self._lock:

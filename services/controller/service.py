@@ -129,6 +129,8 @@ class ControllerService:
         self.master = CanopenMaster(self.faulty, NODES, notifier=False)
         # The drives' encoders (0x608F), as commissioning knows them.
         self.master.counts_per_rev = self.scenario.encoder.counts_per_rev
+        #: The master's own state of each drive, read every cycle (not copies).
+        self.node_states = tuple(self.master.live_state(n) for n in NODES)
         try:
             self.link = open_link(cfg.mavlink.url, session=service.session)
         except (ValueError, LinkError) as exc:
@@ -174,7 +176,7 @@ class ControllerService:
     def control(self, k: int, t: float) -> None:
         """One control step, through the supervisor: torques from the latest measurements,
         or zero while data are missing or stale."""
-        states = [self.master.live_state(n) for n in NODES]
+        states = self.node_states
         enabled = all(st.state == Cia402State.OPERATION_ENABLED for st in states)
         times = [
             None
@@ -182,11 +184,12 @@ class ControllerService:
             else min(st.last_tpdo1_t, st.last_tpdo2_t)
             for st in states
         ]
-        ok = self.supervisor.ok(t, enabled, times, self.ins)
+        supervisor = self.supervisor
+        joints_ok = supervisor.joints_ok(t, enabled, times)
+        ok = joints_ok and supervisor.ins_fresh(t, self.ins)
         q = np.array([st.position_rad for st in states])
         dq = np.array([st.velocity_rad_s for st in states])
-        joints_ok = self.supervisor.joints_ok(t, enabled, times)
-        result = self.supervisor.step(t, ok, q, dq, self.ins, joints_ok)
+        result = supervisor.step(t, ok, q, dq, self.ins, joints_ok)
         if result.event == "on":
             self.service.info("drives enabled: control on", t=t)
         elif result.event == "resume":
@@ -201,7 +204,7 @@ class ControllerService:
                 ins_age_s=None if self.ins is None else t - self.ins.t,
                 joint_data_t=times,
             )
-        self.master.set_torques([float(x) for x in result.tau])
+        self.master.set_torques(result.tau.tolist())
         self._to_record = (k, t, ok, result.tau, result.out)
         for event in self.injector.take_events():
             self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
@@ -221,8 +224,7 @@ class ControllerService:
         """Boot the drives: NMT start any drive heard from (boot-up or heartbeat) that
         is not started, and ask every drive for Operation enabled. A drive that
         reboots (a boot-up frame) is started again."""
-        for n in NODES:
-            st = self.master.live_state(n)
+        for n, st in zip(NODES, self.node_states, strict=True):
             if not st.started and (st.bootups > 0 or st.nmt_state is not None):
                 self.master.start_nodes([n])
             if st.state == Cia402State.FAULT and not st.fault_reset:

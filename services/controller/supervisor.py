@@ -52,12 +52,14 @@ class ControlSupervisor:
             return False
         return all(not (jt is None or t - jt > JOINT_STALE_S) for jt in joint_times)
 
+    @staticmethod
+    def ins_fresh(t: float, ins: InsSample | None) -> bool:
+        return ins is not None and t - ins.t <= INS_STALE_S
+
     def ok(
         self, t: float, enabled: bool, joint_times: list[float | None], ins: InsSample | None
     ) -> bool:
-        if ins is None or t - ins.t > INS_STALE_S:
-            return False
-        return self.joints_ok(t, enabled, joint_times)
+        return self.ins_fresh(t, ins) and self.joints_ok(t, enabled, joint_times)
 
     def step(
         self,

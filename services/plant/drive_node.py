@@ -178,7 +178,7 @@ class DriveNode:
             if self._nmt is not None:
                 self._refresh_pdo_config()
                 if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
-                    self.network.send_message(wire.heartbeat_id(self.node_id), bytes((self._nmt,)))
+                    self.network.send_frame(wire.heartbeat_id(self.node_id), bytes((self._nmt,)))
                     self._next_hb_t += self._hb_period_s
                     if self._next_hb_t <= t:
                         self._next_hb_t = t + self._hb_period_s
@@ -394,7 +394,7 @@ class DriveNode:
                 if self._tpdo_last.get(number) == data:
                     continue  # acyclic synchronous: only when changed
                 self._tpdo_last[number] = data
-            self.network.send_message(cob_id, data)
+            self.network.send_frame(cob_id, data)
 
     # --- NMT state and configuration -----------------------------------------------------------
 
