@@ -88,6 +88,23 @@ def test_encoder_draws_are_the_same_stream_as_one_normal_call_per_reading(joints
         np.testing.assert_array_equal(r.velocity_cps, vel)
 
 
+def test_a_drives_one_joint_reading_is_the_models_reading_bit_for_bit():
+    """A drive reads its joint with plain floats (read_joint); the embedded run and
+    the array form (read) must give it the same counts, offsets and blocks included."""
+    config = EncoderConfig(noise_counts=0.7, bias_counts=2.0, velocity_noise_cps=1.3)
+    arrays = EncoderModel(config, np.random.default_rng(4), joints=1)
+    floats = EncoderModel(config, np.random.default_rng(4), joints=1)
+    rng = np.random.default_rng(2)
+    for k in range(2100):  # more than two noise blocks
+        angle, rate = rng.uniform(-3, 3), rng.normal(0, 1)
+        if k == 700:  # an injected encoder offset
+            arrays.offset_counts[0] = floats.offset_counts[0] = 12.5
+        r = arrays.read(np.array([angle]), np.array([rate]))
+        assert floats.read_joint(angle, rate) == (int(r.position_counts[0]), int(r.velocity_cps[0]))
+    with pytest.raises(ValueError, match="one joint"):
+        EncoderModel(config, np.random.default_rng(4)).read_joint(0.0, 0.0)
+
+
 def legacy_ins_sample(ins, rng, m):
     """The INS model as it drew its noise before: one normal call per quantity."""
     c = ins.config

@@ -144,8 +144,7 @@ class DriveService:
         if self.faults.plan.faults:
             self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
             self.faults.silent = self.faults.drive_silent(truth.t, self.node_id)
-        reading = self.encoder.read(truth.q[i : i + 1], truth.dq[i : i + 1])
-        self.node.set_feedback(int(reading.position_counts[0]), int(reading.velocity_cps[0]))
+        self.node.set_feedback(*self.encoder.read_joint(truth.q[i], truth.dq[i]))
 
     def publish_faults(self) -> None:
         for event in self.faults.take_events():

@@ -83,6 +83,22 @@ class EncoderModel:
             )  # fmt: skip
         return EncoderReading(pos, vel)
 
+    def read_joint(self, angle: float, rate: float) -> tuple[int, int]:
+        """(position counts, velocity counts/s) of a one-joint encoder (a drive's): the
+        reading ``read`` gives, with plain floats in and out."""
+        if self.joints != 1:
+            raise ValueError(f"read_joint is for one joint; this model has {self.joints}")
+        c = self.config
+        if self._next == len(self._noise):
+            self._noise = self._rng.standard_normal((NOISE_BLOCK, 2))
+            self._next = 0
+        z_pos, z_vel = self._noise[self._next].tolist()
+        self._next += 1
+        return counts(
+            float(angle), float(rate), self.rad_per_count, float(self.bias[0]),
+            float(self.offset_counts[0]), c.noise_counts, c.velocity_noise_cps, z_pos, z_vel,
+        )  # fmt: skip
+
     def to_joint(self, reading: EncoderReading) -> tuple[np.ndarray, np.ndarray]:
         """(q, dq) in rad and rad/s, as a controller converts the counts."""
         return (
