@@ -62,13 +62,8 @@ SERIES_COLUMNS = {
 }
 
 
-def drive_of(cob_id: int) -> int | None:
-    """The drive that sent a frame (TPDOs, EMCY, SDO response, heartbeat), else None."""
-    for base in (0x180, 0x280, 0x080, 0x580, 0x700):
-        n = cob_id - base
-        if n in NODES:
-            return n
-    return None
+#: The drive that sent a frame (TPDOs, EMCY, SDO response, heartbeat), by COB-ID.
+DRIVE_OF_COB_ID = {base + n: n for n in NODES for base in (0x180, 0x280, 0x080, 0x580, 0x700)}
 
 
 def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
@@ -264,7 +259,7 @@ class ControllerService:
     def on_lockstep_event(self, kind: str, key: str, payload) -> None:
         b = self.barrier
         if kind == "can":
-            node = drive_of(payload.arbitration_id)
+            node = DRIVE_OF_COB_ID.get(payload.arbitration_id)
             if node is not None:
                 self.frames[node] += 1
             self.on_frame(payload, b.k * self.h)
