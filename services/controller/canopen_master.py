@@ -15,6 +15,9 @@
 - consumes EMCY and heartbeats, and keeps one ``NodeState`` per drive with the
   time of its last TPDOs.
 
+The cycle's frames (SYNC, RPDO1, the heartbeat) go straight to the bus
+(``CountingNetwork.send_frame``); NMT and SDO go through canopen's Network.
+
 One control cycle at time t, in lockstep or real time alike::
 
     master.sync(t)              # SYNC (+ master heartbeat when due)
