@@ -198,7 +198,7 @@ class CanopenMaster:
         self._nodes: dict[int, NodeState] = {}
         self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
         #: The fast path, codecs from the EDS's PDO mapping: TPDO COB-ID -> (node state,
-        #: TPDO number, codec, mapped indices); node id -> RPDO1 (COB-ID, codec, indices).
+        #: TPDO number, codec, mapped indices); node id -> RPDO1 (COB-ID, its packer).
         self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple[int, ...]]] = {}
         self._rpdo_codecs: dict[int, tuple[int, Callable[[int, int], bytes]]] = {}
         for n in self.node_ids:

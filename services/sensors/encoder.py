@@ -63,15 +63,19 @@ class EncoderModel:
         fresh = self._rng.standard_normal((rows - len(have), 2 * self.joints))
         return np.concatenate((have, fresh)) if len(have) else fresh
 
+    def _draws(self) -> np.ndarray:
+        """The next reading's standard normal draws (a new block when one is used up)."""
+        if self._next == len(self._noise):
+            self._noise = self._rng.standard_normal((NOISE_BLOCK, 2 * self.joints))
+            self._next = 0
+        self._next += 1
+        return self._noise[self._next - 1]
+
     def read(self, q: np.ndarray, dq: np.ndarray) -> EncoderReading:
         c = self.config
         if len(q) != self.joints or len(dq) != self.joints:
             raise ValueError(f"expected {self.joints} joint angles and rates")
-        if self._next == len(self._noise):
-            self._noise = self._rng.standard_normal((NOISE_BLOCK, 2 * self.joints))
-            self._next = 0
-        z = self._noise[self._next]
-        self._next += 1
+        z = self._draws()
         n = self.joints
         pos = np.empty(n, dtype=np.int64)
         vel = np.empty(n, dtype=np.int64)
@@ -89,11 +93,7 @@ class EncoderModel:
         if self.joints != 1:
             raise ValueError(f"read_joint is for one joint; this model has {self.joints}")
         c = self.config
-        if self._next == len(self._noise):
-            self._noise = self._rng.standard_normal((NOISE_BLOCK, 2))
-            self._next = 0
-        z_pos, z_vel = self._noise[self._next].tolist()
-        self._next += 1
+        z_pos, z_vel = self._draws().tolist()
         return counts(
             float(angle), float(rate), self.rad_per_count, float(self.bias[0]),
             float(self.offset_counts[0]), c.noise_counts, c.velocity_noise_cps, z_pos, z_vel,
