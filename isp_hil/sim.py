@@ -199,8 +199,7 @@ class EmbeddedBuses:
             inj = self.drives[n]
             inj.silent = inj.drive_silent(t, n)
             enc.offset_counts[0] = inj.encoder_offset(t, n)
-            r = enc.read(q[n - 1 : n], dq[n - 1 : n])
-            pos, vel = int(r.position_counts[0]), int(r.velocity_cps[0])
+            pos, vel = enc.read_joint(q[n - 1], dq[n - 1])
             self._offer(inj, k, t, 0x180 + n, TPDO1.pack(0x1637, _i32(pos)), enc)
             self._offer(inj, k, t, 0x280 + n, TPDO2.pack(_i32(vel), 0), enc)
 
