@@ -654,7 +654,8 @@ def run(
     ins_encoder, ins_decoder = InsEncoder(), InsDecoder()
     fresh = [0.0, 0.0, 0.0]  # every drive's TPDOs of this cycle arrived (no faults)
     latest_ins: InsSample | None = None
-    supervisor_ok, supervisor_step, evaluate = supervisor.ok, supervisor.step, truth_errors.evaluate
+    supervisor_fresh, supervisor_step = supervisor.fresh, supervisor.step
+    evaluate = truth_errors.evaluate
 
     startup_done()
     wall0 = time.perf_counter()
@@ -708,7 +709,7 @@ def run(
                 enc_cfg.velocity_noise_cps, noise, r,
             )  # fmt: skip
             fresh[0] = fresh[1] = fresh[2] = t
-            ok = supervisor_ok(t, True, fresh, latest_ins)
+            ok, _ = supervisor_fresh(t, True, fresh, latest_ins)
             result = supervisor_step(t, ok, q_meas, dq_meas, latest_ins, True)
         else:
             ins.extra_gyro_bias = buses.ins.gyro_bias(t)
@@ -722,8 +723,7 @@ def run(
                 if rec:
                     rec.write(t, rec.keys.mavlink_bytes("ins"), data)
             buses.cycle(k, t, encoders, q_true, dq_true)
-            ok = supervisor.ok(t, True, buses.joint_t, latest_ins)
-            joints_ok = supervisor.joints_ok(t, True, buses.joint_t)
+            ok, joints_ok = supervisor.fresh(t, True, buses.joint_t, latest_ins)
             result = supervisor.step(
                 t, ok, buses.joint_q.copy(), buses.joint_dq.copy(), latest_ins, joints_ok
             )

@@ -407,9 +407,8 @@ class CanopenMaster:
             if isinstance(torques, Mapping)
             else zip(self.node_ids, torques, strict=True)
         )
-        with self._lock:
-            for n, tau in items:
-                self.set_torque(n, tau)
+        for n, tau in items:
+            self.set_torque(n, tau)
 
     def _set_target(self, node_ids: Iterable[int] | None, target: str) -> None:
         with self._lock:

@@ -179,12 +179,10 @@ class ControllerService:
             else min(st.last_tpdo1_t, st.last_tpdo2_t)
             for st in states
         ]
-        supervisor = self.supervisor
-        joints_ok = supervisor.joints_ok(t, enabled, times)
-        ok = joints_ok and supervisor.ins_fresh(t, self.ins)
+        ok, joints_ok = self.supervisor.fresh(t, enabled, times, self.ins)
         q = np.array([st.position_rad for st in states])
         dq = np.array([st.velocity_rad_s for st in states])
-        result = supervisor.step(t, ok, q, dq, self.ins, joints_ok)
+        result = self.supervisor.step(t, ok, q, dq, self.ins, joints_ok)
         if result.event == "on":
             self.service.info("drives enabled: control on", t=t)
         elif result.event == "resume":

@@ -52,14 +52,12 @@ class ControlSupervisor:
             return False
         return all(not (jt is None or t - jt > JOINT_STALE_S) for jt in joint_times)
 
-    @staticmethod
-    def ins_fresh(t: float, ins: InsSample | None) -> bool:
-        return ins is not None and t - ins.t <= INS_STALE_S
-
-    def ok(
+    def fresh(
         self, t: float, enabled: bool, joint_times: list[float | None], ins: InsSample | None
-    ) -> bool:
-        return self.ins_fresh(t, ins) and self.joints_ok(t, enabled, joint_times)
+    ) -> tuple[bool, bool]:
+        """(every input fresh: the law may run, the joints fresh: the hold may run)."""
+        joints_ok = self.joints_ok(t, enabled, joint_times)
+        return joints_ok and ins is not None and t - ins.t <= INS_STALE_S, joints_ok
 
     def step(
         self,
