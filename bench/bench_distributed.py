@@ -13,12 +13,13 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 - start-up: launch to control on (target <= 5 s warm).
 
 --zenoh-mode peer,client puts the two session layouts side by side (one host:
-peer to peer is start_all's default, client goes through the router); --sync
+peer to peer is start_all's default, client goes through the router); --drives
+separate,rack a process per drive against one for the three; --sync
 controller,cyclic the two SYNC producers (the controller's schedule, the bus's
 cyclic task); --rates the real-time rates.
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
-       [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]]
+       [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]] [--drives separate[,rack]]
        [--sync controller[,cyclic]] [--rates 1000,500]
 """
 
@@ -71,65 +72,93 @@ def main() -> None:
     parser.add_argument("--skip-realtime", action="store_true")
     parser.add_argument("--zenoh-mode", default="peer", help="peer, client or peer,client")
     parser.add_argument(
+        "--drives", default="separate", help="separate, rack or separate,rack (start_all --drives)"
+    )
+    parser.add_argument(
         "--sync",
         default="controller",
         help="real time: who times SYNC, controller, cyclic or controller,cyclic",
     )
     parser.add_argument("--rates", default="1000,500", help="real-time rates, Hz")
     args = parser.parse_args()
+    layouts = [(m, d) for m in args.zenoh_mode.split(",") for d in args.drives.split(",")]
     lines = ["| figure | median | runs |", "| --- | --- | --- |"]
-    for mode in args.zenoh_mode.split(","):
-        lines += measure(args, mode)
+    lines += lockstep_rows(args, layouts)
+    if not args.skip_realtime:
+        lines += realtime_rows(args, layouts)
     print("\n".join(lines))
 
 
-def measure(args, mode: str) -> list[str]:
-    """The table's rows for one session layout (start_all --zenoh-mode)."""
+def start_all(layout: tuple[str, str], *more: str) -> dict:
+    mode, drives = layout
+    return run_start_all("--zenoh-mode", mode, "--drives", drives, *more)
 
-    def start_all(*more: str) -> dict:
-        return run_start_all("--zenoh-mode", mode, *more)
 
-    lines = []
-    long_runs, short_runs = [], []
+def name(layout: tuple[str, str]) -> str:
+    return f"{layout[0]}, drives {layout[1]}"
+
+
+def lockstep_rows(args, layouts: list[tuple[str, str]]) -> list[str]:
+    """Lockstep real-time factor, start-up and CPU per process, the layouts' runs
+    alternating so that the machine's swings fall on all of them alike."""
+    long_runs = {layout: [] for layout in layouts}
+    short_runs = {layout: [] for layout in layouts}
     for _ in range(args.repeat):
-        long_runs.append(start_all("--duration", str(args.duration)))
-        short_runs.append(start_all("--duration", str(args.short)))
-    lines.append(
-        row(
-            f"{mode}, lockstep {args.duration:g} s: real_time_factor",
-            [m["real_time_factor"] for m in long_runs],
-        )
-    )
-    lines.append(
-        row(
-            f"{mode}, lockstep: startup_s (launch to control on)",
-            [m["startup_s"] for m in long_runs],
-            "s",
-        )
-    )
+        for layout in layouts:
+            long_runs[layout].append(start_all(layout, "--duration", str(args.duration)))
+            short_runs[layout].append(start_all(layout, "--duration", str(args.short)))
+    lines = []
     simulated = args.duration - args.short
-    per_run = [
-        {p: (lg["cpu_s"][p] - sh["cpu_s"].get(p, 0.0)) / simulated for p in lg["cpu_s"]}
-        for lg, sh in zip(long_runs, short_runs, strict=True)
-    ]
-    for p in sorted(per_run[0]):
+    for layout in layouts:
+        longs, shorts = long_runs[layout], short_runs[layout]
         lines.append(
-            row(f"{mode}, lockstep CPU s per simulated s: {p}", [r.get(p) for r in per_run])
+            row(
+                f"{name(layout)}, lockstep {args.duration:g} s: real_time_factor",
+                [m["real_time_factor"] for m in longs],
+            )
         )
-    lines.append(
-        row(f"{mode}, lockstep CPU s per simulated s: all", [sum(r.values()) for r in per_run])
-    )
-    if not args.skip_realtime:
-        for sync, rate in [
-            (s, int(r)) for s in args.sync.split(",") for r in args.rates.split(",")
-        ]:
-            runs = [
-                start_all(
-                    "--duration", str(args.rt_duration), "--clock", "realtime",
-                    "--rate", str(rate), "--sync", sync,
+        lines.append(
+            row(
+                f"{name(layout)}, lockstep: startup_s (launch to control on)",
+                [m["startup_s"] for m in longs],
+                "s",
+            )
+        )
+        per_run = [
+            {p: (lg["cpu_s"][p] - sh["cpu_s"].get(p, 0.0)) / simulated for p in lg["cpu_s"]}
+            for lg, sh in zip(longs, shorts, strict=True)
+        ]
+        for p in sorted(per_run[0]):
+            lines.append(
+                row(
+                    f"{name(layout)}, lockstep CPU s per simulated s: {p}",
+                    [r.get(p) for r in per_run],
                 )
-                for _ in range(args.repeat)
-            ]  # fmt: skip
+            )
+        lines.append(
+            row(
+                f"{name(layout)}, lockstep CPU s per simulated s: all",
+                [sum(r.values()) for r in per_run],
+            )
+        )
+    return lines
+
+
+def realtime_rows(args, layouts: list[tuple[str, str]]) -> list[str]:
+    """The real-time metrics at each SYNC producer and rate, layouts alternating."""
+    lines = []
+    for sync, rate in [(s, int(r)) for s in args.sync.split(",") for r in args.rates.split(",")]:
+        runs = {layout: [] for layout in layouts}
+        for _ in range(args.repeat):
+            for layout in layouts:
+                runs[layout].append(
+                    start_all(
+                        layout, "--duration", str(args.rt_duration), "--clock", "realtime",
+                        "--rate", str(rate), "--sync", sync,
+                    )
+                )  # fmt: skip
+        for layout in layouts:
+            where = f"{name(layout)}, sync {sync}, real time {rate} Hz"
             for key, unit in (
                 ("deadline_miss_rate", ""),
                 ("sync_to_torque_p50_us", "us"),
@@ -138,18 +167,14 @@ def measure(args, mode: str) -> list[str]:
                 ("sync_jitter_p99_us", "us"),
                 ("skipped_cycles", ""),
             ):
-                lines.append(
-                    row(
-                        f"{mode}, sync {sync}, real time {rate} Hz: {key}",
-                        [m.get(key) for m in runs],
-                        unit,
-                    )
-                )
+                lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[layout]], unit))
             lines.append(
                 row(
-                    f"{mode}, sync {sync}, real time {rate} Hz: "
-                    f"max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
-                    [max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None for m in runs],
+                    f"{where}: max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
+                    [
+                        max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None
+                        for m in runs[layout]
+                    ],
                 )
             )
     return lines

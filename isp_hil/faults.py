@@ -63,7 +63,7 @@ KINDS = CAN_KINDS + (
     "kill",
 )
 #: Services a ``kill`` fault may end (ops/start_all.sh carries it out, in real time).
-KILLABLE = ("controller", "ins", "drive1", "drive2", "drive3", "vessel")
+KILLABLE = ("controller", "ins", "drive1", "drive2", "drive3", "drives", "vessel")
 
 OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 

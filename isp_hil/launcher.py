@@ -11,6 +11,8 @@ host runs which service and how to reach it::
     service vessel,plant,drive1,drive2,drive3,ins ship
     service controller lab
 
+With ``--drives rack`` the three drives are one service, ``drives``.
+
 Each host gets a router listening on its endpoint and connected to the other
 hosts' routers; its services are clients of their host's router. The prefix
 (``ssh HOST``, ``ip netns exec NS``, or nothing for this machine) runs a command
@@ -35,7 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from isp_hil.faults import load_fault_plan
-from isp_hil.runconfig import CLOCKS, SERVICES, SYNC_PRODUCERS
+from isp_hil.runconfig import (
+    CLOCKS,
+    DRIVE_LAYOUTS,
+    SERVICES,
+    SYNC_PRODUCERS,
+    drive_processes,
+    service_names,
+)
 from isp_hil.scenario import PRESETS
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
 from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
@@ -63,7 +72,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def parse_hosts(text: str) -> list[Host]:
+def parse_hosts(text: str, services: tuple[str, ...] = SERVICES) -> list[Host]:
     hosts: dict[str, Host] = {}
     placed: dict[str, str] = {}
     for lineno, raw in enumerate(text.splitlines(), 1):
@@ -77,10 +86,10 @@ def parse_hosts(text: str) -> list[Host]:
             if words[2] not in hosts:
                 raise LaunchError(f"hosts file line {lineno}: unknown host {words[2]!r}")
             for name in words[1].split(","):
-                if name not in SERVICES:
+                if name not in services:
                     raise LaunchError(
                         f"hosts file line {lineno}: unknown service {name!r} "
-                        f"(services: {', '.join(SERVICES)})"
+                        f"(services: {', '.join(services)})"
                     )
                 if name in placed:
                     raise LaunchError(
@@ -90,7 +99,7 @@ def parse_hosts(text: str) -> list[Host]:
                 hosts[words[2]].services.append(name)
         else:
             raise LaunchError(f"hosts file line {lineno}: cannot read {raw.strip()!r}")
-    missing = [s for s in SERVICES if s not in placed]
+    missing = [s for s in services if s not in placed]
     if missing:
         raise LaunchError(f"hosts file places no host for: {', '.join(missing)}")
     return list(hosts.values())
@@ -207,6 +216,7 @@ def write_run_config(
         f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
         f"rate_hz = {args.rate or 0.0}\n"
         f'preset = "{args.preset or ""}"\n'
+        f'drives = "{args.drives}"\n'
         f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
         f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
         "[zenoh]\n"
@@ -240,6 +250,13 @@ def main(argv=None) -> int:
     )
     p.add_argument("--scenario", metavar="FILE")
     p.add_argument("--hosts", metavar="FILE", help="services to hosts (see above)")
+    p.add_argument(
+        "--drives",
+        choices=DRIVE_LAYOUTS,
+        default="separate",
+        help="separate (default): a process per drive, drive1..3; rack: one process, "
+        "drives, carrying the three CANopen nodes as a multi-axis drive does",
+    )
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
     p.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
@@ -319,6 +336,12 @@ def main(argv=None) -> int:
         plan = load_fault_plan(args.faults)
     except ValueError as exc:
         p.error(str(exc))
+    absent = sorted({f.service for _, f in plan.of("kill")} - set(service_names(args.drives)))
+    if absent:
+        p.error(
+            f"kill faults name {', '.join(absent)}, not a service of this run "
+            f"(--drives {args.drives}: {', '.join(service_names(args.drives))})"
+        )
     if plan.of("kill") and args.clock != "realtime":
         p.error(
             "kill faults need --clock realtime: in lockstep every step waits for every "
@@ -353,9 +376,10 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
     try:
         if args.hosts:
-            hosts = parse_hosts(Path(args.hosts).read_text())
+            hosts = parse_hosts(Path(args.hosts).read_text(), service_names(args.drives))
         else:
-            hosts = [Host("local", args.zenoh or default_endpoint(), [], list(SERVICES))]
+            services = list(service_names(args.drives))
+            hosts = [Host("local", args.zenoh or default_endpoint(), [], services)]
         if args.secure:
             for host in hosts:  # the same address and port, over TLS
                 host.endpoint = "tls/" + host.endpoint.split("/", 1)[1]
@@ -413,7 +437,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     for host in hosts:
         wait_for_port(host.endpoint, host.prefix, 20.0)
     say(
-        f"{len(SERVICES)} services on {len(hosts)} host(s), {args.clock}, {args.duration:g} s, "
+        f"{sum(len(h.services) for h in hosts)} services on {len(hosts)} host(s), "
+        f"{args.clock}, {args.duration:g} s, "
         f"{args.controller}, seed {args.seed}"
         + (", secured: mutual TLS and access control" if certs else "")
     )
@@ -523,8 +548,10 @@ def write_join_file(run_dir: Path, endpoint: str, certs: Path | None) -> Path:
 
 
 def service_command(isp: list[str], name: str, config: Path) -> list[str]:
-    cmd = isp + ["service", "drive" if name.startswith("drive") else name, "--config", str(config)]
-    return cmd + ["--node-id", name[-1]] if name.startswith("drive") else cmd
+    nodes = drive_processes("rack" if name == "drives" else "separate").get(name)
+    if nodes is None:
+        return isp + ["service", name, "--config", str(config)]
+    return isp + ["service", "drive", "--config", str(config), "--node-id", *map(str, nodes)]
 
 
 def save_cpu_of_running(launcher: Launcher, run_dir: Path) -> None:

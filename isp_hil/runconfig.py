@@ -11,10 +11,33 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bus_schemas.canopen import DRIVE_NODE_IDS
 from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario, tomllib
 
 CLOCKS = ("lockstep", "realtime")
-SERVICES = ("vessel", "plant", "drive1", "drive2", "drive3", "ins", "controller")
+#: How the drives run: separate, a process per drive (drive1..3); rack, one process
+#: carrying the three nodes (drives), as a multi-axis drive does.
+DRIVE_LAYOUTS = ("separate", "rack")
+
+
+def drive_process_name(node_ids) -> str:
+    """The service name of a drive process: drive2 for one node, drives for a rack."""
+    return f"drive{node_ids[0]}" if len(node_ids) == 1 else "drives"
+
+
+def drive_processes(layout: str = "separate") -> dict[str, tuple[int, ...]]:
+    """The drive processes of a layout and the nodes each carries."""
+    if layout == "rack":
+        return {drive_process_name(DRIVE_NODE_IDS): DRIVE_NODE_IDS}
+    return {drive_process_name((n,)): (n,) for n in DRIVE_NODE_IDS}
+
+
+def service_names(drives: str = "separate") -> tuple[str, ...]:
+    """Every service of a run, with its drives laid out as ``drives`` says."""
+    return ("vessel", "plant", *drive_processes(drives), "ins", "controller")
+
+
+SERVICES = service_names()
 
 
 @dataclass
@@ -39,6 +62,8 @@ class RunSettings:
     #: The scenario's preset (isp_hil.scenario.PRESETS); empty: the scenario file's
     #: ``preset`` key, else hardware.
     preset: str = ""
+    #: One process per drive (separate) or one for the three (rack): DRIVE_LAYOUTS.
+    drives: str = "separate"
 
 
 @dataclass
@@ -104,6 +129,10 @@ class RunConfig:
         if not (r.rate_hz == 0 or 1 <= r.rate_hz <= 10000):
             raise ScenarioError(
                 f"run.rate_hz must be 0 (the scenario's) or 1..10000, got {r.rate_hz}"
+            )
+        if r.drives not in DRIVE_LAYOUTS:
+            raise ScenarioError(
+                f"run.drives must be one of {', '.join(DRIVE_LAYOUTS)}, got {r.drives!r}"
             )
         if self.can.sync not in SYNC_PRODUCERS:
             raise ScenarioError(

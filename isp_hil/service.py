@@ -412,8 +412,10 @@ def service_main(
     argv=None,
     extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
     description: str = "",
+    name_of: Callable[[argparse.Namespace], str] | None = None,
 ) -> int:
     """Parse the command line, load the run config, open Zenoh, run, shut down cleanly.
+    ``name_of`` names the service from its arguments (default: ``name``).
 
     Exit codes: 0 done, 1 failed while running, 2 bad config, 3 bus unreachable.
     Once the session is open it ends the process itself (``os._exit``).
@@ -428,7 +430,7 @@ def service_main(
     # waits the default 5 ms for a busy main thread.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     keep_thread_states()  # this process ends with os._exit, after its session closed
-    full_name = name if getattr(args, "node_id", None) is None else f"{name}{args.node_id}"
+    full_name = name_of(args) if name_of else name
     log = setup_logging(full_name, args.log_level)
     try:
         config = load_run_config(args.config)

@@ -146,6 +146,8 @@ def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
         ("plant", [], "[run]\nduration_s = -1\n", "run.duration_s"),
         ("drive", ["--node-id", "1"], '[run]\nclock = "sometimes"\n', "run.clock"),
         ("drive", ["--node-id", "7"], "", "--node-id"),
+        ("drive", ["--node-id", "1", "2", "1"], "", "a node id given twice"),
+        ("plant", [], '[run]\ndrives = "pairs"\n', "run.drives must be one of separate, rack"),
         ("controller", [], '[zenoh]\nconnect = ["nonsense"]\n', "zenoh.connect"),
         ("controller", [], '[zenoh]\nmode = "peer"\n', "zenoh.listen"),
         ("ins", [], '[run]\ncontroller = "pid"\n', "controller"),
@@ -181,6 +183,21 @@ def test_peer_sessions_are_refused_where_the_routers_must_carry_the_samples(caps
             launcher.main(["--zenoh-mode", "peer", *extra])
         assert exc.value.code == 2
         assert reason in " ".join(capsys.readouterr().err.split())
+
+
+def test_a_kill_fault_must_name_a_service_of_the_run(tmp_path, capsys):
+    """With --drives rack the three drives are one process, drives: a plan that kills
+    drive2 is refused before anything starts, and one that kills the rack is taken."""
+    from isp_hil import launcher
+
+    plan = tmp_path / "kill.toml"
+    plan.write_text('[[fault]]\nkind = "kill"\nservice = "drive2"\nstart_s = 1.0\n')
+    with pytest.raises(SystemExit) as exc:
+        launcher.main(["--clock", "realtime", "--drives", "rack", "--faults", str(plan)])
+    assert exc.value.code == 2
+    err = " ".join(capsys.readouterr().err.split())
+    assert "kill faults name drive2, not a service of this run" in err
+    assert "vessel, plant, drives, ins, controller" in err
 
 
 def test_a_cyclic_sync_is_refused_where_it_cannot_be_the_bus_clock(tmp_path, capsys):

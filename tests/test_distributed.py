@@ -92,6 +92,29 @@ def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
     assert len(mav_a) > 1000 and mav_a == mav_b
 
 
+def test_a_rack_of_drives_puts_the_same_bytes_on_the_buses_as_a_process_per_drive(tmp_path):
+    """--drives rack: one process carries the three CANopen nodes. The bus cannot tell:
+    the same frames in every cycle and the same MAVLink bytes as three drive processes,
+    one report per drive, and the rack's log under its own name."""
+    captures = []
+    for drives in ("separate", "rack"):
+        mcap, run_dir = tmp_path / f"{drives}.mcap", tmp_path / drives
+        metrics, _ = start_all(
+            "--duration", "0.3", "--drives", drives, "--record", str(mcap),
+            "--run-dir", str(run_dir),
+        )  # fmt: skip
+        captures.append(bus_traffic(mcap))
+        for n in (1, 2, 3):
+            report = json.loads((run_dir / f"drive{n}_report.json").read_text())
+            assert report["node"] == n and report["counters"]["sent"] > 500, report
+    (frames_a, mav_a), (frames_b, mav_b) = captures
+    assert len(frames_a) > 2500 and frames_a == frames_b
+    assert len(mav_a) > 1000 and mav_a == mav_b
+    assert not (tmp_path / "rack" / "drive1.log").exists()
+    log = (tmp_path / "rack" / "drives.log").read_text().splitlines()
+    assert all(json.loads(line)["service"] == "drives" for line in log if line.startswith("{"))
+
+
 def test_realtime_loop_closes_and_reports_latency(tmp_path):
     # At 1 kHz the eight processes need 3-5 times the CPU two cores have (see
     # bench/bench_distributed.py): the drives' RPDO watchdogs fire and control never

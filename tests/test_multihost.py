@@ -40,23 +40,26 @@ def two_hosts():
             subprocess.run(["ip", "netns", "del", n], capture_output=True)
 
 
-@pytest.mark.parametrize("security", ["plain", "secure"])
-def test_closed_loop_across_two_hosts(tmp_path, two_hosts, security):
-    """The same RPY target over plain TCP and over mutual TLS with access control
-    (start_all --secure: the hosts' endpoints are then tls/, certificates in the run
-    folder, each router naming its host's address)."""
+@pytest.mark.parametrize(("security", "drives"), [("plain", "separate"), ("secure", "rack")])
+def test_closed_loop_across_two_hosts(tmp_path, two_hosts, security, drives):
+    """The same RPY target over plain TCP with a process per drive, and over mutual
+    TLS with access control and the drives in one process (start_all --secure: the
+    hosts' endpoints are then tls/, certificates in the run folder, each router
+    naming its host's address; the rack's certificate is ``drives``)."""
     (ship, lab), (ship_ip, lab_ip) = two_hosts
     hosts = tmp_path / "hosts"
+    drive_services = "drives" if drives == "rack" else "drive1,drive2,drive3"
     hosts.write_text(
         f"host ship tcp/{ship_ip}:7447 ip netns exec {ship}\n"
         f"host lab  tcp/{lab_ip}:7447  ip netns exec {lab}\n"
-        "service vessel,plant,drive1,drive2,drive3,ins ship\n"
+        f"service vessel,plant,{drive_services},ins ship\n"
         "service controller lab\n"
     )
     secure = ["--secure"] if security == "secure" else []
     metrics, _ = start_all(
-        "--duration", "20", "--hosts", str(hosts), "--run-dir", str(tmp_path / "run"), *secure
-    )
+        "--duration", "20", "--hosts", str(hosts), "--run-dir", str(tmp_path / "run"),
+        "--drives", drives, *secure,
+    )  # fmt: skip
     assert metrics["hosts"] == 2
     if secure:
         assert (tmp_path / "run" / "certs" / "router-lab.pem").exists()

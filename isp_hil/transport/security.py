@@ -145,11 +145,10 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         OBSERVER: Access(subscribe=(keys.ALL,)),
     }
     for n in nodes:
-        name = f"drive{n}"
-        table[name] = Access(
+        table[f"drive{n}"] = Access(
             # This node's own identifiers only: a real CAN bus cannot enforce that.
             put=(
-                *own(name),
+                *own(f"drive{n}"),
                 *can(*(f(n) for f in DRIVE_SENDS)),
                 keys.drive_torque(n),
                 keys.fault_event(),
@@ -163,6 +162,12 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
                 f"{keys.clock_done_all()}/**",
             ),
         )
+    # A rack of the three drives in one process (--drives rack) may do what each may.
+    drives = [table[f"drive{n}"] for n in nodes]
+    table["drives"] = Access(
+        put=tuple(dict.fromkeys((*own("drives"), *(k for a in drives for k in a.put)))),
+        subscribe=tuple(dict.fromkeys(k for a in drives for k in a.subscribe)),
+    )
     return table
 
 

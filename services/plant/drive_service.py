@@ -1,7 +1,14 @@
-"""One motor drive as its own process: a CiA 402 node on the CAN bus whose encoder
-reads the plant's truth and whose torque acts on the plant.
+"""The motor drives as a process: one CiA 402 node on the CAN bus per joint, whose
+encoder reads the plant's truth and whose torque acts on the plant.
 
-CiA 301 synchronous PDOs: at SYNC k the drive applies the torque it received in
+One process runs one drive (``--node-id 2``, service ``drive2``) or a rack of
+them (``--node-id 1 2 3``, service ``drives``), as a multi-axis drive carries
+several CANopen nodes: the rack hears each SYNC and each truth once for all its
+nodes. Either way every node keeps its own object dictionary, encoder, fault
+injector, report and torque key, so the bus and the plant cannot tell the two
+apart.
+
+CiA 301 synchronous PDOs: at SYNC k a drive applies the torque it received in
 cycle k-1 (RPDO1 transmission type 1; 255 applies it on reception), samples its
 encoder into TPDO1/TPDO2 and tells the plant the torque of step k.
 
@@ -9,14 +16,15 @@ Lockstep (``isp_hil.clock.StepBarrier``): step k runs once SYNC k and the
 plant's truth of step k are in; the drives answer SYNC k in parallel, each with
 its one message of the step (its torque and the frames it sent in the cycle,
 ``DriveTorque``). Frames that come after a SYNC wait until that SYNC has been
-handled. Real time: frames are handled as they come; the drive counts the cycles
-it missed (no RPDO between two SYNCs, CiA 301) and the SYNC-to-RPDO latency.
-Either way every input is handled on the thread it arrives on
+handled. Real time: frames are handled as they come; each drive counts the
+cycles it missed (no RPDO between two SYNCs, CiA 301) and the SYNC-to-RPDO
+latency. Either way every input is handled on the thread it arrives on
 (``Service.run_inline``).
 """
 
 from __future__ import annotations
 
+import argparse
 import collections
 import json
 import sys
@@ -33,6 +41,7 @@ from isp_hil.fault_bus import FaultyBus
 from isp_hil.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.faults import load_fault_plan
 from isp_hil.random_streams import rng_streams
+from isp_hil.runconfig import drive_process_name
 from isp_hil.service import Service, ServiceError, service_main
 from services.plant.cia402 import CiA402Drive
 from services.plant.drive_node import DriveNode
@@ -94,51 +103,50 @@ def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
     return thread
 
 
-class DriveService:
-    def __init__(self, service: Service, node_id: int):
+def consumed_ids(node_id: int) -> tuple[int, ...]:
+    """What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's
+    heartbeat."""
+    return (
+        wire.NMT_ID,
+        wire.SYNC_ID,
+        wire.rpdo_id(node_id),
+        wire.sdo_rx_id(node_id),
+        wire.heartbeat_id(wire.MASTER_NODE_ID),
+    )
+
+
+class DriveAxis:
+    """One drive of the process: its CANopen node, encoder and fault injector, on
+    the process's bus."""
+
+    def __init__(self, service: Service, node_id: int, bus: can.BusABC):
         self.service = service
         self.node_id = node_id
+        self.name = f"drive{node_id}"
         cfg = service.config
         scenario = cfg.scenario()
         self.h = 1.0 / scenario.controller.rate_hz
-        self.n_steps = int(round(scenario.duration_s / self.h))
-        self.lockstep = cfg.run.clock == "lockstep"
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
         )
-        # What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's heartbeat.
-        self.bus = open_can_bus(
-            service,
-            [
-                0x000,
-                0x080,
-                wire.rpdo_id(node_id),
-                wire.sdo_rx_id(node_id),
-                wire.heartbeat_id(wire.MASTER_NODE_ID),
-            ],
-        )
-        self.faults = FaultInjector(
-            load_fault_plan(cfg.run.faults), scenario.seed, f"drive{node_id}"
-        )
-        self.faulty = FaultyBus(self.bus, self.faults)
+        self.faults = FaultInjector(load_fault_plan(cfg.run.faults), scenario.seed, self.name)
+        self.faulty = FaultyBus(bus, self.faults)
         self.node = DriveNode(self.faulty, node_id, CiA402Drive(), notifier=False)
         # As a commissioning tool would set them: RPDO1's transmission type and watchdog.
         rpdo1 = self.node.node.sdo[wire.OD_RPDO1_COMM]
         rpdo1[2].raw = scenario.drive.rpdo_transmission_type
         self.node.set_encoder_resolution(scenario.encoder.counts_per_rev)
-        #: Torque on reception (255): the torque of step k is the one in effect when
-        #: SYNC k+1 comes (after RPDO k), so the plant's step waits for the cycle.
-        self.on_reception = scenario.drive.actuation_delay_steps == 0
         if cfg.run.rpdo_timeout_ms:
             rpdo1[5].raw = cfg.run.rpdo_timeout_ms
         self.rpdo_id = wire.rpdo_id(node_id)
+        self.sent_before = 0  # lockstep: frames put on the bus before this cycle's
         self.latencies_us: list[float] = []
         self.cycles = 0  # real time: SYNCs received while operational
         self.missed_cycles = 0  # ... of which came with no RPDO since the SYNC before
-        self._sync_wall = None
-        self._rpdo_seen = False
+        self.sync_wall: float | None = None
+        self.rpdo_seen = False
+        self.last_torque: float | None = None
 
-    # -- shared -----------------------------------------------------------------
     def feedback(self, truth: messages.PlantTruthMsg) -> None:
         i = self.node_id - 1
         if self.faults.plan.faults:
@@ -148,7 +156,7 @@ class DriveService:
 
     def publish_faults(self) -> None:
         for event in self.faults.take_events():
-            self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
+            self.service.publish(keys.fault_event(), fault_event_payload(self.name, event))
 
     def publish_torque(self, step: int, t: float, frames: int = 0) -> None:
         self.service.publish(
@@ -156,13 +164,84 @@ class DriveService:
             messages.DriveTorque(step, t, self.node.torque_nm, frames).encode(),
         )
 
+    def publish_if_changed(self, step: int, t: float) -> None:
+        if self.node.torque_nm != self.last_torque:
+            self.last_torque = self.node.torque_nm
+            self.publish_torque(step, t)
+
+    def on_sync_realtime(self, msg: can.Message) -> None:
+        """CiA 301: a cycle is missed when its RPDO is not in by the next SYNC; SYNCs
+        the master never sent (a gap of whole periods) are cycles missed."""
+        if self.node.nmt_state == wire.NMT_OPERATIONAL and self.sync_wall is not None:
+            periods = max(1, round((msg.timestamp - self.sync_wall) / self.h))
+            self.cycles += periods
+            self.missed_cycles += periods - 1 + (not self.rpdo_seen)
+        self.rpdo_seen = False
+        self.sync_wall = msg.timestamp
+
+    def on_rpdo_realtime(self) -> None:
+        if self.rpdo_seen or self.sync_wall is None:
+            return
+        latency = time.time() - self.sync_wall
+        self.latencies_us.append(latency * 1e6)
+        self.rpdo_seen = True
+        if latency > self.h:  # in after SYNC k+1 was due (which may come late)
+            self.missed_cycles += 1
+
+    def report(self) -> dict:
+        lat = np.array(self.latencies_us)
+        cycles = {"cycles": self.cycles, "missed_cycles": self.missed_cycles}
+        if lat.size == 0:
+            latency = {"samples": 0}
+        else:
+            latency = {
+                "samples": int(lat.size),
+                "sync_to_torque_p50_us": float(np.percentile(lat, 50)),
+                "sync_to_torque_p99_us": float(np.percentile(lat, 99)),
+                "sync_to_torque_max_us": float(lat.max()),
+            }
+        return {
+            "node": self.node_id,
+            **cycles,
+            **latency,
+            "counters": vars(self.node.counters_snapshot()),
+            "faults_injected": self.faults.counts,
+        }
+
+
+class DriveService:
+    """The drives of one process on one CAN bus, stepped by one clock."""
+
+    def __init__(self, service: Service, node_ids: list[int]):
+        self.service = service
+        cfg = service.config
+        scenario = cfg.scenario()
+        self.h = 1.0 / scenario.controller.rate_hz
+        self.n_steps = int(round(scenario.duration_s / self.h))
+        self.lockstep = cfg.run.clock == "lockstep"
+        ids = sorted({i for n in node_ids for i in consumed_ids(n)})
+        self.bus = open_can_bus(service, ids)
+        self.axes = [DriveAxis(service, n, self.bus) for n in node_ids]
+        #: The drives a received frame is for: all of them for NMT, SYNC and the
+        #: master's heartbeat, its own for an RPDO or SDO request.
+        self.consumers: dict[int, list[DriveAxis]] = collections.defaultdict(list)
+        for axis in self.axes:
+            for i in consumed_ids(axis.node_id):
+                self.consumers[i].append(axis)
+        #: Torque on reception (255): the torque of step k is the one in effect when
+        #: SYNC k+1 comes (after RPDO k), so the plant's step waits for the cycle.
+        self.on_reception = scenario.drive.actuation_delay_steps == 0
+
+    def handle(self, msg: can.Message, t: float) -> None:
+        for axis in self.consumers.get(msg.arbitration_id, ()):
+            axis.node.handle(msg, t)
+
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.service
         self.held: collections.deque = collections.deque()  # frames from a waiting SYNC on
         self.syncs = 0  # SYNC frames received: the n-th opens cycle n - 1
         self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
-        self.sent_before = 0  # frames put on the bus before this cycle's
         self.barrier = StepBarrier(self.n_steps, lambda k: ("truth", "sync"), self.on_step)
         s.ready()
         # On reception, the last step's torque goes with the master's last SYNC.
@@ -179,39 +258,42 @@ class DriveService:
             if payload.arbitration_id == wire.SYNC_ID:
                 if self.on_reception and self.syncs and not self.held:
                     k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
-                    self.publish_torque(k, k * self.h)
+                    for axis in self.axes:
+                        axis.publish_torque(k, k * self.h)
                 self.held.append(payload)
                 self.syncs += 1
                 self.barrier.arrive("sync", self.syncs - 1)
             elif self.held:  # after a SYNC that waits for its truth: after it
                 self.held.append(payload)
             else:
-                self.node.handle(payload, self.cycle_t)
+                self.handle(payload, self.cycle_t)
 
     def on_step(self, k: int, inputs: dict) -> None:
-        """SYNC k with the truth of step k: sample, apply, answer; then the frames
-        that came after SYNC k, up to the next SYNC."""
+        """SYNC k with the truth of step k: each drive samples, applies, answers; then
+        the frames that came after SYNC k, up to the next SYNC."""
         s, t = self.service, k * self.h
         self.cycle_t = t
-        if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
-            self.node.start(t)
-        self.faulty.advance(k, t)
-        self.feedback(inputs["truth"])
-        self.node.tick(t)
-        self.node.handle(self.held.popleft(), t)
-        self.publish_faults()
-        sent = self.faulty.sent
-        if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
-            s.publish(
-                keys.clock_done(f"drive{self.node_id}"),
-                messages.StepDone(k, sent - self.sent_before).encode(),
-            )
-        else:
-            self.publish_torque(k, t, sent - self.sent_before)
-        self.sent_before = sent
+        sync, truth = self.held.popleft(), inputs["truth"]
+        for axis in self.axes:
+            if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
+                axis.node.start(t)
+            axis.faulty.advance(k, t)
+            axis.feedback(truth)
+            axis.node.tick(t)
+            axis.node.handle(sync, t)
+            axis.publish_faults()
+            sent = axis.faulty.sent
+            if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
+                s.publish(
+                    keys.clock_done(axis.name),
+                    messages.StepDone(k, sent - axis.sent_before).encode(),
+                )
+            else:
+                axis.publish_torque(k, t, sent - axis.sent_before)
+            axis.sent_before = sent
         held = self.held
         while held and held[0].arbitration_id != wire.SYNC_ID:
-            self.node.handle(held.popleft(), t)
+            self.handle(held.popleft(), t)
         s.step, s.t = k + 1, t + self.h
         s.health()
 
@@ -219,9 +301,9 @@ class DriveService:
     def run_realtime(self) -> None:
         s = self.service
         self.wall0 = time.monotonic()
-        self.node.start(0.0)
+        for axis in self.axes:
+            axis.node.start(0.0)
         s.ready()
-        self.last_torque = None
         self.finished = False
 
         def watchdog() -> None:
@@ -229,8 +311,9 @@ class DriveService:
             # and plant have gone quiet must still see its RPDO watchdog expire.
             with s.exclusive():
                 t = time.monotonic() - self.wall0
-                self.node.tick(t)
-                self._publish_if_changed(t)
+                for axis in self.axes:
+                    axis.node.tick(t)
+                    axis.publish_if_changed(s.step, t)
 
         s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
 
@@ -238,7 +321,8 @@ class DriveService:
         s = self.service
         t = time.monotonic() - self.wall0
         if kind == "truth":
-            self.feedback(payload)
+            for axis in self.axes:
+                axis.feedback(payload)
             s.step, s.t = payload.step, payload.t
             if payload.step >= self.n_steps:
                 self.finished = True
@@ -246,74 +330,52 @@ class DriveService:
                 return
             # The monitors run on the plant's steps too: a drive whose master has
             # gone quiet (no SYNC, no RPDO) must still see its watchdog expire.
-            self.node.tick(t)
+            for axis in self.axes:
+                axis.node.tick(t)
         elif kind == "can":
             msg = payload
             cob_id = msg.arbitration_id
-            if cob_id == wire.SYNC_ID:
-                if self.node.nmt_state == wire.NMT_OPERATIONAL and self._sync_wall is not None:
-                    # CiA 301: a cycle is missed when its RPDO is not in by the next SYNC;
-                    # SYNCs the master never sent (a gap of whole periods) are cycles missed.
-                    periods = max(1, round((msg.timestamp - self._sync_wall) / self.h))
-                    self.cycles += periods
-                    self.missed_cycles += periods - 1 + (not self._rpdo_seen)
-                self._rpdo_seen = False
-                self._sync_wall = msg.timestamp
-                self.faulty.advance(s.step, s.t)
-                self.node.tick(t)
-            self.node.handle(msg, t)
-            if cob_id == self.rpdo_id and not self._rpdo_seen and self._sync_wall is not None:
-                latency = time.time() - self._sync_wall
-                self.latencies_us.append(latency * 1e6)
-                self._rpdo_seen = True
-                if latency > self.h:  # in after SYNC k+1 was due (which may come late)
-                    self.missed_cycles += 1
-        self._publish_if_changed(t)
+            for axis in self.consumers.get(cob_id, ()):
+                if cob_id == wire.SYNC_ID:
+                    axis.on_sync_realtime(msg)
+                    axis.faulty.advance(s.step, s.t)
+                    axis.node.tick(t)
+                axis.node.handle(msg, t)
+                if cob_id == axis.rpdo_id:
+                    axis.on_rpdo_realtime()
+        for axis in self.axes:
+            axis.publish_if_changed(s.step, t)
         s.health()
 
-    def _publish_if_changed(self, t: float) -> None:
-        if self.node.torque_nm != self.last_torque:
-            self.last_torque = self.node.torque_nm
-            self.publish_torque(self.service.step, t)
-
-    def latency_report(self) -> dict:
-        lat = np.array(self.latencies_us)
-        cycles = {"cycles": self.cycles, "missed_cycles": self.missed_cycles}
-        if lat.size == 0:
-            return {"node": self.node_id, "samples": 0, **cycles}
-        return {
-            "node": self.node_id,
-            **cycles,
-            "samples": int(lat.size),
-            "sync_to_torque_p50_us": float(np.percentile(lat, 50)),
-            "sync_to_torque_p99_us": float(np.percentile(lat, 99)),
-            "sync_to_torque_max_us": float(lat.max()),
-        }
-
     def close(self) -> None:
-        self.node.close()
+        for axis in self.axes:
+            axis.node.close()
         close_can_bus(self.service, self.bus)
 
 
 def run(service: Service) -> int:
-    node_id = service.args.node_id
-    drive = DriveService(service, node_id)
+    drives = DriveService(service, service.args.node_id)
     service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
     try:
-        drive.run_lockstep() if drive.lockstep else drive.run_realtime()
+        drives.run_lockstep() if drives.lockstep else drives.run_realtime()
     finally:
         service.stop.set()
-        drive.close()
-        report = drive.latency_report() | {
-            "counters": vars(drive.node.counters_snapshot()),
-            "faults_injected": drive.faults.counts,
-        }
-        if drive.faults.counts:
-            service.info("faults injected", **drive.faults.counts)
+        drives.close()
         run_dir = service.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / f"drive{node_id}_report.json").write_text(json.dumps(report, default=str))
+        for axis in drives.axes:
+            report = axis.report()
+            if axis.faults.counts:
+                service.info("faults injected", node=axis.node_id, **axis.faults.counts)
+            (run_dir / f"{axis.name}_report.json").write_text(json.dumps(report, default=str))
     return 0
+
+
+class _NodeIds(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        if len(set(values)) != len(values):
+            parser.error(f"{option_string}: a node id given twice: {values}")
+        setattr(namespace, self.dest, values)
 
 
 def main(argv=None) -> int:
@@ -325,10 +387,13 @@ def main(argv=None) -> int:
         extra_args=lambda p: p.add_argument(
             "--node-id",
             type=int,
+            nargs="+",
+            action=_NodeIds,
             required=True,
             choices=wire.DRIVE_NODE_IDS,
-            help="CANopen node id (1..3)",
+            help="CANopen node id (1..3); several: a rack of drives in this process",
         ),
+        name_of=lambda args: drive_process_name(args.node_id),
     )
 
 

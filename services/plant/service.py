@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from bus_schemas import keys, messages
+from isp_hil import runconfig
 from isp_hil.clock import RealTimeSchedule, StepBarrier
-from isp_hil.runconfig import SERVICES
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.sim import initial_joints
@@ -163,16 +163,18 @@ class PlantRun:
     def run_realtime(self) -> None:
         s = self.service
         latest = np.zeros(3)
+        drive_processes = runconfig.drive_processes(s.config.run.drives)
 
         def on_event(kind: str, key: str, payload) -> None:
             if kind == "alive":
                 # The drives' tokens also go as the run ends: only a loss during it counts.
-                if not payload and key.rsplit("/", 1)[-1] in DRIVES and self.k < self.n_steps:
+                nodes = drive_processes.get(key.rsplit("/", 1)[-1], ())
+                if not payload and self.k < self.n_steps:
                     # A drive process that died has no power stage left: its torque is off.
-                    node = DRIVES.index(key.rsplit("/", 1)[-1]) + 1
-                    latest[node - 1] = 0.0
-                    s.count("drives_lost")
-                    s.warn("drive gone: its torque is off", node=node, t=round(s.t, 4))
+                    for node in nodes:
+                        latest[node - 1] = 0.0
+                        s.count("drives_lost")
+                        s.warn("drive gone: its torque is off", node=node, t=round(s.t, 4))
                 return
             _take_torque(s, (kind, key, payload), latest, self.limit_nm)
 
@@ -215,7 +217,9 @@ def run(service: Service) -> int:
     plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     service.ready()
     wait_until_ready(
-        service, [s for s in SERVICES if s != "plant"] + (["recorder"] if cfg.run.record else [])
+        service,
+        [s for s in runconfig.service_names(cfg.run.drives) if s != "plant"]
+        + (["recorder"] if cfg.run.record else []),
     )
     service.info("running", clock=cfg.run.clock, steps=plant.n_steps, rate_hz=1.0 / plant.h)
     service.health("running")
