@@ -50,6 +50,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bus_schemas import canopen as wire
 from isp_hil.scenario import ScenarioError, tomllib
 
 CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
@@ -69,23 +70,16 @@ OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 
 
 def can_object(cob_id: int) -> tuple[str, int | None]:
-    """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set)."""
-    if cob_id == 0x000:
-        return "NMT", None
-    if cob_id == 0x080:
-        return "SYNC", None
-    base, node = cob_id & 0x780, cob_id & 0x7F
-    kind = {
-        0x080: "EMCY",
-        0x180: "TPDO",
-        0x280: "TPDO",
-        0x200: "RPDO",
-        0x300: "RPDO",
-        0x580: "SDO",
-        0x600: "SDO",
-        0x700: "HEARTBEAT",
-    }.get(base, "OTHER")
-    return kind, node
+    """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set).
+
+    The object is the service ``wire.describe_cob_id`` names, without its number or
+    direction (TPDO2 -> TPDO, SDO_TX -> SDO); node None for the broadcast services.
+    """
+    described = wire.describe_cob_id(cob_id)
+    if described is None:
+        return "OTHER", None
+    service, node = described
+    return service.split("_")[0].rstrip("1234"), node or None
 
 
 @dataclass

@@ -62,8 +62,20 @@ SERIES_COLUMNS = {
 }
 
 
-#: The drive that sent a frame (TPDOs, EMCY, SDO response, heartbeat), by COB-ID.
-DRIVE_OF_COB_ID = {base + n: n for n in NODES for base in (0x180, 0x280, 0x080, 0x580, 0x700)}
+#: What the master consumes from each drive (EMCY, TPDO1, TPDO2, SDO answer,
+#: heartbeat): COB-ID -> the drive that sent it. A lookup, as the lockstep loop
+#: counts every frame.
+DRIVE_OF_COB_ID = {
+    cob_id(n): n
+    for n in NODES
+    for cob_id in (
+        wire.emcy_id,
+        wire.tpdo_id,
+        lambda n: wire.tpdo_id(n, 2),
+        wire.sdo_tx_id,
+        wire.heartbeat_id,
+    )
+}
 
 
 def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
@@ -99,22 +111,11 @@ class ControllerService:
         self.n_steps = int(round(self.scenario.duration_s / self.h))
         #: Real time: SYNC from the bus's cyclic task (CAN_BCM on SocketCAN), not the schedule.
         self.cyclic_sync = cfg.can.sync == "cyclic"
-        # What the master consumes: each drive's EMCY, TPDOs, SDO answers, heartbeat;
-        # and a cyclic SYNC, which opens the cycle (the Zenoh bus's task is this bus).
+        # What the master consumes: the drives' frames; and a cyclic SYNC, which
+        # opens the cycle (the Zenoh bus's task is this bus).
         self.bus = open_can_bus(
             service,
-            [
-                f(n)
-                for n in NODES
-                for f in (
-                    wire.emcy_id,
-                    wire.tpdo_id,
-                    lambda n: wire.tpdo_id(n, 2),
-                    wire.sdo_tx_id,
-                    wire.heartbeat_id,
-                )
-            ]
-            + ([wire.SYNC_ID] if self.cyclic_sync else []),
+            [*DRIVE_OF_COB_ID] + ([wire.SYNC_ID] if self.cyclic_sync else []),
             receive_own=self.cyclic_sync,
         )
         self.injector = FaultInjector(
