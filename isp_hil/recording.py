@@ -38,6 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from bus_schemas import can_frame, keys
 from bus_schemas import recording as table
+from bus_schemas.canopen import SYNC_ID
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ class CycleOrder:
     clocks: across hosts they must agree to within a cycle. ``push`` returns what
     is complete; ``flush`` returns the rest."""
 
-    def __init__(self, sync_id: int = 0x080):
+    def __init__(self, sync_id: int = SYNC_ID):
         self._sync_id = sync_id
         self._cycles = [_Cycle(None, -math.inf)]  # oldest first; at most two held
         self._arrivals = 0

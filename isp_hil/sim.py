@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from bus_schemas.canopen import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
 from isp_hil.fault_injector import FaultInjector
@@ -190,7 +191,7 @@ class EmbeddedBuses:
             self._on_bus(t, c, d)
             self._deliver(k, c, d, t, encoders[(c & 0x7F) - 1])
         self._late = [x for x in self._late if x[0] > k]
-        syncs = self.controller.can_frame(t, 0x080, b"")
+        syncs = self.controller.can_frame(t, SYNC_ID, b"")
         for c, d, _ in syncs:
             self._on_bus(t, c, d)
         if not syncs:
