@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import can
 import canopen
@@ -30,6 +31,25 @@ class CountingNetwork(canopen.Network):
         threads), and its check for a Notifier's error, left to the next SDO or NMT."""
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
         self._counters.sent += 1
+
+
+class FrameTime:
+    """The time a CANopen endpoint stamps on what it does, for the drive node and the
+    master: the endpoint sets ``_clock`` (None: none) and ``_now`` (the last time it
+    was handed)."""
+
+    _clock: Callable[[], float] | None
+    _now: float
+
+    def _time(self, t: float | None) -> float:
+        """``t`` if the caller gives it (and kept as the last time), else the clock's
+        time, else the last time handed in."""
+        if t is not None:
+            self._now = t
+            return t
+        if self._clock is not None:
+            return self._clock()
+        return self._now
 
 
 class HandleListener(can.Listener):

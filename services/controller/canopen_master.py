@@ -52,6 +52,7 @@ from bus_schemas.canopen import Cia402State as S
 from bus_schemas.pdo import codec_of
 from isp_hil.transport.canopen_glue import (
     CountingNetwork,
+    FrameTime,
     HandleListener,
     count_unconsumed,
     screen,
@@ -166,7 +167,7 @@ _TOWARDS_ENABLED = {
 }
 
 
-class CanopenMaster:
+class CanopenMaster(FrameTime):
     """CANopen master for CiA 402 torque drives on one bus."""
 
     EMERGENCY_LOG = 256
@@ -253,14 +254,6 @@ class CanopenMaster:
                 return False
             c.handled += 1
             return True
-
-    def _time(self, t: float | None) -> float:
-        if t is not None:
-            self._now = t
-            return t
-        if self._clock is not None:
-            return self._clock()
-        return self._now
 
     def _notify(self, cob_id: int, data: bytes, t: float) -> None:
         self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO client, PDO maps

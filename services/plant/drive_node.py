@@ -48,6 +48,7 @@ from bus_schemas.canopen import Cia402State
 from bus_schemas.pdo import PdoLayoutError, codec_of
 from isp_hil.transport.canopen_glue import (
     CountingNetwork,
+    FrameTime,
     HandleListener,
     count_unconsumed,
     screen,
@@ -90,7 +91,7 @@ class _Rx:
     handler: Callable[[int, bytes, float], str]
 
 
-class DriveNode:
+class DriveNode(FrameTime):
     """A CiA 402 drive on a CAN bus: CANopen node around a CiA402Drive model."""
 
     def __init__(
@@ -240,14 +241,6 @@ class DriveNode:
             self._notifier = None
 
     # --- frame handling ------------------------------------------------------------------------
-
-    def _time(self, t: float | None) -> float:
-        if t is not None:
-            self._now = t
-            return t
-        if self._clock is not None:
-            return self._clock()
-        return self._now
 
     def _handle(self, msg: can.Message, t: float) -> bool:
         c = self.counters
