@@ -51,7 +51,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas import canopen as wire
-from isp_hil.scenario import ScenarioError, tomllib
+from isp_hil.scenario import ScenarioError
+from isp_hil.tomlfile import read_toml
 
 CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
 KINDS = CAN_KINDS + (
@@ -160,12 +161,7 @@ def _fault_from_dict(i: int, d: dict) -> Fault:
 def load_fault_plan(path: str | Path | None) -> FaultPlan:
     if not path:
         return FaultPlan()
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ScenarioError(f"cannot read fault plan {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"fault plan {path} is not valid TOML: {exc}") from exc
+    data = read_toml(path, "fault plan", ScenarioError)
     unknown = set(data) - {"fault", "seed"}
     if unknown:
         raise ScenarioError(f"unknown key(s) in fault plan: {', '.join(sorted(unknown))}")

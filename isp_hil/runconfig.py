@@ -11,7 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario, tomllib
+from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario
+from isp_hil.tomlfile import read_toml
 
 CLOCKS = ("lockstep", "realtime")
 SERVICES = ("vessel", "plant", "drive1", "drive2", "drive3", "ins", "controller")
@@ -154,13 +155,7 @@ class RunConfig:
 
 
 def load_run_config(path: str | Path) -> RunConfig:
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ScenarioError(f"cannot read run config {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"run config {path} is not valid TOML: {exc}") from exc
-    config = _build(RunConfig, data, "")
+    config = _build(RunConfig, read_toml(path, "run config", ScenarioError), "")
     config.validate()
     config.scenario()  # fail now, not in the middle of a run
     from isp_hil.faults import load_fault_plan

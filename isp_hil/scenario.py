@@ -9,20 +9,15 @@ apply on top of it.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from isp_hil.tomlfile import read_toml
 from services.controller.config import ControllerConfig
 from services.plant.config import FrictionConfig
 from services.sensors.config import EncoderConfig, InsConfig
 from services.vessel.config import VesselConfig
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 
 class ScenarioError(ValueError):
@@ -235,14 +230,7 @@ def load_scenario(
     """The scenario of a TOML file (None: the defaults) on top of ``preset`` (None:
     the file's top-level ``preset`` key, else hardware), with ``overrides`` (tables
     as in a file, e.g. from command-line options) on top of the file."""
-    data: dict = {}
-    if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except OSError as exc:
-            raise ScenarioError(f"cannot read scenario {path}: {exc.strerror}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(f"scenario {path} is not valid TOML: {exc}") from exc
+    data = {} if path is None else read_toml(path, "scenario", ScenarioError)
     return scenario_from_dict(merge(data, overrides or {}), preset)
 
 

@@ -50,7 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from isp_hil.faults import FaultPlan, load_fault_plan
-from isp_hil.scenario import Scenario, ScenarioError, load_scenario, to_dict, tomllib
+from isp_hil.scenario import Scenario, ScenarioError, load_scenario, to_dict
+from isp_hil.tomlfile import read_toml
 from services.controller.config import KINDS
 
 RESULTS = "results.parquet"
@@ -434,13 +435,7 @@ def _validate_point(point_dict: dict, values: dict, controllers: list[str]) -> N
 
 def load_plan(path: str | Path) -> SweepPlan:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise PlanError(f"cannot read plan {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise PlanError(f"plan {path} is not valid TOML: {exc}") from exc
-    return parse_plan(data, path)
+    return parse_plan(read_toml(path, "plan", PlanError), path)
 
 
 # ----------------------------------------------------------------------- one run (worker)
