@@ -28,6 +28,7 @@ import zenoh
 
 from bus_schemas import keys, messages
 from bus_schemas.canopen import DRIVE_NODE_IDS
+from isp_hil.ratelimit import RateLimit
 from isp_hil.runconfig import RunConfig, load_run_config
 from isp_hil.scenario import ScenarioError
 from isp_hil.startup import startup_done
@@ -91,7 +92,7 @@ class Service:
         self.stop = threading.Event()
         self.counters: dict[str, int] = {}
         self._count_lock = threading.Lock()
-        self._last_reject_log: dict[str, float] = {}
+        self._reject_log = RateLimit(1.0)
         self.state = "starting"
         self.step = 0
         self.t = 0.0
@@ -124,9 +125,7 @@ class Service:
         """Count a rejected input as ``rejected_<what>`` and log it, at most once a
         second per kind (a flood of garbage must not flood the log)."""
         self.count(f"rejected_{what}")
-        now = time.monotonic()
-        if now - self._last_reject_log.get(what, -1e9) >= 1.0:
-            self._last_reject_log[what] = now
+        if self._reject_log.admit(what) is not None:
             self.warn(
                 f"rejected {what}",
                 error=error,

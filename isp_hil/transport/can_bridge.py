@@ -29,6 +29,7 @@ from collections.abc import Sequence
 
 import can
 
+from isp_hil.ratelimit import RateLimit
 from isp_hil.transport.can_zenoh import DEFAULT_CHANNEL, ZenohCanBus
 from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CONNECT, ENV_MODE
 
@@ -53,6 +54,7 @@ class CanBridge:
         self.to_zenoh = 0
         self.from_zenoh = 0
         self.send_errors = 0
+        self._send_error_log = RateLimit(1.0)  # per direction
         self.failed: BaseException | None = None
         self.stopped = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -104,7 +106,7 @@ class CanBridge:
                 dst.send(msg)
             except (can.CanError, ValueError, OSError) as exc:
                 self.send_errors += 1
-                if self.send_errors <= 10 or self.send_errors % 1000 == 0:
+                if self._send_error_log.admit(direction) is not None:
                     log.warning("%s: send failed (%d so far): %s", direction, self.send_errors, exc)
                 continue
             setattr(self, counter, getattr(self, counter) + 1)

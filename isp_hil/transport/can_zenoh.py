@@ -71,6 +71,7 @@ import zenoh
 from can import BusState, CanProtocol
 
 from bus_schemas import can_frame, keys
+from isp_hil.ratelimit import RateLimit
 from isp_hil.transport.zenoh_session import (
     EndpointsLike,
     ZenohConfigError,
@@ -90,29 +91,6 @@ DEFAULT_RX_QUEUE_SIZE = 65536
 IGNORED_KWARGS = ("bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial")
 _FORBIDDEN_IN_CHANNEL = set("/*$?#") | {" ", "\t", "\n"}
 _CLOSED = object()
-
-
-class _RateLimitedLog:
-    """Logs at most one message per ``interval`` seconds, counting the others."""
-
-    def __init__(self, logger: logging.Logger, interval: float = 5.0) -> None:
-        self._logger = logger
-        self._interval = interval
-        self._last = -float("inf")
-        self._suppressed = 0
-        self._lock = threading.Lock()
-
-    def warning(self, fmt: str, *args: object) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last < self._interval:
-                self._suppressed += 1
-                return
-            suppressed, self._suppressed, self._last = self._suppressed, 0, now
-        if suppressed:
-            fmt += " (%d more since the last report)"
-            args = (*args, suppressed)
-        self._logger.warning(fmt, *args)
 
 
 def channel_name(channel: Any) -> str:
@@ -180,8 +158,8 @@ class ZenohCanBus(can.BusABC):
         self._sender = secrets.randbits(64) | 1  # never 0 (anonymous)
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._counter_lock = threading.Lock()
-        self._bad_log = _RateLimitedLog(log)
-        self._overrun_log = _RateLimitedLog(log)
+        self._bad_log = RateLimit(5.0)
+        self._overrun_log = RateLimit(5.0)
         self._state = BusState.ACTIVE
         self._closed = False
         self._probe: zenoh.Publisher | None = None
@@ -417,6 +395,7 @@ class ZenohCanBus(can.BusABC):
             with self._counter_lock:
                 self.overrun_frames += 1
             self._overrun_log.warning(
+                log,
                 "zenoh CAN channel %s: receive queue full (%d frames), frame dropped",
                 self._channel,
                 self._rx_limit,
@@ -429,6 +408,7 @@ class ZenohCanBus(can.BusABC):
             self.rejected_frames += 1
             count = self.rejected_frames
         self._bad_log.warning(
+            log,
             "zenoh CAN channel %s: rejected payload (%d so far): %s [%s%s]",
             self._channel,
             count,
