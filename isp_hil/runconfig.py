@@ -6,8 +6,6 @@ buses. Pointing the controller at real hardware is a change here only:
 
 from __future__ import annotations
 
-# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
-# scouting and sets every endpoint explicitly.
 from dataclasses import dataclass, field
 from pathlib import Path
 

@@ -17,8 +17,6 @@ Frames keep the CAN side's receive timestamps on Zenoh (``preserve_timestamps``)
 
 from __future__ import annotations
 
-# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
-# scouting and sets every endpoint explicitly.
 import argparse
 import errno
 import logging
@@ -173,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.error("%s", exc)
             return 2
         try:
-            try:
+            try:  # its session: multicast scouting off, every endpoint explicit
                 zenoh_bus = ZenohCanBus(
                     args.zenoh_channel,
                     connect=args.connect,

@@ -54,8 +54,6 @@ Payloads on the key that are not valid frames are counted in
 
 from __future__ import annotations
 
-# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
-# scouting and sets every endpoint explicitly.
 import contextlib
 import logging
 import queue
@@ -188,7 +186,7 @@ class ZenohCanBus(can.BusABC):
                 endpoints = parse_endpoints(connect)
             else:  # a router connects nowhere unless told to
                 endpoints = [] if mode == "router" else default_connect()
-            try:
+            try:  # open_session: multicast scouting off, every endpoint explicit
                 self._session = open_session(mode, endpoints, listen)
             except ZenohConfigError:
                 raise  # a bad argument: ValueError

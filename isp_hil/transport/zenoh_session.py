@@ -1,8 +1,9 @@
 """The one place that builds a Zenoh config and opens a Zenoh session.
 
 Every config made here disables multicast scouting (and gossip scouting unless
-asked for) and lists its endpoints explicitly, as the network rules of
-design.md require. Defaults come from the environment:
+asked for) and lists its endpoints explicitly: the project's rule for every
+Zenoh session it opens (README, "Buses and tools"). Defaults come from the
+environment:
 
 - ``ISP_HIL_ZENOH``: comma-separated connect endpoints, default
   ``tcp/127.0.0.1:7447``.
