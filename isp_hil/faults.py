@@ -50,7 +50,9 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from isp_hil.scenario import ScenarioError, tomllib
+from bus_schemas import canopen as wire
+from isp_hil.scenario import ScenarioError
+from isp_hil.tomlfile import read_toml
 
 CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
 KINDS = CAN_KINDS + (
@@ -69,23 +71,16 @@ OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 
 
 def can_object(cob_id: int) -> tuple[str, int | None]:
-    """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set)."""
-    if cob_id == 0x000:
-        return "NMT", None
-    if cob_id == 0x080:
-        return "SYNC", None
-    base, node = cob_id & 0x780, cob_id & 0x7F
-    kind = {
-        0x080: "EMCY",
-        0x180: "TPDO",
-        0x280: "TPDO",
-        0x200: "RPDO",
-        0x300: "RPDO",
-        0x580: "SDO",
-        0x600: "SDO",
-        0x700: "HEARTBEAT",
-    }.get(base, "OTHER")
-    return kind, node
+    """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set).
+
+    The object is the service ``wire.describe_cob_id`` names, without its number or
+    direction (TPDO2 -> TPDO, SDO_TX -> SDO); node None for the broadcast services.
+    """
+    described = wire.describe_cob_id(cob_id)
+    if described is None:
+        return "OTHER", None
+    service, node = described
+    return service.split("_")[0].rstrip("1234"), node or None
 
 
 @dataclass
@@ -166,12 +161,7 @@ def _fault_from_dict(i: int, d: dict) -> Fault:
 def load_fault_plan(path: str | Path | None) -> FaultPlan:
     if not path:
         return FaultPlan()
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ScenarioError(f"cannot read fault plan {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"fault plan {path} is not valid TOML: {exc}") from exc
+    data = read_toml(path, "fault plan", ScenarioError)
     unknown = set(data) - {"fault", "seed"}
     if unknown:
         raise ScenarioError(f"unknown key(s) in fault plan: {', '.join(sorted(unknown))}")

@@ -6,13 +6,12 @@ buses. Pointing the controller at real hardware is a change here only:
 
 from __future__ import annotations
 
-# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
-# scouting and sets every endpoint explicitly.
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas.canopen import DRIVE_NODE_IDS
-from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario, tomllib
+from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario
+from isp_hil.tomlfile import read_toml
 
 CLOCKS = ("lockstep", "realtime")
 #: How the drives run: separate, a process per drive (drive1..3); rack, one process
@@ -183,13 +182,7 @@ class RunConfig:
 
 
 def load_run_config(path: str | Path) -> RunConfig:
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except OSError as exc:
-        raise ScenarioError(f"cannot read run config {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"run config {path} is not valid TOML: {exc}") from exc
-    config = _build(RunConfig, data, "")
+    config = _build(RunConfig, read_toml(path, "run config", ScenarioError), "")
     config.validate()
     config.scenario()  # fail now, not in the middle of a run
     from isp_hil.faults import load_fault_plan
