@@ -42,10 +42,14 @@ from isp_hil.runconfig import (
     DRIVE_LAYOUTS,
     SERVICES,
     SYNC_PRODUCERS,
+    CanSettings,
+    RunConfig,
+    RunSettings,
+    ZenohSettings,
     drive_processes,
     service_names,
 )
-from isp_hil.scenario import PRESETS
+from isp_hil.scenario import PRESETS, ScenarioError
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
 from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
 from services.controller.config import KINDS
@@ -204,34 +208,43 @@ def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
 PEER_LISTEN = ["tcp/127.0.0.1:0"]
 
 
-def write_run_config(
-    path: Path, args, run_dir: Path, connect: list[str], certs: Path | None = None
-) -> None:
-    scenario = str(Path(args.scenario).resolve()) if args.scenario else ""
-    path.write_text(
-        "[run]\n"
-        f'clock = "{args.clock}"\nduration_s = {args.duration}\nseed = {args.seed}\n'
-        f'controller = "{args.controller}"\nscenario = {json.dumps(scenario)}\n'
-        f"run_dir = {json.dumps(str(run_dir))}\n"
-        f"rpdo_timeout_ms = {args.rpdo_timeout_ms}\n"
-        f"rate_hz = {args.rate or 0.0}\n"
-        f'preset = "{args.preset or ""}"\n'
-        f'drives = "{args.drives}"\n'
-        f"faults = {json.dumps(str(Path(args.faults).resolve()) if args.faults else '')}\n"
-        f"record = {json.dumps(str(Path(args.record).resolve()) if args.record else '')}\n"
-        "[zenoh]\n"
-        f"connect = {json.dumps(connect)}\n"
-        f'mode = "{args.zenoh_mode}"\n'
-        f"listen = {json.dumps(PEER_LISTEN if args.zenoh_mode == 'peer' else [])}\n"
-        f"certs = {json.dumps(str(certs) if certs else '')}\n"
-        "[can]\n"
-        f"interface = {json.dumps(args.can_interface)}\n"
-        f"channel = {json.dumps(args.can_channel)}\n"
-        f'sync = "{args.sync}"\n'
+def run_config(args, run_dir: Path, connect: list[str], certs: Path | None = None) -> RunConfig:
+    """The run config of one host's services, from start_all's arguments."""
+
+    def absolute(path: str | None) -> str:  # the services may run in another folder
+        return str(Path(path).resolve()) if path else ""
+
+    config = RunConfig(
+        run=RunSettings(
+            clock=args.clock,
+            duration_s=args.duration,
+            seed=args.seed,
+            controller=args.controller,
+            scenario=absolute(args.scenario),
+            run_dir=str(run_dir),
+            faults=absolute(args.faults),
+            record=absolute(args.record),
+            rpdo_timeout_ms=args.rpdo_timeout_ms,
+            rate_hz=args.rate or 0.0,
+            preset=args.preset or "",
+            drives=args.drives,
+        ),
+        zenoh=ZenohSettings(
+            connect=connect,
+            mode=args.zenoh_mode,
+            listen=list(PEER_LISTEN) if args.zenoh_mode == "peer" else [],
+            certs=str(certs) if certs else "",
+        ),
+        can=CanSettings(interface=args.can_interface, channel=args.can_channel, sync=args.sync),
     )
+    try:
+        config.validate()
+    except ScenarioError as exc:
+        raise LaunchError(f"bad run config: {exc}") from exc
+    return config
 
 
-def main(argv=None) -> int:
+def argument_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ops/start_all.sh",
         description=__doc__,
@@ -312,6 +325,11 @@ def main(argv=None) -> int:
         help="give up on a run that has not ended after S s of wall time, start-up "
         "included (default 600 + 60 x duration; an emulated VM needs more)",
     )
+    return p
+
+
+def main(argv=None) -> int:
+    p = argument_parser()
     args = p.parse_args(argv)
     if not args.duration > 0:
         p.error("--duration must be > 0")
@@ -403,6 +421,9 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     say = launcher.say
     say(f"run folder {run_dir}")
     certs = make_run_certs(hosts, run_dir) if args.secure else None
+    configs = {host.name: run_dir / f"run-{host.name}.toml" for host in hosts}
+    for host in hosts:  # all written before anything starts: a bad one stops the launch
+        run_config(args, run_dir, [host.endpoint], certs).save(configs[host.name])
     for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]
@@ -416,8 +437,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     # The services start beside their router (their Python start-up is the longer
     # wait): each retries its router for ROUTER_WAIT_S.
     for host in hosts:
-        config = run_dir / f"run-{host.name}.toml"
-        write_run_config(config, args, run_dir, [host.endpoint], certs)
+        config = configs[host.name]
         if args.record and host is hosts[0]:  # subscribed before the plant starts the clock
             launcher.start(
                 "recorder",
@@ -448,7 +468,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         name: (cmd, host.prefix)
         for host in hosts
         for name in host.services
-        for cmd in [service_command(isp, name, run_dir / f"run-{host.name}.toml")]
+        for cmd in [service_command(isp, name, configs[host.name])]
     }
     kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
     if kills.pending:

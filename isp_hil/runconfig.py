@@ -6,8 +6,10 @@ buses. Pointing the controller at real hardware is a change here only:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import tomli_w
 
 from bus_schemas.canopen import DRIVE_NODE_IDS
 from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario
@@ -179,6 +181,13 @@ class RunConfig:
     @property
     def run_dir(self) -> Path:
         return Path(self.run.run_dir)
+
+    def to_toml(self) -> str:
+        """Every setting, one table per section: what :func:`load_run_config` reads."""
+        return tomli_w.dumps(asdict(self))
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_toml())
 
 
 def load_run_config(path: str | Path) -> RunConfig:

@@ -1,0 +1,93 @@
+"""The run config writes itself (RunConfig.to_toml) and loads back the same."""
+
+from __future__ import annotations
+
+import pytest
+from e2e import ROOT
+
+from isp_hil import launcher
+from isp_hil.runconfig import (
+    CanSettings,
+    MavlinkSettings,
+    RunConfig,
+    RunSettings,
+    ZenohSettings,
+    load_run_config,
+)
+
+FAULTS = ROOT / "examples" / "faults" / "tpdo-drop-5pct.toml"
+
+
+def test_a_config_with_every_setting_changed_loads_back_equal(tmp_path):
+    config = RunConfig(
+        run=RunSettings(
+            clock="realtime",
+            duration_s=2.5,
+            seed=7,
+            controller="ctpid",
+            run_dir=str(tmp_path / "run"),
+            faults=str(FAULTS),
+            record=str(tmp_path / "run.mcap"),
+            cycle_deadline_ms=0.5,
+            rpdo_timeout_ms=50,
+            step_timeout_s=3.0,
+            rate_hz=500.0,
+            preset="paper",
+            drives="rack",
+        ),
+        zenoh=ZenohSettings(
+            connect=["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"],
+            mode="peer",
+            listen=["tcp/127.0.0.1:0"],
+        ),
+        can=CanSettings(interface="socketcan", channel="vcan0"),
+        mavlink=MavlinkSettings(url="udpin:0.0.0.0:14550", ins_url="udpout:127.0.0.1:14550"),
+    )
+    path = tmp_path / "run.toml"
+    config.save(path)
+    assert load_run_config(path) == config
+
+
+def test_the_default_config_and_its_empty_strings_and_lists_load_back_equal(tmp_path):
+    path = tmp_path / "run.toml"
+    RunConfig().save(path)
+    text = path.read_text()
+    assert 'scenario = ""' in text and "listen = []" in text
+    assert load_run_config(path) == RunConfig()
+
+
+def test_the_launchers_config_says_what_its_arguments_say(tmp_path):
+    args = launcher.argument_parser().parse_args(
+        ["--duration", "3", "--clock", "realtime", "--seed", "4", "--rate", "250"]
+        + ["--preset", "paper", "--drives", "rack", "--faults", str(FAULTS), "--sync", "cyclic"]
+    )
+    args.zenoh_mode, args.rpdo_timeout_ms = "peer", 50  # what main makes of the defaults
+    path = tmp_path / "run-local.toml"
+    launcher.run_config(args, tmp_path, ["tcp/127.0.0.1:7450"]).save(path)
+    config = load_run_config(path)
+    assert config == RunConfig(
+        run=RunSettings(
+            clock="realtime",
+            duration_s=3.0,
+            seed=4,
+            run_dir=str(tmp_path),
+            faults=str(FAULTS),
+            rpdo_timeout_ms=50,
+            rate_hz=250.0,
+            preset="paper",
+            drives="rack",
+        ),
+        zenoh=ZenohSettings(
+            connect=["tcp/127.0.0.1:7450"], mode="peer", listen=launcher.PEER_LISTEN
+        ),
+        can=CanSettings(sync="cyclic"),
+    )
+    text = path.read_text()
+    assert 'mode = "peer"' in text and 'sync = "cyclic"' in text and 'drives = "rack"' in text
+
+
+def test_the_launcher_refuses_a_config_its_services_would_refuse(tmp_path):
+    args = launcher.argument_parser().parse_args(["--rate", "0.5"])
+    args.zenoh_mode, args.rpdo_timeout_ms = "peer", 0
+    with pytest.raises(launcher.LaunchError, match="rate_hz"):
+        launcher.run_config(args, tmp_path, ["tcp/127.0.0.1:7450"])
