@@ -40,7 +40,9 @@ from isp_hil.transport.zenoh_session import (
     open_session,
 )
 
-HEALTH_PERIOD_S = 1.0
+#: Health at most this often, and at least as a service steps or waits: twice a second,
+#: so that a reader showing it every second (start_all's progress) always has a new one.
+HEALTH_PERIOD_S = 0.5
 STARTUP_GRACE_S = 300.0
 #: Steps that get the start-up grace: the first, and those in which the drives come on.
 STARTUP_STEPS = 10
