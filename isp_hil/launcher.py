@@ -24,6 +24,7 @@ from __future__ import annotations
 # Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
 # scouting and sets every endpoint explicitly.
 import argparse
+import collections
 import contextlib
 import json
 import os
@@ -36,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bus_schemas import keys
 from isp_hil.faults import load_fault_plan
 from isp_hil.runconfig import (
     CLOCKS,
@@ -51,7 +53,15 @@ from isp_hil.runconfig import (
 )
 from isp_hil.scenario import PRESETS, ScenarioError
 from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
-from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CERTS, ENV_CONNECT, ENV_IDENTITY
+from isp_hil.transport.zenoh_session import (
+    DEFAULT_ENDPOINT,
+    ENV_CERTS,
+    ENV_CONNECT,
+    ENV_IDENTITY,
+    ZenohSessionError,
+    on_zenoh_thread,
+    open_session,
+)
 from services.controller.config import KINDS
 
 
@@ -114,12 +124,36 @@ class Launcher:
         self.run_dir = run_dir
         self.procs: list[tuple[str, subprocess.Popen]] = []
         self.err = quiet_stream
+        self.on_terminal = quiet_stream.isatty()
+        self._progress_shown = False  # the terminal's last line is an unended progress line
 
     def say(self, text: str) -> None:
         """To the terminal, and to start_all.log in the run folder, which keeps why
         a run ended when nobody kept the terminal's output."""
+        self.end_progress()  # the last progress line stays, above this one
         line = f"[start_all] {text}"
         print(line, file=self.err, flush=True)
+        self._log(line)
+
+    def show_progress(self, text: str, keep: bool) -> None:
+        """A progress line: on a terminal it replaces the one before; one to ``keep``
+        also goes to start_all.log, and to stderr when that is no terminal."""
+        if not self.on_terminal:
+            if keep:
+                self.say(text)
+            return
+        print(f"\r[start_all] {text}\x1b[K", end="", file=self.err, flush=True)
+        self._progress_shown = True
+        if keep:
+            self._log(f"[start_all] {text}")
+
+    def end_progress(self) -> None:
+        """End the terminal's progress line: what comes next goes below it."""
+        if self._progress_shown:
+            print(file=self.err, flush=True)
+            self._progress_shown = False
+
+    def _log(self, line: str) -> None:
         with open(self.run_dir / "start_all.log", "a") as log:
             log.write(line + "\n")
 
@@ -470,40 +504,19 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
         for name in host.services
         for cmd in [service_command(isp, name, configs[host.name])]
     }
-    kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir)
-    if kills.pending:
-        kills.connect(hosts[0].endpoint, certs)
-    deadline = time.monotonic() + args.timeout
-    t0 = time.monotonic()
-    next_report = t0 + 5.0
-    plant_done_at = None
-    while procs["plant"].poll() is None or (
-        procs["controller"].poll() is None and "controller" not in kills.killed
-    ):
-        failed = [
-            f"{n} ({exit_status(pr.returncode)})"
-            for n, pr in procs.items()
-            if not n.startswith("router") and pr.poll() not in (None, 0) and n not in kills.killed
-        ]
-        if failed:
+    session = join_run(launcher, hosts[0].endpoint, certs)
+    try:
+        kills = KillSchedule(load_fault_plan(args.faults), launcher, commands, run_dir, session)
+        if kills.pending and session is None:
             raise LaunchError(
-                f"service(s) failed: {', '.join(failed)}; see their logs in {run_dir}"
+                "kill faults are timed by the plant's health, which start_all cannot hear"
             )
-        if time.monotonic() > deadline:
-            raise LaunchError(f"the run did not finish in time (--timeout {args.timeout:.0f} s)")
-        kills.poll(procs)
-        if procs["plant"].poll() is not None:  # the run's time is over
-            plant_done_at = plant_done_at or time.monotonic()
-            if time.monotonic() - plant_done_at > CONTROLLER_GRACE_S:
-                # A controller restarted too late to see the plant's clock waits for it.
-                say("the plant has finished: stopping the controller")
-                _signal_group(procs["controller"], signal.SIGTERM)
-                procs["controller"].wait(30)
-        if time.monotonic() > next_report:
-            say(f"{time.monotonic() - t0:5.0f} s: {progress(run_dir)}")
-            next_report += 5.0
-        time.sleep(0.2)
-    kills.close()
+        expected = [*service_names(args.drives), *(["recorder"] if args.record else [])]
+        progress = RunProgress(session, expected, args.duration) if session else None
+        watch_run(launcher, procs, kills, progress, args)
+    finally:
+        if session is not None:
+            session.close()
     codes = {n: procs[n].returncode for n in ("plant", "controller") if n not in kills.killed}
     if any(codes.values()):
         raise LaunchError(f"run failed: exit codes {codes}; see the logs in {run_dir}")
@@ -533,6 +546,65 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
                 print(f"{key:32s} {metrics[key]}")
     say(f"done: logs and series in {run_dir}")
     return 0
+
+
+#: The progress line comes every second on a terminal (rewritten in place). In a pipe
+#: and start_all.log a line comes every second for the first FIRST_SECONDS_S of the
+#: run proper, otherwise every SPARSE_PROGRESS_PERIOD_S: long runs stay readable.
+PROGRESS_PERIOD_S = 1.0
+SPARSE_PROGRESS_PERIOD_S = 5.0
+FIRST_SECONDS_S = 10.0
+
+
+def watch_run(
+    launcher: Launcher, procs: dict, kills: KillSchedule, progress: RunProgress | None, args
+) -> None:
+    """Until the plant and the controller have ended: fail on a service that failed
+    or a run past its time, carry out the kills, show the progress (and at the end
+    how the plant ended)."""
+    deadline = time.monotonic() + args.timeout
+    t0 = time.monotonic()
+    next_progress, kept_at = t0 + PROGRESS_PERIOD_S, t0
+
+    def show_progress(keep: bool) -> None:
+        launcher.show_progress(f"{time.monotonic() - t0:5.0f} s: {progress.line()}", keep)
+
+    plant_done_at = None
+    while procs["plant"].poll() is None or (
+        procs["controller"].poll() is None and "controller" not in kills.killed
+    ):
+        failed = [
+            f"{n} ({exit_status(pr.returncode)})"
+            for n, pr in procs.items()
+            if not n.startswith("router") and pr.poll() not in (None, 0) and n not in kills.killed
+        ]
+        if failed:
+            raise LaunchError(
+                f"service(s) failed: {', '.join(failed)}; see their logs in {launcher.run_dir}"
+            )
+        if time.monotonic() > deadline:
+            raise LaunchError(f"the run did not finish in time (--timeout {args.timeout:.0f} s)")
+        if progress is not None:
+            progress.update()
+            kills.poll(procs, progress.running_since)
+        if procs["plant"].poll() is not None:  # the run's time is over
+            plant_done_at = plant_done_at or time.monotonic()
+            if time.monotonic() - plant_done_at > CONTROLLER_GRACE_S:
+                # A controller restarted too late to see the plant's clock waits for it.
+                launcher.say("the plant has finished: stopping the controller")
+                _signal_group(procs["controller"], signal.SIGTERM)
+                procs["controller"].wait(30)
+        now = time.monotonic()
+        if progress is not None and now >= next_progress:
+            next_progress = max(next_progress + PROGRESS_PERIOD_S, now)  # late: no burst
+            keep = progress.in_first_seconds() or now - kept_at >= SPARSE_PROGRESS_PERIOD_S
+            kept_at = now if keep else kept_at
+            show_progress(keep)
+        time.sleep(0.2)
+    if progress is not None:
+        progress.update()
+        show_progress(keep=True)
+        launcher.end_progress()  # before the metrics, on stdout
 
 
 def default_endpoint() -> str:
@@ -608,68 +680,114 @@ def startup_s(run_dir: Path, launched_at: float) -> float | None:
     return None
 
 
-def plant_started_at(run_dir: Path) -> float | None:
-    """Wall time (s since the epoch) at which the plant started running."""
+def join_run(launcher: Launcher, endpoint: str, certs: Path | None):
+    """start_all's Zenoh session, a client of the router at ``endpoint`` (in a secured
+    run as ``start_all``): it hears the services' health and announces the kills.
+    None, said why, when it cannot reach the router (one in another network namespace)."""
+    identity = Identity.load(certs, "start_all") if certs else None
     try:
-        for line in (run_dir / "plant.log").read_text().splitlines():
-            if '"running"' in line:
-                return json.loads(line)["ts"]
-    except (OSError, json.JSONDecodeError, KeyError):
+        return open_session("client", [endpoint], wait=5.0, identity=identity)
+    except ZenohSessionError as exc:
+        launcher.say(f"no progress to show: {exc}")
         return None
-    return None
+
+
+class RunProgress:
+    """The run as the services' health tells it (``keys.health_all``): each service's
+    state, and the plant's simulated time, which is the run's. A sample is noted on
+    zenoh's thread with the wall time it came, and read on the launcher's."""
+
+    def __init__(self, session, services: list[str], duration_s: float):
+        # Imported once the services have started (it imports numpy: 0.3 s).
+        from bus_schemas.messages import decode_health
+
+        self._decode = decode_health
+        self.services = services
+        self.duration_s = duration_s
+        self.states: dict[str, str] = {}
+        self.t = 0.0
+        #: Wall time (time.time()) of the plant's latest health, and of its "running".
+        self.t_came_at: float | None = None
+        self.running_since: float | None = None
+        self._came: collections.deque = collections.deque()
+        self._subscriber = session.declare_subscriber(
+            keys.health_all(), on_zenoh_thread(self._note)
+        )
+
+    def _note(self, sample) -> None:
+        self._came.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    def update(self) -> None:
+        while self._came:
+            came_at, key, payload = self._came.popleft()
+            try:
+                health = self._decode(payload)
+                state, t = str(health["state"]), float(health["t"])
+            except (ValueError, KeyError, TypeError):  # no service's health: not ours to judge
+                continue
+            name = key.rsplit("/", 1)[-1]
+            self.states[name] = state
+            if name == "plant":
+                self.t, self.t_came_at = t, came_at
+                if state == "running" and self.running_since is None:
+                    self.running_since = came_at
+
+    def in_first_seconds(self) -> bool:
+        """Within the first FIRST_SECONDS_S of the plant's run."""
+        if self.running_since is None:
+            return False
+        return time.time() - self.running_since < FIRST_SECONDS_S
+
+    def not_ready(self) -> list[str]:
+        return [n for n in self.services if self.states.get(n) not in ("ready", "running")]
+
+    def line(self) -> str:
+        """``starting, not ready: ...`` until the plant runs, then its state and time:
+        ``running, t = 2.0 of 3 s, 0.97x real time``."""
+        if self.running_since is None:
+            waiting = ", ".join(self.not_ready())
+            return f"starting, not ready: {waiting}" if waiting else "starting"
+        state = self.states["plant"]
+        line = f"{state}, t = {self.t:.1f} of {self.duration_s:g} s"
+        wall = self.t_came_at - self.running_since
+        if wall > 0:
+            line += f", {self.t / wall:.2f}x real time"
+        if state == "running" and self.not_ready():
+            line += f", not ready: {', '.join(self.not_ready())}"
+        return line
 
 
 class KillSchedule:
     """Carries out a fault plan's ``kill`` faults: SIGKILL a service at a simulated time
     (real time: simulated time follows the wall clock from the plant's start) and,
-    if asked, start it again. Logs every kill and restart in fault_events.jsonl and,
-    once connected to a router of the run, on the fault-event key (so a recording
-    has them, as it has the faults the services inject)."""
+    if asked, start it again. Logs every kill and restart in fault_events.jsonl and
+    on the fault-event key (so a recording has them, as it has the faults the
+    services inject)."""
 
-    def __init__(self, plan, launcher: Launcher, commands: dict, run_dir: Path):
+    def __init__(self, plan, launcher: Launcher, commands: dict, run_dir: Path, session):
         self.pending = [f for _, f in plan.of("kill")]
         self.launcher = launcher
         self.commands = commands
         self.run_dir = run_dir
+        self.session = session
         self.killed: set[str] = set()
         self.restarts: list[tuple[float, str]] = []
-        self.t0 = None
-        self.session = None
-
-    def connect(self, endpoint: str, certs: Path | None = None) -> None:
-        from isp_hil.transport.zenoh_session import ZenohSessionError, open_session
-
-        identity = Identity.load(certs, "start_all") if certs else None
-        try:
-            self.session = open_session("client", [endpoint], wait=5.0, identity=identity)
-        except ZenohSessionError as exc:  # a router in another namespace: the file only
-            self.launcher.say(f"kill events go to fault_events.jsonl only: {exc}")
-
-    def close(self) -> None:
-        if self.session is not None:
-            self.session.close()
-            self.session = None
 
     def _log(self, event: dict) -> None:
         with open(self.run_dir / "fault_events.jsonl", "a") as f:
             f.write(json.dumps(event) + "\n")
-        if self.session is not None:
-            from bus_schemas import keys
-            from isp_hil.fault_injector import fault_event_payload
+        from isp_hil.fault_injector import fault_event_payload
 
-            announced = {k: v for k, v in event.items() if k != "service"}
-            announced["target"] = event["service"]  # "service" names the announcer
-            self.session.put(keys.fault_event(), fault_event_payload("start_all", announced))
+        announced = {k: v for k, v in event.items() if k != "service"}
+        announced["target"] = event["service"]  # "service" names the announcer
+        self.session.put(keys.fault_event(), fault_event_payload("start_all", announced))
         self.launcher.say(f"fault: {event['kind']} {event['service']} at t = {event['t']:.2f} s")
 
-    def poll(self, procs: dict) -> None:
-        if not self.pending and not self.restarts:
+    def poll(self, procs: dict, plant_running_since: float | None) -> None:
+        """``plant_running_since``: the wall time the plant began its run, if it has."""
+        if not (self.pending or self.restarts) or plant_running_since is None:
             return
-        if self.t0 is None:
-            self.t0 = plant_started_at(self.run_dir)
-            if self.t0 is None:
-                return
-        t = time.time() - self.t0
+        t = time.time() - plant_running_since
         for f in [f for f in self.pending if t >= f.start_s]:
             self.pending.remove(f)
             proc = procs[f.service]
@@ -695,22 +813,6 @@ def exit_status(code: int) -> str:
         except ValueError:
             return f"killed by signal {-code}"
     return f"exit code {code}"
-
-
-def progress(run_dir: Path) -> str:
-    """The plant's latest progress line."""
-    try:
-        lines = (run_dir / "plant.log").read_text().splitlines()
-    except OSError:
-        return "starting"
-    for line in reversed(lines):
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if entry.get("msg") == "progress":
-            return f"t = {entry['t']:.1f} s ({entry['real_time_factor']:.2f}x real time)"
-    return "starting"
 
 
 if __name__ == "__main__":
