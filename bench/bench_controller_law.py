@@ -18,13 +18,13 @@ import time
 import numpy as np
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
+from isp_hil.ins_sample import InsSample
 from isp_hil.scenario import Scenario
 from isp_hil.truth import TrueErrors
 from services.controller.config import KINDS, ControllerConfig
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
-from services.sensors.ins import InsSample
-from services.vessel.motion import BaseMotion
 
 H = 1e-3
 Q0 = np.array([1.57, -0.09, 0.0])

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from isp_hil.base_motion import MOTION_COLUMNS
+
 LAYOUT_VERSION = 1
 
 
@@ -111,14 +113,14 @@ class StepDone:
 
 # --- vessel ----------------------------------------------------------------------
 
-_MOTION_FIELDS = 1 + 9 + 3 * 5  # t, R, p, v, a, w, dw
 _CHUNK_HEAD = struct.Struct("<BQI")
 
 
 @dataclass(frozen=True)
 class VesselChunk:
     """Base motion at half-step instants first_index, first_index + 1, ...:
-    t = index * h / 2. Rows: t, R (row-major), p, v, a, w, dw."""
+    t = index * h / 2. Rows as ``isp_hil.base_motion`` lays them out: t, R (row-major),
+    p, v, a, w, dw."""
 
     first_index: int
     rows: np.ndarray  # (n, 25) float64
@@ -134,9 +136,9 @@ class VesselChunk:
             raise MessageError("VesselChunk: short payload")
         _, first, n = _CHUNK_HEAD.unpack(view[: _CHUNK_HEAD.size])
         body = view[_CHUNK_HEAD.size :]
-        if len(body) != n * _MOTION_FIELDS * 8:
+        if len(body) != n * MOTION_COLUMNS * 8:
             raise MessageError(f"VesselChunk: {len(body)} bytes of rows, expected {n} rows")
-        rows = np.frombuffer(body, dtype="<f8").reshape(n, _MOTION_FIELDS)
+        rows = np.frombuffer(body, dtype="<f8").reshape(n, MOTION_COLUMNS)
         if not np.all(np.isfinite(rows)):
             raise MessageError("VesselChunk: non-finite value")
         return VesselChunk(first, rows)
@@ -151,15 +153,6 @@ class VesselChunk:
     SCHEMA = _schema(
         "VesselChunk",
         {"first_index": {"type": "integer"}, "n": {"type": "integer"}, "t0": {"type": "number"}},
-    )
-
-
-def motion_from_row(row: np.ndarray):
-    from services.vessel.motion import BaseMotion
-
-    r = np.asarray(row, dtype=float)
-    return BaseMotion(
-        float(r[0]), r[1:10].reshape(3, 3), r[10:13], r[13:16], r[16:19], r[19:22], r[22:25]
     )
 
 

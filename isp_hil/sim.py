@@ -27,8 +27,20 @@ from numba import njit
 from bus_schemas.canopen import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import (
+    MOTION_A,
+    MOTION_COLUMNS,
+    MOTION_P,
+    MOTION_R,
+    MOTION_V,
+    MOTION_W,
+    BaseMotion,
+    motion_from_row,
+    motions_from_rows,
+)
 from isp_hil.fault_injector import FaultInjector
 from isp_hil.faults import FaultPlan
+from isp_hil.ins_sample import InsSample
 from isp_hil.random_streams import rng_streams
 from isp_hil.scenario import Scenario
 from isp_hil.startup import startup_done
@@ -43,20 +55,9 @@ from services.plant.model import Plant, PlantState
 from services.sensors import encoder as encoder_model
 from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
-from services.sensors.ins import InsModel, InsSample
+from services.sensors.ins import InsModel
 from services.vessel import kernels as vessel_kernels
 from services.vessel.model import VesselModel
-from services.vessel.motion import (
-    MOTION_A,
-    MOTION_COLUMNS,
-    MOTION_P,
-    MOTION_R,
-    MOTION_V,
-    MOTION_W,
-    BaseMotion,
-    motion_from_row,
-    motions_from_rows,
-)
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
 NODES = (1, 2, 3)
@@ -80,7 +81,7 @@ def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
 
 class VesselFeed:
     """The vessel motion at the step boundaries and midpoints, computed a chunk
-    ahead: motion rows (services.vessel.motion) and the plant's base-input rows."""
+    ahead: motion rows (isp_hil.base_motion) and the plant's base-input rows."""
 
     def __init__(self, model: VesselModel, h: float):
         self.model = model

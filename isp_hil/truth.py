@@ -9,8 +9,8 @@ import numpy as np
 from numba import njit
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
 from services.controller import kernels as K
-from services.vessel.motion import BaseMotion
 
 
 @njit(cache=True)

@@ -8,6 +8,8 @@ import pinocchio as pin
 import pytest
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
+from isp_hil.ins_sample import InsSample
 from isp_hil.scenario import Scenario
 from isp_hil.truth import TrueErrors
 from services.controller import kernels as K
@@ -16,8 +18,7 @@ from services.controller.controllers import make_controller
 from services.controller.nominal import NominalModel, chain_parameters
 from services.controller.supervisor import ControlSupervisor
 from services.plant.model import IspDynamics, build_model, camera_jacobian
-from services.sensors.ins import GRAVITY, InsSample
-from services.vessel.motion import BaseMotion
+from services.sensors.ins import GRAVITY
 
 
 def random_rotation(rng):

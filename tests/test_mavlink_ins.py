@@ -28,8 +28,8 @@ from bus_schemas.mavlink_ins import (
     time_stamps,
 )
 from isp_hil import quaternion as quat
+from isp_hil.ins_sample import InsSample
 from isp_hil.transport.mavlink_link import LinkError, MavlinkLink, ZenohLink, open_link
-from services.sensors.ins import InsSample
 
 # -- helpers ------------------------------------------------------------------
 

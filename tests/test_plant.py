@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
 from services.controller.nominal import P01, P12, P23, camera_kinematics
 from services.plant import chain
 from services.plant.model import (
@@ -13,7 +14,6 @@ from services.plant.model import (
     camera_jacobian,
     friction_torque,
 )
-from services.vessel.motion import BaseMotion
 
 # Table 1: centres of mass, masses, inertias about the centre of mass.
 COM = [

@@ -21,6 +21,7 @@ from bus_schemas import can_frame, keys, messages
 from bus_schemas import canopen as wire
 from bus_schemas import recording as table
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
+from isp_hil.ins_sample import InsSample
 from isp_hil.recording import (
     McapRecorder,
     RecordingError,
@@ -36,7 +37,6 @@ from isp_hil.recording_cli import (
     report_main,
     series_from_recording,
 )
-from services.sensors.ins import InsSample
 
 CAN_KEY = keys.can_frames("can0")
 MAV_KEY = keys.mavlink_bytes("ins")

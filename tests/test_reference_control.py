@@ -125,9 +125,9 @@ def test_controller_config_rejects_bad_values():
 
 
 def test_a_non_finite_torque_never_leaves_the_supervisor():
+    from isp_hil.ins_sample import InsSample
     from services.controller.stc import ControlOutput
     from services.controller.supervisor import ControlSupervisor
-    from services.sensors.ins import InsSample
 
     class DivergedLaw:
         h = 1e-3

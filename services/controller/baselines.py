@@ -14,9 +14,9 @@ import math
 
 import numpy as np
 
+from isp_hil.ins_sample import InsSample
 from services.controller import kernels as K
 from services.controller.stc import TAU, ControllerBase, ControlOutput, E
-from services.sensors.ins import InsSample
 
 
 class PpiController(ControllerBase):

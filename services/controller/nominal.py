@@ -11,10 +11,10 @@ from functools import lru_cache
 import numpy as np
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
 from services.controller import kernels as K
 from services.controller.kernels import P01, P3C, P12, P23, camera_kinematics
 from services.plant.model import build_model
-from services.vessel.motion import BaseMotion
 
 __all__ = ["P01", "P12", "P23", "P3C", "NominalModel", "camera_in_base", "camera_kinematics"]
 

@@ -36,6 +36,7 @@ from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.faults import load_fault_plan
+from isp_hil.ins_sample import InsSample
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
 from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
@@ -43,7 +44,6 @@ from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
 from services.plant.drive_service import close_can_bus, open_can_bus
-from services.sensors.ins import InsSample
 from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from isp_hil.ins_sample import InsSample
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig
 from services.controller.nominal import NominalModel
-from services.sensors.ins import InsSample
 
 # Fields of a kernel's output vector.
 TAU = slice(K.OUT_TAU, K.OUT_TAU + 3)

@@ -17,9 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from isp_hil.ins_sample import InsSample
 from services.controller.kernels import joint_hold
 from services.controller.stc import ControlOutput
-from services.sensors.ins import InsSample
 
 INS_STALE_S = 0.05  # 10 INS periods
 JOINT_STALE_S = 0.02  # 20 SYNC periods

@@ -16,9 +16,9 @@ import numpy as np
 import pinocchio as pin
 
 from isp_hil import quaternion as quat
+from isp_hil.base_motion import BaseMotion
 from services.plant import chain
 from services.plant.config import FrictionConfig
-from services.vessel.motion import BaseMotion
 
 URDF_NAME = "isp3dof.urdf"
 CAMERA_FRAME = "camera"

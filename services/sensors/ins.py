@@ -9,14 +9,11 @@ quantity and sample would give, so every process running the model agrees.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numba import njit
 
 from isp_hil import quaternion as quat
-from services.sensors.config import InsConfig
-from services.vessel.motion import (
+from isp_hil.base_motion import (
     MOTION_A,
     MOTION_P,
     MOTION_R,
@@ -25,6 +22,8 @@ from services.vessel.motion import (
     BaseMotion,
     motion_row,
 )
+from isp_hil.ins_sample import InsSample
+from services.sensors.config import InsConfig
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 #: Samples' worth of noise drawn at a time.
@@ -38,7 +37,7 @@ OUT_COLUMNS = 16
 
 @njit(cache=True)
 def measure(motion, attitude_bias, gyro_bias, extra_gyro_bias, sigma, resolution, z, out) -> None:
-    """One INS output from one motion row (services.vessel.motion): attitude
+    """One INS output from one motion row (isp_hil.base_motion): attitude
     tilted by bias and noise, gyro with bias, noise and resolution, specific force,
     position and velocity with noise. ``sigma``: 1-sigma of tilt (rad), gyro
     (rad/s), accel, position, velocity; ``z``: the sample's DRAWS standard normal
@@ -63,18 +62,6 @@ def measure(motion, attitude_bias, gyro_bias, extra_gyro_bias, sigma, resolution
         out[OUT_ACCEL + i] = f + sigma[2] * z[6 + i]
         out[OUT_POSITION + i] = motion[MOTION_P + i] + sigma[3] * z[9 + i]
         out[OUT_VELOCITY + i] = motion[MOTION_V + i] + sigma[4] * z[12 + i]
-
-
-@dataclass(frozen=True)
-class InsSample:
-    """One INS output, in the project's NWU world / FLU body frames."""
-
-    t: float  # s, time of validity
-    q: np.ndarray  # (w, x, y, z), world <- body
-    gyro: np.ndarray  # body angular rate, rad/s
-    accel: np.ndarray  # body specific force (a - g), m/s^2
-    position: np.ndarray  # world, m
-    velocity: np.ndarray  # world, m/s
 
 
 class InsModel:

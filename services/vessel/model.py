@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.vessel.config import HullConfig, VesselConfig
-from services.vessel.motion import (
+from isp_hil.base_motion import (
     MOTION_A,
     MOTION_COLUMNS,
     MOTION_DW,
@@ -24,6 +23,7 @@ from services.vessel.motion import (
     BaseMotion,
     motions_from_rows,
 )
+from services.vessel.config import HullConfig, VesselConfig
 
 G = 9.81
 
@@ -111,7 +111,7 @@ class VesselModel:
         return motions_from_rows(self.motion_rows(times))
 
     def motion_rows(self, times: np.ndarray) -> np.ndarray:
-        """The motions at many times as rows (services.vessel.motion layout)."""
+        """The motions at many times as rows (isp_hil.base_motion layout)."""
         times = np.asarray(times, dtype=float)
         return motion_rows_from_dof(times, self.dof(times), self.mount)
 

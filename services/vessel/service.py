@@ -16,6 +16,7 @@ import numpy as np
 import zenoh
 
 from bus_schemas import keys, messages
+from isp_hil.base_motion import motion_from_row
 from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from services.vessel.model import VesselModel
@@ -138,7 +139,7 @@ class VesselFeedClient:
         if i - n * self.per >= len(rows):  # pragma: no cover - chunks overlap by one row
             rows = self._chunk(n + 1)
             n += 1
-        motion = messages.motion_from_row(rows[i - n * self.per])
+        motion = motion_from_row(rows[i - n * self.per])
         self._last = (i, motion)
         return motion
 

@@ -1,4 +1,5 @@
-"""The motion of the ISP's base, as the vessel model produces it and the plant consumes it."""
+"""The motion of the ISP's base, as the vessel model produces it and the plant and the
+INS consume it; also its row layout, which the vessel's wire chunks carry."""
 
 from __future__ import annotations
 
@@ -35,8 +36,17 @@ def motion_row(m: BaseMotion) -> np.ndarray:
 
 
 def motion_from_row(row: np.ndarray) -> BaseMotion:
-    """The motion of a row; its arrays are views into the row."""
-    return motions_from_rows(row[np.newaxis])[0]
+    """The motion of a row; its arrays are views into the row (of float64)."""
+    r = np.asarray(row, dtype=float)
+    return BaseMotion(
+        float(r[MOTION_T]),
+        r[MOTION_R : MOTION_R + 9].reshape(3, 3),
+        r[MOTION_P : MOTION_P + 3],
+        r[MOTION_V : MOTION_V + 3],
+        r[MOTION_A : MOTION_A + 3],
+        r[MOTION_W : MOTION_W + 3],
+        r[MOTION_DW : MOTION_DW + 3],
+    )
 
 
 def motions_from_rows(rows: np.ndarray) -> list[BaseMotion]:
