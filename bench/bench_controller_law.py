@@ -20,11 +20,10 @@ import numpy as np
 from isp_hil import quaternion as quat
 from isp_hil.base_motion import BaseMotion
 from isp_hil.ins_sample import InsSample
-from isp_hil.scenario import Scenario
-from isp_hil.truth import TrueErrors
 from services.controller.config import KINDS, ControllerConfig
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
+from services.plant.truth import TrueErrors
 
 H = 1e-3
 Q0 = np.array([1.57, -0.09, 0.0])
@@ -77,7 +76,7 @@ def main() -> None:
 
             runs.append(cpu_us_per_call(step, data))
         print(f"ControlSupervisor.step {kind:10s} {statistics.median(runs[1:]):8.1f} us")
-    truth = TrueErrors(Scenario())
+    truth = TrueErrors(ControllerConfig())
     runs = [
         cpu_us_per_call(lambda t, q, dq, ins, base: truth.evaluate(t, q, dq, base), data)
         for _ in range(args.repeat + 1)

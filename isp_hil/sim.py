@@ -44,14 +44,12 @@ from isp_hil.ins_sample import InsSample
 from isp_hil.random_streams import rng_streams
 from isp_hil.scenario import Scenario
 from isp_hil.startup import startup_done
-from isp_hil.truth import TrueErrors, true_errors
 from services.controller import kernels as K
 from services.controller.controllers import make_controller
-from services.controller.nominal import camera_in_base, joints_for_orientation
-from services.controller.reference import reference_at
 from services.controller.supervisor import INS_STALE_S, ControlSupervisor
 from services.plant import chain
 from services.plant.model import Plant, PlantState
+from services.plant.truth import TrueErrors, initial_joints, true_errors
 from services.sensors import encoder as encoder_model
 from services.sensors import ins as ins_model
 from services.sensors.encoder import EncoderModel
@@ -65,18 +63,6 @@ NODES = (1, 2, 3)
 TPDO1 = struct.Struct("<Hi")  # statusword, position actual (counts)
 TPDO2 = struct.Struct("<ih")  # velocity actual (counts/s), torque actual (per mille)
 RPDO1 = struct.Struct("<Hh")  # controlword, target torque (per mille)
-
-
-def initial_joints(scenario: Scenario, base: BaseMotion) -> np.ndarray:
-    """Joint angles pointing the camera at the target at t = 0, then offset by the
-    scenario's pointing error, split equally over pan and tilt."""
-    q = np.zeros(3)
-    for _ in range(3):  # the camera position depends weakly on q
-        R_0c, p_0c = camera_in_base(q)
-        ref = reference_at(0.0, scenario.controller.target, base.p + base.R @ p_0c, base.v, base.a)
-        q = joints_for_orientation(base.R.T @ ref.R)
-    offset = math.radians(scenario.initial.pointing_offset_deg) / math.sqrt(2.0)
-    return q + np.array([offset, offset, 0.0])
 
 
 class VesselFeed:
@@ -613,14 +599,14 @@ def run(
     encoders = [EncoderModel(scenario.encoder, rngs[f"encoder{n}"], joints=1) for n in (1, 2, 3)]
     base0 = vessel.at(0, 0)
     plant = Plant(
-        initial_joints(scenario, base0),
+        initial_joints(scenario.controller.target, scenario.initial.pointing_offset_deg, base0),
         scenario.plant.friction,
         scenario.plant.torque_limit_nm,
         scenario.plant.friction_enabled,
     )
     observer = c.kind == "stc-hosmo"
     supervisor = ControlSupervisor(lambda: make_controller(c), observer)
-    truth_errors = TrueErrors(scenario)
+    truth_errors = TrueErrors(scenario.controller)
     plan = faults or FaultPlan()
     buses = EmbeddedBuses(plan, scenario.seed)
     buses.rated = scenario.drive.rated_torque_nm

@@ -11,13 +11,13 @@ from isp_hil import quaternion as quat
 from isp_hil.base_motion import BaseMotion
 from isp_hil.ins_sample import InsSample
 from isp_hil.scenario import Scenario
-from isp_hil.truth import TrueErrors
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig
 from services.controller.controllers import make_controller
 from services.controller.nominal import NominalModel, chain_parameters
 from services.controller.supervisor import ControlSupervisor
 from services.plant.model import IspDynamics, build_model, camera_jacobian
+from services.plant.truth import TrueErrors, initial_joints
 from services.sensors.ins import GRAVITY
 
 
@@ -177,13 +177,10 @@ def test_joint_hold_pulls_back_to_the_held_angles():
 
 def test_true_errors_vanish_when_the_camera_points_at_the_target():
     """q from the inverse kinematics of the reference: zero error, s_y = e_w only."""
-    from isp_hil.sim import initial_joints
-
     scenario = Scenario()
-    scenario.initial.pointing_offset_deg = 0.0
     z = np.zeros(3)
     base = BaseMotion(0.0, np.eye(3), np.array([0.0, 0.0, 10.0]), z, z, z, z)
-    q = initial_joints(scenario, base)
-    rpy, s_y = TrueErrors(scenario).evaluate(0.0, q, z, base)
+    q = initial_joints(scenario.controller.target, 0.0, base)
+    rpy, s_y = TrueErrors(scenario.controller).evaluate(0.0, q, z, base)
     np.testing.assert_allclose(rpy, 0.0, atol=1e-7)  # initial_joints iterates 3 times
     assert np.all(np.isfinite(s_y))

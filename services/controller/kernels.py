@@ -746,10 +746,10 @@ def warm_up(announce: Callable[[str], None] | None = None) -> float:
     is not in the cache and compiles (a first run on this machine: ~1-2 CPU minutes).
     Returns the seconds it took."""
     from isp_hil.ins_sample import InsSample
-    from isp_hil.truth import warm_up as warm_up_truth
     from services.controller.config import ControllerConfig
     from services.controller.controllers import make_controller
     from services.controller.supervisor import ControlSupervisor
+    from services.plant.truth import warm_up as warm_up_truth
 
     t0 = time.perf_counter()
     listener = _FirstCompile(announce or (lambda message: None))

@@ -22,9 +22,8 @@ from isp_hil import runconfig
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
-from isp_hil.sim import initial_joints
-from isp_hil.truth import TrueErrors
 from services.plant.model import Plant
+from services.plant.truth import TrueErrors, initial_joints
 from services.vessel.service import VesselFeedClient
 
 NODES = (1, 2, 3)
@@ -70,12 +69,16 @@ class PlantRun:
             service.session, scenario.controller.rate_hz, stop=service.stop
         )
         self.plant = Plant(
-            initial_joints(scenario, self.feed.at(0, 0)),
+            initial_joints(
+                scenario.controller.target,
+                scenario.initial.pointing_offset_deg,
+                self.feed.at(0, 0),
+            ),
             scenario.plant.friction,
             scenario.plant.torque_limit_nm,
             scenario.plant.friction_enabled,
         )
-        self.truth_errors = TrueErrors(scenario)
+        self.truth_errors = TrueErrors(scenario.controller)
         # A drive saturates at its maximum torque; 1 % above it, for the per-mille rounding.
         self.limit_nm = 1.01 * scenario.plant.torque_limit_nm
         self.series = SeriesWriter(
