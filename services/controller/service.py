@@ -39,11 +39,11 @@ from isp_hil.faults import load_fault_plan
 from isp_hil.ins_sample import InsSample
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.transport.can_bus import close_can_bus, open_can_bus
 from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
-from services.plant.drive_service import close_can_bus, open_can_bus
 from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS

@@ -28,7 +28,6 @@ import argparse
 import collections
 import json
 import sys
-import threading
 import time
 
 import can
@@ -42,65 +41,11 @@ from isp_hil.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.faults import load_fault_plan
 from isp_hil.random_streams import rng_streams
 from isp_hil.runconfig import drive_process_name
-from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.service import Service, service_main
+from isp_hil.transport.can_bus import close_can_bus, open_can_bus
 from services.plant.cia402 import CiA402Drive
 from services.plant.drive_node import DriveNode
 from services.sensors.encoder import EncoderModel
-
-
-def open_can_bus(service: Service, ids: list[int], receive_own: bool = False) -> can.BusABC:
-    """The CAN bus of the run config, receiving only the frames with these ids into
-    the service's event queue (and, with ``receive_own``, the ones it sends itself
-    that pass them): any python-can interface; the Zenoh one shares the service's
-    session and filters in its callback, others get a reader thread."""
-    c = service.config.can
-    filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
-    kwargs = {"receive_own_messages": True} if receive_own else {}
-    if c.interface == "zenoh":
-        kwargs |= {
-            "session": service.session,
-            "on_receive": lambda msg: service.post(("can", "", msg)),
-        }
-    try:
-        bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
-    if c.interface != "zenoh":
-        start_can_reader(service, bus)
-    return bus
-
-
-def close_can_bus(service: Service, bus: can.BusABC) -> None:
-    """Shut the bus down, keeping what it counted: the frames it sent (for the
-    recorder's nothing-lost check) and the payloads on its keys that were no frame."""
-    sent = getattr(bus, "sent_frames", None)
-    if sent is not None:
-        service.published[keys.can_frames(service.config.can.channel)] = sent
-    rejected = getattr(bus, "rejected_frames", 0)
-    if rejected:
-        service.count("rejected_can_payloads", rejected)
-    bus.shutdown()
-
-
-def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
-    """A thread that moves received frames into the service's event queue."""
-
-    def read() -> None:
-        while not service.stop.is_set():
-            try:
-                msg = bus.recv(timeout=0.2)
-            except can.CanError as exc:
-                if service.stop.is_set():
-                    return
-                service.count("can_errors")
-                service.warn("CAN receive error", error=str(exc))
-                continue
-            if msg is not None:
-                service.post(("can", "", msg))
-
-    thread = threading.Thread(target=read, name="can-reader", daemon=True)
-    thread.start()
-    return thread
 
 
 def consumed_ids(node_id: int) -> tuple[int, ...]:

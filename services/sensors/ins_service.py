@@ -24,8 +24,8 @@ from isp_hil.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.faults import load_fault_plan
 from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
+from isp_hil.transport.can_bus import close_can_bus, open_can_bus
 from isp_hil.transport.mavlink_link import LinkError, open_link
-from services.plant.drive_service import close_can_bus, open_can_bus
 from services.sensors.ins import InsModel
 from services.vessel.service import VesselFeedClient
 
