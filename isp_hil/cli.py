@@ -143,7 +143,7 @@ def _save(result, out: Path) -> None:
 SERVICE_MAINS = {
     "vessel": "services.vessel.service",
     "plant": "services.plant.service",
-    "drive": "services.plant.drive_service",
+    "drive": "services.drive.service",
     "ins": "services.sensors.ins_service",
     "controller": "services.controller.service",
     "recorder": "isp_hil.recorder_service",

@@ -16,8 +16,8 @@ import pytest
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
 from services.controller.canopen_master import CanopenMaster, next_controlword
-from services.plant.cia402 import CiA402Drive
-from services.plant.drive_node import DriveNode
+from services.drive.cia402 import CiA402Drive
+from services.drive.node import DriveNode
 
 NODES = wire.DRIVE_NODE_IDS
 _channels = itertools.count()

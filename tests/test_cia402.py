@@ -6,7 +6,7 @@ import pytest
 
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
-from services.plant.cia402 import (
+from services.drive.cia402 import (
     CiA402Drive,
     DriveInputs,
     DriveParameters,

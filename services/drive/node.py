@@ -53,7 +53,7 @@ from isp_hil.transport.canopen_glue import (
     count_unconsumed,
     screen,
 )
-from services.plant.cia402 import CiA402Drive, DriveInputs, DriveOutputs
+from services.drive.cia402 import CiA402Drive, DriveInputs, DriveOutputs
 
 log = logging.getLogger(__name__)
 

@@ -43,8 +43,8 @@ from isp_hil.random_streams import rng_streams
 from isp_hil.runconfig import drive_process_name
 from isp_hil.service import Service, service_main
 from isp_hil.transport.can_bus import close_can_bus, open_can_bus
-from services.plant.cia402 import CiA402Drive
-from services.plant.drive_node import DriveNode
+from services.drive.cia402 import CiA402Drive
+from services.drive.node import DriveNode
 from services.sensors.encoder import EncoderModel
 
 
