@@ -6,6 +6,7 @@
   bytes count, a SYNC frame), and the service's own condition holds (the frames
   a done message announced have all arrived). One barrier per step, nothing
   sent back: the step's own outputs are the next barrier's inputs.
+  The INS is a party on its sampling steps only (:func:`ins_due_steps`).
 - Real time: :class:`RealTimeSchedule`. Cycle k starts at ``t0 + k * period`` on
   the monotonic clock, an absolute schedule that never drifts; a late cycle is
   late, the next one is still on the grid; the period error of every start is
@@ -128,3 +129,17 @@ class RealTimeSchedule:
             "sync_jitter_p50_us": float(np.percentile(e, 50)),
             "sync_jitter_p99_us": float(np.percentile(e, 99)),
         }
+
+
+def ins_due_steps(scenario) -> list[bool]:
+    """The steps at which the INS samples (``InsModel.due`` on the plant's step times):
+    the steps on which the controller waits for the INS in lockstep."""
+    h, period = 1.0 / scenario.controller.rate_hz, 1.0 / scenario.ins.rate_hz
+    n_steps = int(round(scenario.duration_s * scenario.controller.rate_hz))
+    due, next_t = [], 0.0
+    for k in range(n_steps):
+        now = k * h + 1e-9 >= next_t
+        due.append(now)
+        if now:
+            next_t += period
+    return due

@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 
 from bus_schemas import can_frame, keys, messages
-from isp_hil.clock import RealTimeSchedule, StepBarrier
+from isp_hil.clock import RealTimeSchedule, StepBarrier, ins_due_steps
 from isp_hil.recording import CycleOrder
 from isp_hil.scenario import Scenario
 from services.sensors.ins import InsModel
-from services.sensors.ins_service import ins_due_steps
 
 
 def test_a_step_runs_once_every_party_of_it_is_in_and_in_order():

@@ -17,9 +17,9 @@ from e2e import background, free_port, router, wait_port
 from isp_hil.random_streams import rng_streams
 from isp_hil.scenario import load_scenario
 from isp_hil.service import ServiceError
+from isp_hil.transport.vessel_feed import VesselFeedClient
 from isp_hil.transport.zenoh_session import open_session
 from services.vessel.model import VesselModel
-from services.vessel.service import VesselFeedClient
 
 SEED = 3
 

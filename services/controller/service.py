@@ -32,7 +32,7 @@ from bus_schemas import keys, messages
 from bus_schemas.canopen import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil import quaternion as quat
-from isp_hil.clock import RealTimeSchedule, StepBarrier
+from isp_hil.clock import RealTimeSchedule, StepBarrier, ins_due_steps
 from isp_hil.fault_bus import FaultyBus
 from isp_hil.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.faults import load_fault_plan
@@ -44,7 +44,6 @@ from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
-from services.sensors.ins_service import ins_due_steps
 
 NODES = wire.DRIVE_NODE_IDS
 #: The columns of controller_series.npz, one row per control step (record()).

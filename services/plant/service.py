@@ -22,9 +22,9 @@ from isp_hil import runconfig
 from isp_hil.clock import RealTimeSchedule, StepBarrier
 from isp_hil.series import SeriesWriter
 from isp_hil.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.transport.vessel_feed import VesselFeedClient
 from services.plant.model import Plant
 from services.plant.truth import TrueErrors, initial_joints
-from services.vessel.service import VesselFeedClient
 
 NODES = (1, 2, 3)
 DRIVES = tuple(f"drive{n}" for n in NODES)

@@ -7,9 +7,9 @@ a sample is on the link in the cycle of its step, never before the controller
 has finished the cycle before) and the step's vessel motion is in, then says how
 many MAVLink datagrams it sent (``StepDone``; 1, or 0 for a sample a fault
 dropped): the controller waits for that on those steps only
-(``ins_due_steps``). The INS measures the vessel, not the gimbal: it needs no
-plant truth there. Real time: the plant's truth is its clock; it samples as the
-plant's steps come. Either way on the thread its clock arrives on
+(``isp_hil.clock.ins_due_steps``). The INS measures the vessel, not the gimbal:
+it needs no plant truth there. Real time: the plant's truth is its clock; it
+samples as the plant's steps come. Either way on the thread its clock arrives on
 (``Service.run_inline``).
 """
 
@@ -26,22 +26,8 @@ from isp_hil.random_streams import rng_streams
 from isp_hil.service import Service, ServiceError, service_main
 from isp_hil.transport.can_bus import close_can_bus, open_can_bus
 from isp_hil.transport.mavlink_link import LinkError, open_link
+from isp_hil.transport.vessel_feed import VesselFeedClient
 from services.sensors.ins import InsModel
-from services.vessel.service import VesselFeedClient
-
-
-def ins_due_steps(scenario) -> list[bool]:
-    """The steps at which the INS samples (``InsModel.due`` on the plant's step times):
-    the steps on which the controller waits for the INS in lockstep."""
-    h, period = 1.0 / scenario.controller.rate_hz, 1.0 / scenario.ins.rate_hz
-    n_steps = int(round(scenario.duration_s * scenario.controller.rate_hz))
-    due, next_t = [], 0.0
-    for k in range(n_steps):
-        now = k * h + 1e-9 >= next_t
-        due.append(now)
-        if now:
-            next_t += period
-    return due
 
 
 def run(service: Service) -> int:
