@@ -6,6 +6,7 @@ set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/bootstrap.sh"
 cd "$ISP_HIL_ROOT"
 ruff check .
+lint-imports  # imports point down the layers only (pyproject.toml, README)
 # Compile the numeric kernels into numba's cache once, before the services of many
 # tests start at the same time and each would compile them (a fresh machine).
 echo "compiling numeric kernels (cached after the first run)..." >&2
