@@ -584,10 +584,17 @@ def write_table(plan: SweepPlan, rows: dict[str, dict], path: Path) -> None:
     os.replace(tmp, path)
 
 
-def read_rows(path: Path) -> list[dict]:
+def read_table(path: Path):
+    """The results table, read in one go: pyarrow given a path opens the file more
+    than once, and a running sweep may replace it between the opens."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    return pq.read_table(path).to_pylist()
+    return pq.read_table(pa.BufferReader(Path(path).read_bytes()))
+
+
+def read_rows(path: Path) -> list[dict]:
+    return read_table(path).to_pylist()
 
 
 # ------------------------------------------------------------------------- the sweep

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from isp_hil.sweep import NONDETERMINISTIC, RESULTS
+from isp_hil.sweep import NONDETERMINISTIC, RESULTS, read_table
 
 WORST = "worst"
 #: Parameters whose success rate gets a plot of its own when they are swept.
@@ -23,9 +23,7 @@ MC_BINS = 4  # drawn values are grouped in this many quantile bins
 
 
 def load(out: Path) -> tuple[list[dict], dict]:
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(out / RESULTS)
+    table = read_table(out / RESULTS)
     meta = json.loads(table.schema.metadata[b"isp_hil_sweep"])
     return table.to_pylist(), meta
 

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from isp_hil.scenario import load_scenario, to_dict
-from isp_hil.sweep import NONDETERMINISTIC, PlanError, load_plan, parse_plan, run_sweep
+from isp_hil.sweep import NONDETERMINISTIC, PlanError, load_plan, parse_plan, read_rows, run_sweep
 from isp_hil.sweep_report import to_toml
 
 SIM_METRICS = (
@@ -60,7 +60,7 @@ def sweep_cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
 
 
 def rows_of(out: Path) -> list[dict]:
-    return pq.read_table(out / "results.parquet").to_pylist()
+    return read_rows(out / "results.parquet")  # read while the sweep may replace it
 
 
 def comparable(rows: list[dict]) -> list[dict]:
