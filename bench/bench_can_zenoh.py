@@ -61,7 +61,7 @@ def echo_plugin(connect: str) -> None:
 
 def echo_raw(connect: str) -> None:
     from bus_schemas import keys
-    from isp_hil.transport.zenoh_session import open_session
+    from isp_hil.runtime.transport.zenoh_session import open_session
 
     session = open_session("client", connect)
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
@@ -109,7 +109,7 @@ def ping_raw(connect: str, rounds: int, warmup: int, pause_s: float) -> list[flo
     import can
 
     from bus_schemas import can_frame, keys
-    from isp_hil.transport.zenoh_session import open_session
+    from isp_hil.runtime.transport.zenoh_session import open_session
 
     session = open_session("client", connect)
     try:
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ)
     router = start(
-        [sys.executable, "-m", "isp_hil.transport.zenoh_session", "--listen", endpoint], env
+        [sys.executable, "-m", "isp_hil.runtime.transport.zenoh_session", "--listen", endpoint], env
     )
     try:
         print(f"router {endpoint}; {args.runs} runs x {args.rounds} round trips, 8-byte frame")

@@ -34,11 +34,11 @@ sys.path.insert(0, str(ROOT))
 
 from bus_schemas import can_frame, keys, messages  # noqa: E402
 from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
-from isp_hil.recording import read_samples  # noqa: E402
-from isp_hil.service import process_cpu_s  # noqa: E402
+from isp_hil.runtime.recording import read_samples  # noqa: E402
+from isp_hil.runtime.service import process_cpu_s  # noqa: E402
 
 # open_session disables multicast scouting and sets every endpoint explicitly.
-from isp_hil.transport.zenoh_session import open_session  # noqa: E402
+from isp_hil.runtime.transport.zenoh_session import open_session  # noqa: E402
 
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
 

@@ -13,7 +13,7 @@ time from /proc over the cycles is the figure, for three ways of running it:
 - ``inline``: the last sample's callback sends, on Zenoh's thread (the
   controller's loop now);
 - ``inline, new thread states``: the same without keeping a Python thread state
-  for Zenoh's thread (``isp_hil.transport.zenoh_session.keep_thread_states``).
+  for Zenoh's thread (``isp_hil.runtime.transport.zenoh_session.keep_thread_states``).
 
 Usage: python bench/bench_controller_floor.py [--cycles 5000] [--repeat 3]
 """
@@ -33,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
-from isp_hil.transport import zenoh_session  # noqa: E402
+from isp_hil.runtime.transport import zenoh_session  # noqa: E402
 
 # open_session disables multicast scouting and sets every endpoint explicitly.
-from isp_hil.transport.zenoh_session import on_zenoh_thread, open_session  # noqa: E402
+from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread, open_session  # noqa: E402
 
 TPDOS = 6
 

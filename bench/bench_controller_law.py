@@ -17,9 +17,9 @@ import time
 
 import numpy as np
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
-from isp_hil.ins_sample import InsSample
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
+from isp_hil.core.ins_sample import InsSample
 from services.controller.config import KINDS, ControllerConfig
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_start_all(*args: str) -> dict:
-    # start_all's sessions come from isp_hil.transport.zenoh_session: multicast
+    # start_all's sessions come from isp_hil.runtime.transport.zenoh_session: multicast
     # scouting off, explicit loopback endpoints (peers gossip through the router).
     with tempfile.TemporaryDirectory() as tmp:
         p = subprocess.run(

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from isp_hil.faults import load_fault_plan
-from isp_hil.scenario import Scenario
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 
 
 def make_samples(n: int) -> list[InsSample]:

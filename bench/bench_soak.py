@@ -84,7 +84,7 @@ def main() -> None:
     parser.add_argument("--keep", metavar="DIR", help="keep the run folder here")
     parser.add_argument("--zenoh", metavar="ENDPOINT", help="the run's router endpoint")
     args = parser.parse_args()
-    from isp_hil.recording import summary_counts
+    from isp_hil.runtime.recording import summary_counts
 
     d = args.duration
     tmp = tempfile.TemporaryDirectory()

@@ -22,7 +22,7 @@ from isp_hil.sweep import parse_plan, run_sweep
 
 
 def warm() -> None:
-    from isp_hil.scenario import Scenario
+    from isp_hil.runtime.scenario import Scenario
     from isp_hil.sim import run
 
     run(Scenario(duration_s=0.01), progress=False)

@@ -1,6 +1,6 @@
 """MAVLink v2 wire format of the INS: the one place its frames are converted.
 
-The project works in NWU world / FLU body frames (``isp_hil.ins_sample``);
+The project works in NWU world / FLU body frames (``isp_hil.core.ins_sample``);
 MAVLink speaks NED / FRD. Both changes of frame are the same flip
 F = diag(1, -1, -1), a half turn about x, so
 
@@ -42,7 +42,7 @@ from collections import Counter
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 
 logger = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from isp_hil.base_motion import MOTION_COLUMNS
+from isp_hil.core.base_motion import MOTION_COLUMNS
 
 LAYOUT_VERSION = 1
 
@@ -119,7 +119,7 @@ _CHUNK_HEAD = struct.Struct("<BQI")
 @dataclass(frozen=True)
 class VesselChunk:
     """Base motion at half-step instants first_index, first_index + 1, ...:
-    t = index * h / 2. Rows as ``isp_hil.base_motion`` lays them out: t, R (row-major),
+    t = index * h / 2. Rows as ``isp_hil.core.base_motion`` lays them out: t, R (row-major),
     p, v, a, w, dw."""
 
     first_index: int

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from isp_hil.startup import hold_collection
+from isp_hil.runtime.startup import hold_collection
 
 METRIC_ROWS = [
     ("rpy_err_max_deg", "RPY error max, t>=10 s (deg)", "{:.4f}"),
@@ -48,7 +48,7 @@ def format_table(results: dict[str, dict]) -> str:
 
 
 def _scenario_from_args(args):
-    from isp_hil.scenario import load_scenario
+    from isp_hil.runtime.scenario import load_scenario
 
     top = {"duration_s": args.duration, "seed": args.seed}
     controller = {
@@ -64,7 +64,7 @@ def _scenario_from_args(args):
 
 def cmd_sim(args) -> int:
     from isp_hil.metrics import process_launch_perf_counter
-    from isp_hil.scenario import ScenarioError
+    from isp_hil.runtime.scenario import ScenarioError
     from isp_hil.sim import run
 
     launched = process_launch_perf_counter()
@@ -74,7 +74,7 @@ def cmd_sim(args) -> int:
     except ScenarioError as exc:
         print(f"isp-hil sim: {exc}", file=sys.stderr)
         return 2
-    from isp_hil.faults import load_fault_plan
+    from isp_hil.runtime.faults import load_fault_plan
 
     try:
         plan = load_fault_plan(args.faults)
@@ -95,7 +95,7 @@ def cmd_sim(args) -> int:
         )
         recorder = None
         if args.record:
-            from isp_hil.recording import McapRecorder
+            from isp_hil.runtime.recording import McapRecorder
 
             path = Path(args.record)
             if args.compare:
@@ -127,7 +127,7 @@ def cmd_sim(args) -> int:
 
 def _save(result, out: Path) -> None:
     from isp_hil.plots import save_plots
-    from isp_hil.scenario import to_dict
+    from isp_hil.runtime.scenario import to_dict
 
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / "timeseries.npz", **result.series)
@@ -146,7 +146,7 @@ SERVICE_MAINS = {
     "drive": "services.drive.service",
     "ins": "services.sensors.ins_service",
     "controller": "services.controller.service",
-    "recorder": "isp_hil.recorder_service",
+    "recorder": "services.recorder.service",
 }
 RECORDING_MAINS = {"recover": "recover_main", "report": "report_main", "replay": "replay_main"}
 
@@ -191,7 +191,7 @@ def cmd_summary(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     # Imported here, not at the top: `isp-hil router` must start without the
     # numeric kernels (numba's start-up takes seconds in an emulated VM).
-    from isp_hil.scenario import PRESETS
+    from isp_hil.runtime.scenario import PRESETS
     from services.controller.config import KINDS
 
     parser = argparse.ArgumentParser(prog="isp-hil", description=__doc__)
@@ -222,7 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
         "preset key, else hardware)",
     )
     sim.add_argument("--compare", action="store_true", help="run all four controllers")
-    sim.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
+    sim.add_argument(
+        "--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/runtime/faults.py)"
+    )
     sim.add_argument(
         "--record",
         metavar="FILE.mcap",
@@ -270,11 +272,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     # Services and the router parse their own arguments.
     if argv[:1] == ["router"]:
-        from isp_hil.transport.zenoh_session import router_main
+        from isp_hil.runtime.transport.zenoh_session import router_main
 
         return router_main(argv[1:])
     if argv[:1] == ["certs"]:
-        from isp_hil.transport.security import certs_main
+        from isp_hil.runtime.transport.security import certs_main
 
         return certs_main(argv[1:])
     if argv[:1] and argv[0] in RECORDING_MAINS:

@@ -21,7 +21,7 @@ on the host; the run folder must be at the same path there (a shared folder).
 
 from __future__ import annotations
 
-# Zenoh sessions come from isp_hil.transport.zenoh_session, which disables multicast
+# Zenoh sessions come from isp_hil.runtime.transport.zenoh_session, which disables multicast
 # scouting and sets every endpoint explicitly.
 import argparse
 import collections
@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas import keys
-from isp_hil.faults import load_fault_plan
-from isp_hil.runconfig import (
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.runconfig import (
     CLOCKS,
     DRIVE_LAYOUTS,
     SERVICES,
@@ -51,9 +51,15 @@ from isp_hil.runconfig import (
     drive_processes,
     service_names,
 )
-from isp_hil.scenario import PRESETS, ScenarioError
-from isp_hil.transport.security import OBSERVER, ROUTER_PREFIX, Identity, make_certs, run_identities
-from isp_hil.transport.zenoh_session import (
+from isp_hil.runtime.scenario import PRESETS, ScenarioError
+from isp_hil.runtime.transport.security import (
+    OBSERVER,
+    ROUTER_PREFIX,
+    Identity,
+    make_certs,
+    run_identities,
+)
+from isp_hil.runtime.transport.zenoh_session import (
     DEFAULT_ENDPOINT,
     ENV_CERTS,
     ENV_CONNECT,
@@ -306,7 +312,9 @@ def argument_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
-    p.add_argument("--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/faults.py)")
+    p.add_argument(
+        "--faults", metavar="FILE", help="fault plan (TOML, see isp_hil/runtime/faults.py)"
+    )
     p.add_argument("--record", metavar="FILE.mcap", help="record every key of the run to MCAP")
     p.add_argument(
         "--secure",
@@ -650,7 +658,7 @@ def save_cpu_of_running(launcher: Launcher, run_dir: Path) -> None:
     """CPU time so far of the processes still running on this host (the routers, and
     services that wait to be stopped), from /proc, into cpu/NAME.json; the services
     that have exited saved their own."""
-    from isp_hil.service import process_cpu_s
+    from isp_hil.runtime.service import process_cpu_s
 
     out = run_dir / "cpu"
     out.mkdir(exist_ok=True)
@@ -776,7 +784,7 @@ class KillSchedule:
     def _log(self, event: dict) -> None:
         with open(self.run_dir / "fault_events.jsonl", "a") as f:
             f.write(json.dumps(event) + "\n")
-        from isp_hil.fault_injector import fault_event_payload
+        from isp_hil.runtime.fault_injector import fault_event_payload
 
         announced = {k: v for k, v in event.items() if k != "service"}
         announced["target"] = event["service"]  # "service" names the announcer

@@ -30,7 +30,7 @@ import numpy as np
 from bus_schemas import can_frame, keys, messages
 from bus_schemas import canopen as wire
 from bus_schemas import recording as table
-from isp_hil.recording import RecordingError, read_messages, read_samples, recover
+from isp_hil.runtime.recording import RecordingError, read_messages, read_samples, recover
 
 NODES = wire.DRIVE_NODE_IDS
 #: The frames the offline controller replay reads: COB-ID -> (node, DBC signal).
@@ -486,7 +486,7 @@ def replay_main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.controller:
-            from isp_hil.scenario import ScenarioError, load_scenario
+            from isp_hil.runtime.scenario import ScenarioError, load_scenario
 
             try:
                 scenario = load_scenario(args.scenario)
@@ -519,7 +519,7 @@ def replay_main(argv=None) -> int:
 
 
 def _republish_main(args) -> dict:
-    from isp_hil.transport.zenoh_session import default_connect, open_session
+    from isp_hil.runtime.transport.zenoh_session import default_connect, open_session
 
     connect = [args.connect] if args.connect else default_connect()
     session = open_session("client", connect)

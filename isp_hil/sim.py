@@ -26,8 +26,8 @@ from numba import njit
 
 from bus_schemas.canopen import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import (
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import (
     MOTION_A,
     MOTION_COLUMNS,
     MOTION_P,
@@ -38,12 +38,12 @@ from isp_hil.base_motion import (
     motion_from_row,
     motions_from_rows,
 )
-from isp_hil.fault_injector import FaultInjector
-from isp_hil.faults import FaultPlan
-from isp_hil.ins_sample import InsSample
-from isp_hil.random_streams import rng_streams
-from isp_hil.scenario import Scenario
-from isp_hil.startup import startup_done
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.core.random_streams import rng_streams
+from isp_hil.runtime.fault_injector import FaultInjector
+from isp_hil.runtime.faults import FaultPlan
+from isp_hil.runtime.scenario import Scenario
+from isp_hil.runtime.startup import startup_done
 from services.controller import kernels as K
 from services.controller.controllers import make_controller
 from services.controller.supervisor import INS_STALE_S, ControlSupervisor
@@ -67,7 +67,7 @@ RPDO1 = struct.Struct("<Hh")  # controlword, target torque (per mille)
 
 class VesselFeed:
     """The vessel motion at the step boundaries and midpoints, computed a chunk
-    ahead: motion rows (isp_hil.base_motion) and the plant's base-input rows."""
+    ahead: motion rows (isp_hil.core.base_motion) and the plant's base-input rows."""
 
     def __init__(self, model: VesselModel, h: float):
         self.model = model
@@ -223,7 +223,7 @@ class Recording:
 
     def __init__(self, recorder, buses: EmbeddedBuses):
         from bus_schemas import can_frame, keys, messages
-        from isp_hil.fault_injector import fault_event_payload
+        from isp_hil.runtime.fault_injector import fault_event_payload
 
         self.recorder, self.keys, self.messages = recorder, keys, messages
         self.can_key = keys.can_frames("can0")
@@ -579,7 +579,7 @@ def run(
     started_at: float | None = None,
     fused: bool = True,
 ) -> RunResult:
-    """The embedded run. ``recorder`` (an isp_hil.recording.McapRecorder) gets the
+    """The embedded run. ``recorder`` (an isp_hil.runtime.recording.McapRecorder) gets the
     samples the services would publish, on the same keys: CAN frames, MAVLink
     bytes, plant truth, clock, drive torques, controller telemetry, fault events.
     ``started_at`` (a time.perf_counter value, default: now) is where the metric

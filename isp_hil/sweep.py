@@ -49,9 +49,9 @@ from pathlib import Path
 
 import numpy as np
 
-from isp_hil.faults import FaultPlan, load_fault_plan
-from isp_hil.scenario import Scenario, ScenarioError, load_scenario, to_dict
-from isp_hil.tomlfile import read_toml
+from isp_hil.runtime.faults import FaultPlan, load_fault_plan
+from isp_hil.runtime.scenario import Scenario, ScenarioError, load_scenario, to_dict
+from isp_hil.runtime.tomlfile import read_toml
 from services.controller.config import KINDS
 
 RESULTS = "results.parquet"
@@ -121,7 +121,7 @@ class RunSpec:
 
     index: int  # its place in the plan: the table's row order
     run_id: str  # a hash of the full scenario and fault plan
-    scenario: dict  # isp_hil.scenario.to_dict form
+    scenario: dict  # isp_hil.runtime.scenario.to_dict form
     controller: str
     seed: int
     faults_name: str  # "none" or the plan's path as the sweep plan gives it
@@ -421,7 +421,7 @@ def _no_repeats(where: str, values: list) -> None:
 
 def _validate_point(point_dict: dict, values: dict, controllers: list[str]) -> None:
     """Every grid point must make a valid scenario (drawn values are checked per run)."""
-    from isp_hil.scenario import scenario_from_dict
+    from isp_hil.runtime.scenario import scenario_from_dict
 
     for controller in controllers:
         d = _copy(point_dict)
@@ -453,7 +453,7 @@ def settled_error_deg(series: dict, settle_s: float) -> float | None:
 def execute_run(spec: RunSpec, success: Success) -> dict:
     """One run on a worker: the run's columns, or its error. Never raises, so a run that
     fails is a row and the sweep goes on."""
-    from isp_hil.scenario import scenario_from_dict
+    from isp_hil.runtime.scenario import scenario_from_dict
     from isp_hil.sim import run
 
     wall0 = time.perf_counter()

@@ -23,9 +23,9 @@ from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_runn
 
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
-from isp_hil.ins_sample import InsSample
-from isp_hil.recording import read_samples
-from isp_hil.transport import zenoh_session as zs
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.runtime.recording import read_samples
+from isp_hil.runtime.transport import zenoh_session as zs
 
 GARBAGE = b"\x01garbage, not a message"
 

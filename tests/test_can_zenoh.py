@@ -28,9 +28,9 @@ import can
 import pytest
 
 from bus_schemas import can_frame, keys
-from isp_hil.transport import zenoh_session as zs
-from isp_hil.transport.can_bridge import CanBridge
-from isp_hil.transport.can_zenoh import ZenohCanBus
+from isp_hil.runtime.transport import zenoh_session as zs
+from isp_hil.runtime.transport.can_bridge import CanBridge
+from isp_hil.runtime.transport.can_zenoh import ZenohCanBus
 
 # --- helpers ---------------------------------------------------------------------
 
@@ -129,7 +129,7 @@ def start_router(env: dict[str, str], log_dir: Path) -> tuple[Child, str]:
     for _ in range(5):
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         child = Child(
-            [sys.executable, "-m", "isp_hil.transport.zenoh_session", "--listen", endpoint],
+            [sys.executable, "-m", "isp_hil.runtime.transport.zenoh_session", "--listen", endpoint],
             env,
             log_dir,
         )
@@ -640,7 +640,7 @@ def test_bridge_main_counts_and_exits_on_signal(zenv, children, buses):
         [
             sys.executable,
             "-m",
-            "isp_hil.transport.can_bridge",
+            "isp_hil.runtime.transport.can_bridge",
             "--can-interface",
             "virtual",
             "--can-channel",
@@ -670,7 +670,7 @@ def _kernel_has_socketcan() -> bool:
 @pytest.mark.skipif(_kernel_has_socketcan(), reason="this kernel has SocketCAN")
 def test_bridge_without_socketcan_is_a_clear_error(zenv):
     result = subprocess.run(
-        [sys.executable, "-m", "isp_hil.transport.can_bridge", "--can-channel", "vcan0"],
+        [sys.executable, "-m", "isp_hil.runtime.transport.can_bridge", "--can-channel", "vcan0"],
         capture_output=True,
         text=True,
         env=zenv,

@@ -13,7 +13,7 @@ from e2e import start_all
 
 from bus_schemas import canopen as wire
 from bus_schemas import keys
-from isp_hil.recording import read_samples
+from isp_hil.runtime.recording import read_samples
 
 HEARTBEAT_S = wire.PRODUCER_HEARTBEAT_MS / 1000.0
 DURATION_S = 24.0

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from bus_schemas import can_frame, keys, messages
-from isp_hil.clock import RealTimeSchedule, StepBarrier, ins_due_steps
-from isp_hil.recording import CycleOrder
-from isp_hil.scenario import Scenario
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps
+from isp_hil.runtime.recording import CycleOrder
+from isp_hil.runtime.scenario import Scenario
 from services.sensors.ins import InsModel
 
 

@@ -7,10 +7,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
-from isp_hil.ins_sample import InsSample
-from isp_hil.scenario import Scenario
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.runtime.scenario import Scenario
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig
 from services.controller.controllers import make_controller

@@ -12,12 +12,12 @@ import pytest
 from e2e import start_all
 
 from bus_schemas import can_frame, keys
-from isp_hil.recording import read_samples
-from isp_hil.scenario import Scenario
+from isp_hil.runtime.recording import read_samples
+from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run as run_embedded
 
 pytestmark = pytest.mark.slow
-# Every session start_all opens comes from isp_hil.transport.zenoh_session:
+# Every session start_all opens comes from isp_hil.runtime.transport.zenoh_session:
 # multicast scouting off, explicit loopback endpoints.
 
 

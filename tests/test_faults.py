@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from isp_hil.fault_injector import FaultInjector
-from isp_hil.faults import can_object, load_fault_plan
-from isp_hil.scenario import Scenario, ScenarioError
+from isp_hil.runtime.fault_injector import FaultInjector
+from isp_hil.runtime.faults import can_object, load_fault_plan
+from isp_hil.runtime.scenario import Scenario, ScenarioError
 from isp_hil.sim import run
 
 
@@ -113,7 +113,7 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
 
     from bus_schemas import can_frame, keys
     from bus_schemas import canopen as wire
-    from isp_hil.recording import read_samples
+    from isp_hil.runtime.recording import read_samples
 
     # 100 Hz: at 250 Hz the eight processes keep two cores so busy that the drives'
     # 50 ms RPDO watchdogs also fire now and then with the controller alive (19-31

@@ -20,8 +20,8 @@ import numpy as np
 from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_running
 
 from bus_schemas import can_frame, keys
+from isp_hil.runtime.transport import zenoh_session as zs
 from isp_hil.sweep import NONDETERMINISTIC
-from isp_hil.transport import zenoh_session as zs
 
 #: The CAN identifiers some node of the run consumes.
 CAN_IDS = [0x000, 0x080, 0x77F] + [

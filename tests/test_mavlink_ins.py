@@ -27,9 +27,9 @@ from bus_schemas.mavlink_ins import (
     message_to_json,
     time_stamps,
 )
-from isp_hil import quaternion as quat
-from isp_hil.ins_sample import InsSample
-from isp_hil.transport.mavlink_link import LinkError, MavlinkLink, ZenohLink, open_link
+from isp_hil.core import quaternion as quat
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.runtime.transport.mavlink_link import LinkError, MavlinkLink, ZenohLink, open_link
 
 # -- helpers ------------------------------------------------------------------
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
 from services.controller.nominal import P01, P12, P23, camera_kinematics
 from services.plant import chain
 from services.plant.model import (

@@ -21,21 +21,21 @@ from bus_schemas import can_frame, keys, messages
 from bus_schemas import canopen as wire
 from bus_schemas import recording as table
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
-from isp_hil.ins_sample import InsSample
-from isp_hil.recording import (
-    McapRecorder,
-    RecordingError,
-    read_messages,
-    read_samples,
-    recover,
-    summary_counts,
-)
+from isp_hil.core.ins_sample import InsSample
 from isp_hil.recording_cli import (
     compare_controller,
     recover_main,
     replay_main,
     report_main,
     series_from_recording,
+)
+from isp_hil.runtime.recording import (
+    McapRecorder,
+    RecordingError,
+    read_messages,
+    read_samples,
+    recover,
+    summary_counts,
 )
 
 CAN_KEY = keys.can_frames("can0")
@@ -319,7 +319,7 @@ def test_the_watchdog_closes_a_quiet_chunk(tmp_path):
 def test_compression_falls_back_with_a_warning(monkeypatch, tmp_path):
     from mcap import writer as mcap_writer
 
-    from isp_hil.recording import compression_type
+    from isp_hil.runtime.recording import compression_type
 
     monkeypatch.setattr(mcap_writer, "zstandard", None)
     with pytest.warns(RuntimeWarning, match="zstd unavailable"):
@@ -337,7 +337,7 @@ WRITER_SCRIPT = """
 import sys, time
 import numpy as np
 from bus_schemas import keys, messages
-from isp_hil.recording import McapRecorder
+from isp_hil.runtime.recording import McapRecorder
 rec = McapRecorder(sys.argv[1], chunk_seconds=0.5)
 nan = np.full(3, np.nan)
 k = 0
@@ -453,7 +453,7 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 15.0) -> i
 
 
 def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
-    from isp_hil.transport.zenoh_session import open_session
+    from isp_hil.runtime.transport.zenoh_session import open_session
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -472,7 +472,7 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     try:
         wait_port(port)
         recorder = subprocess.Popen(
-            [sys.executable, "-m", "isp_hil.recorder_service", "--config", str(config)]
+            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
             + ["--out", str(out), "--log-level", "WARNING"],
             cwd=ROOT,
             env=env,
@@ -591,7 +591,7 @@ def test_report_builds_the_series_and_metrics_of_a_recording(tmp_path, capsys):
 
 
 def controller_config(kind: str = "stc"):
-    from isp_hil.scenario import load_scenario
+    from isp_hil.runtime.scenario import load_scenario
 
     config = load_scenario(None).controller
     config.kind = kind
@@ -719,7 +719,7 @@ def test_replay_restarts_the_law_after_a_hold_as_the_service_does(tmp_path):
 def test_replay_republishes_every_sample_on_its_key(tmp_path):
     """At speed max onto a real router, received by a client session in order."""
     from isp_hil.recording_cli import republish
-    from isp_hil.transport.zenoh_session import open_session
+    from isp_hil.runtime.transport.zenoh_session import open_session
 
     samples, _ = every_kind()
     path = tmp_path / "all.mcap"
@@ -806,7 +806,7 @@ def test_a_recorded_lockstep_run_replays_identically_through_the_controller(tmp_
     try:
         wait_port(port)
         recorder = subprocess.Popen(
-            [sys.executable, "-m", "isp_hil.recorder_service", "--config", str(config)]
+            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
             + ["--out", str(out), "--log-level", "WARNING"],
             cwd=ROOT,
         )

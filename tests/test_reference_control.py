@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from isp_hil import quaternion as quat
-from isp_hil.scenario import Scenario
+from isp_hil.core import quaternion as quat
+from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run
 from services.controller.config import ControllerConfig
 from services.controller.kernels import psi
@@ -125,7 +125,7 @@ def test_controller_config_rejects_bad_values():
 
 
 def test_a_non_finite_torque_never_leaves_the_supervisor():
-    from isp_hil.ins_sample import InsSample
+    from isp_hil.core.ins_sample import InsSample
     from services.controller.stc import ControlOutput
     from services.controller.supervisor import ControlSupervisor
 

@@ -6,7 +6,7 @@ import pytest
 from e2e import ROOT
 
 from isp_hil import launcher
-from isp_hil.runconfig import (
+from isp_hil.runtime.runconfig import (
     CanSettings,
     MavlinkSettings,
     RunConfig,

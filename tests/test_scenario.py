@@ -3,7 +3,13 @@
 import numpy as np
 import pytest
 
-from isp_hil.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict, to_dict
+from isp_hil.runtime.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    scenario_from_dict,
+    to_dict,
+)
 from services.sensors.encoder import EncoderModel
 from services.sensors.ins import InsModel
 from services.vessel.model import VesselModel

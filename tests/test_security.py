@@ -14,7 +14,7 @@ from e2e import free_port
 from bus_schemas import can_frame, keys
 from bus_schemas import canopen as wire
 from isp_hil.cli import main as cli_main
-from isp_hil.transport.security import (
+from isp_hil.runtime.transport.security import (
     Identity,
     SecurityError,
     access_control,
@@ -25,7 +25,7 @@ from isp_hil.transport.security import (
 )
 
 # zenoh_config disables multicast scouting and sets every endpoint explicitly.
-from isp_hil.transport.zenoh_session import zenoh_config
+from isp_hil.runtime.transport.zenoh_session import zenoh_config
 
 
 @pytest.fixture(scope="module")
@@ -176,7 +176,7 @@ def test_a_secured_run_refuses_an_intruder_with_a_drive_certificate_and_is_recor
 
     from e2e import START_ALL, log_tails
 
-    from isp_hil.recording import read_samples
+    from isp_hil.runtime.recording import read_samples
 
     run_dir, mcap = tmp_path / "run", tmp_path / "run.mcap"
     args = ["--secure", "--duration", "2", "--record", str(mcap), "--run-dir", str(run_dir)]

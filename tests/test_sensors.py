@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from isp_hil import quaternion as quat
+from isp_hil.core import quaternion as quat
 from services.sensors.encoder import EncoderConfig, EncoderModel
 from services.sensors.ins import InsConfig, InsModel
 from services.vessel.model import VesselConfig, VesselModel

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from isp_hil.series import SeriesWriter
+from isp_hil.runtime.series import SeriesWriter
 
 
 def test_rows_come_back_by_name_across_blocks(tmp_path):

@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from isp_hil.runconfig import RunConfig
-from isp_hil.service import Service, ServiceError
+from isp_hil.runtime.runconfig import RunConfig
+from isp_hil.runtime.service import Service, ServiceError
 
 
 def make_service() -> Service:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
-from isp_hil.faults import load_fault_plan
-from isp_hil.scenario import load_scenario
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.scenario import load_scenario
 from isp_hil.sim import _through_mavlink, run
 from services.sensors import ins as ins_model
 from services.sensors.ins import InsModel

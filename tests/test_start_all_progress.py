@@ -14,7 +14,7 @@ from e2e import start_all
 
 from bus_schemas import keys, messages
 from isp_hil import launcher
-from isp_hil.runconfig import load_run_config
+from isp_hil.runtime.runconfig import load_run_config
 
 pytestmark = pytest.mark.slow
 

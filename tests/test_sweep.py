@@ -18,7 +18,7 @@ import psutil
 import pyarrow.parquet as pq
 import pytest
 
-from isp_hil.scenario import load_scenario, to_dict
+from isp_hil.runtime.scenario import load_scenario, to_dict
 from isp_hil.sweep import NONDETERMINISTIC, PlanError, load_plan, parse_plan, run_sweep
 from isp_hil.sweep_report import to_toml
 

@@ -28,7 +28,7 @@ def test_drives_and_controller_on_vcan0_bridged_to_zenoh(tmp_path):
             [
                 sys.executable,
                 "-m",
-                "isp_hil.transport.can_bridge",
+                "isp_hil.runtime.transport.can_bridge",
                 "--can-interface",
                 "socketcan",
                 "--can-channel",

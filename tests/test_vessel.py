@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from isp_hil import quaternion as quat
+from isp_hil.core import quaternion as quat
 from services.vessel.kernels import motion_rows_uniform
 from services.vessel.model import VesselConfig, VesselModel, jonswap
 

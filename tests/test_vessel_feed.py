@@ -1,7 +1,7 @@
 """The vessel service and its client, as the plant and the INS use them: a real
 router, the real vessel service process, and a VesselFeedClient in this process.
 
-All three open Zenoh through isp_hil.transport.zenoh_session (the router by
+All three open Zenoh through isp_hil.runtime.transport.zenoh_session (the router by
 ``isp-hil router``, the service by service_main, the client by open_session),
 whose every config disables multicast scouting and lists its endpoints: here one
 loopback TCP endpoint on a free port."""
@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from e2e import background, free_port, router, wait_port
 
-from isp_hil.random_streams import rng_streams
-from isp_hil.scenario import load_scenario
-from isp_hil.service import ServiceError
-from isp_hil.transport.vessel_feed import VesselFeedClient
-from isp_hil.transport.zenoh_session import open_session
+from isp_hil.core.random_streams import rng_streams
+from isp_hil.runtime.scenario import load_scenario
+from isp_hil.runtime.service import ServiceError
+from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
+from isp_hil.runtime.transport.zenoh_session import open_session
 from services.vessel.model import VesselModel
 
 SEED = 3

@@ -15,7 +15,7 @@ from e2e import free_port
 CHILD = textwrap.dedent(
     """
     import os, sys, threading, time
-    from isp_hil.transport import zenoh_session as zs
+    from isp_hil.runtime.transport import zenoh_session as zs
 
     if sys.argv[2] == "keep":
         zs.keep_thread_states()

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 from services.controller import kernels as K
 from services.controller.stc import TAU, ControllerBase, ControlOutput, E
 

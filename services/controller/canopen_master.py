@@ -50,7 +50,7 @@ import canopen
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State as S
 from bus_schemas.pdo import codec_of
-from isp_hil.transport.canopen_glue import (
+from isp_hil.runtime.transport.canopen_glue import (
     CountingNetwork,
     FrameTime,
     HandleListener,

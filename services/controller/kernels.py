@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 from numba.core import event as numba_event
 
-from isp_hil import quaternion as quat
+from isp_hil.core import quaternion as quat
 
 GRAVITY_Z = -9.81  # world z is up
 # Joint placements and camera offset of the paper (Table 1 and p_3c).
@@ -745,7 +745,7 @@ def warm_up(announce: Callable[[str], None] | None = None) -> float:
     first control step does not pay for it. ``announce`` gets one line when a kernel
     is not in the cache and compiles (a first run on this machine: ~1-2 CPU minutes).
     Returns the seconds it took."""
-    from isp_hil.ins_sample import InsSample
+    from isp_hil.core.ins_sample import InsSample
     from services.controller.config import ControllerConfig
     from services.controller.controllers import make_controller
     from services.controller.supervisor import ControlSupervisor

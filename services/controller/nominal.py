@@ -10,8 +10,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
 from services.controller import kernels as K
 from services.controller.kernels import P01, P3C, P12, P23, camera_kinematics
 from services.plant.model import build_model

@@ -5,9 +5,9 @@ It sees what a real controller sees: CAN frames (TPDOs with encoder counts) and
 MAVLink bytes from the INS, never the plant's truth. It boots the drives (NMT
 start, CiA 402 state machine to Operation enabled), produces SYNC, and sends
 the torque in RPDO1. The buses are configuration: ``[can] interface/channel``
-and ``[mavlink] url`` (see isp_hil.runconfig).
+and ``[mavlink] url`` (see isp_hil.runtime.runconfig).
 
-Lockstep (``isp_hil.clock.StepBarrier``): cycle 0 starts (SYNC 0) on the
+Lockstep (``isp_hil.runtime.clock.StepBarrier``): cycle 0 starts (SYNC 0) on the
 plant's first clock tick; cycle k runs once every drive's message of step k
 (its torque, with the frames it sent in the cycle) and, on the steps the INS
 samples, the INS's are in, and those frames and bytes have arrived: control,
@@ -31,16 +31,16 @@ from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
 from bus_schemas.canopen import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
-from isp_hil import quaternion as quat
-from isp_hil.clock import RealTimeSchedule, StepBarrier, ins_due_steps
-from isp_hil.fault_bus import FaultyBus
-from isp_hil.fault_injector import FaultInjector, fault_event_payload
-from isp_hil.faults import load_fault_plan
-from isp_hil.ins_sample import InsSample
-from isp_hil.series import SeriesWriter
-from isp_hil.service import Service, ServiceError, service_main, torque_key_node
-from isp_hil.transport.can_bus import close_can_bus, open_can_bus
-from isp_hil.transport.mavlink_link import LinkError, ZenohLink, open_link
+from isp_hil.core import quaternion as quat
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps
+from isp_hil.runtime.fault_bus import FaultyBus
+from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.series import SeriesWriter
+from isp_hil.runtime.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
+from isp_hil.runtime.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor

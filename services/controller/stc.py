@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig
 from services.controller.nominal import NominalModel

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 from services.controller.kernels import joint_hold
 from services.controller.stc import ControlOutput
 

@@ -46,7 +46,7 @@ from canopen.sdo import SdoAbortedError
 from bus_schemas import canopen as wire
 from bus_schemas.canopen import Cia402State
 from bus_schemas.pdo import PdoLayoutError, codec_of
-from isp_hil.transport.canopen_glue import (
+from isp_hil.runtime.transport.canopen_glue import (
     CountingNetwork,
     FrameTime,
     HandleListener,

@@ -12,7 +12,7 @@ CiA 301 synchronous PDOs: at SYNC k a drive applies the torque it received in
 cycle k-1 (RPDO1 transmission type 1; 255 applies it on reception), samples its
 encoder into TPDO1/TPDO2 and tells the plant the torque of step k.
 
-Lockstep (``isp_hil.clock.StepBarrier``): step k runs once SYNC k and the
+Lockstep (``isp_hil.runtime.clock.StepBarrier``): step k runs once SYNC k and the
 plant's truth of step k are in; the drives answer SYNC k in parallel, each with
 its one message of the step (its torque and the frames it sent in the cycle,
 ``DriveTorque``). Frames that come after a SYNC wait until that SYNC has been
@@ -35,14 +35,14 @@ import numpy as np
 
 from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
-from isp_hil.clock import StepBarrier
-from isp_hil.fault_bus import FaultyBus
-from isp_hil.fault_injector import FaultInjector, fault_event_payload
-from isp_hil.faults import load_fault_plan
-from isp_hil.random_streams import rng_streams
-from isp_hil.runconfig import drive_process_name
-from isp_hil.service import Service, service_main
-from isp_hil.transport.can_bus import close_can_bus, open_can_bus
+from isp_hil.core.random_streams import rng_streams
+from isp_hil.runtime.clock import StepBarrier
+from isp_hil.runtime.fault_bus import FaultyBus
+from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.runconfig import drive_process_name
+from isp_hil.runtime.service import Service, service_main
+from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
 from services.sensors.encoder import EncoderModel

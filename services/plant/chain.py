@@ -24,7 +24,7 @@ import numpy as np
 import pinocchio as pin
 from numba import njit
 
-from isp_hil.base_motion import MOTION_A, MOTION_DW, MOTION_R, MOTION_V, MOTION_W
+from isp_hil.core.base_motion import MOTION_A, MOTION_DW, MOTION_R, MOTION_V, MOTION_W
 
 NQ = 3
 #: Gravity in the world frame, Pinocchio's (z up).
@@ -239,7 +239,7 @@ def base_input(R, v, a, w, dw, gravity, out) -> None:
 
 @njit(cache=True)
 def base_inputs(motions, gravity, out) -> None:
-    """``base_input`` of every motion row (isp_hil.base_motion layout: t, R, p, v,
+    """``base_input`` of every motion row (isp_hil.core.base_motion layout: t, R, p, v,
     a, w, dw) into the rows of ``out``."""
     R = np.empty((3, 3))
     for n in range(motions.shape[0]):

@@ -15,8 +15,8 @@ from importlib import resources
 import numpy as np
 import pinocchio as pin
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
 from services.plant import chain
 from services.plant.config import FrictionConfig
 

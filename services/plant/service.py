@@ -1,6 +1,6 @@
 """The plant service: the ISP's dynamics on the moving base; it owns simulated time.
 
-Lockstep (``isp_hil.clock.StepBarrier``): step k runs once every drive's torque
+Lockstep (``isp_hil.runtime.clock.StepBarrier``): step k runs once every drive's torque
 of step k (latched at SYNC k) is in: it integrates, on the thread the last torque
 came on, and publishes the truth of step k+1 (and every 100 steps its clock
 tick). Real time: it integrates on the absolute wall-clock schedule
@@ -18,11 +18,11 @@ import time
 import numpy as np
 
 from bus_schemas import keys, messages
-from isp_hil import runconfig
-from isp_hil.clock import RealTimeSchedule, StepBarrier
-from isp_hil.series import SeriesWriter
-from isp_hil.service import Service, ServiceError, service_main, torque_key_node
-from isp_hil.transport.vessel_feed import VesselFeedClient
+from isp_hil.runtime import runconfig
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier
+from isp_hil.runtime.series import SeriesWriter
+from isp_hil.runtime.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.plant.model import Plant
 from services.plant.truth import TrueErrors, initial_joints
 

@@ -11,8 +11,8 @@ import math
 import numpy as np
 from numba import njit
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import BaseMotion
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import BaseMotion
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig, TargetConfig
 from services.controller.nominal import camera_in_base, joints_for_orientation

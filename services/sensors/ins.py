@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from isp_hil import quaternion as quat
-from isp_hil.base_motion import (
+from isp_hil.core import quaternion as quat
+from isp_hil.core.base_motion import (
     MOTION_A,
     MOTION_P,
     MOTION_R,
@@ -22,7 +22,7 @@ from isp_hil.base_motion import (
     BaseMotion,
     motion_row,
 )
-from isp_hil.ins_sample import InsSample
+from isp_hil.core.ins_sample import InsSample
 from services.sensors.config import InsConfig
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -37,7 +37,7 @@ OUT_COLUMNS = 16
 
 @njit(cache=True)
 def measure(motion, attitude_bias, gyro_bias, extra_gyro_bias, sigma, resolution, z, out) -> None:
-    """One INS output from one motion row (isp_hil.base_motion): attitude
+    """One INS output from one motion row (isp_hil.core.base_motion): attitude
     tilted by bias and noise, gyro with bias, noise and resolution, specific force,
     position and velocity with noise. ``sigma``: 1-sigma of tilt (rad), gyro
     (rad/s), accel, position, velocity; ``z``: the sample's DRAWS standard normal

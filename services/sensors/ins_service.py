@@ -7,7 +7,7 @@ a sample is on the link in the cycle of its step, never before the controller
 has finished the cycle before) and the step's vessel motion is in, then says how
 many MAVLink datagrams it sent (``StepDone``; 1, or 0 for a sample a fault
 dropped): the controller waits for that on those steps only
-(``isp_hil.clock.ins_due_steps``). The INS measures the vessel, not the gimbal:
+(``isp_hil.runtime.clock.ins_due_steps``). The INS measures the vessel, not the gimbal:
 it needs no plant truth there. Real time: the plant's truth is its clock; it
 samples as the plant's steps come. Either way on the thread its clock arrives on
 (``Service.run_inline``).
@@ -20,13 +20,13 @@ import sys
 from bus_schemas import canopen as wire
 from bus_schemas import keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
-from isp_hil.fault_injector import FaultInjector, fault_event_payload
-from isp_hil.faults import load_fault_plan
-from isp_hil.random_streams import rng_streams
-from isp_hil.service import Service, ServiceError, service_main
-from isp_hil.transport.can_bus import close_can_bus, open_can_bus
-from isp_hil.transport.mavlink_link import LinkError, open_link
-from isp_hil.transport.vessel_feed import VesselFeedClient
+from isp_hil.core.random_streams import rng_streams
+from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
+from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.service import Service, ServiceError, service_main
+from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
+from isp_hil.runtime.transport.mavlink_link import LinkError, open_link
+from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.sensors.ins import InsModel
 
 

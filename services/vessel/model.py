@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from isp_hil.base_motion import (
+from isp_hil.core.base_motion import (
     MOTION_A,
     MOTION_COLUMNS,
     MOTION_DW,
@@ -111,7 +111,7 @@ class VesselModel:
         return motions_from_rows(self.motion_rows(times))
 
     def motion_rows(self, times: np.ndarray) -> np.ndarray:
-        """The motions at many times as rows (isp_hil.base_motion layout)."""
+        """The motions at many times as rows (isp_hil.core.base_motion layout)."""
         times = np.asarray(times, dtype=float)
         return motion_rows_from_dof(times, self.dof(times), self.mount)
 

@@ -12,9 +12,9 @@ import sys
 import numpy as np
 
 from bus_schemas import keys, messages
-from isp_hil.random_streams import rng_streams
-from isp_hil.service import Service, service_main
-from isp_hil.transport.vessel_feed import chunk_half_steps
+from isp_hil.core.random_streams import rng_streams
+from isp_hil.runtime.service import Service, service_main
+from isp_hil.runtime.transport.vessel_feed import chunk_half_steps
 from services.vessel.model import VesselModel
 
 

@@ -384,7 +384,7 @@ def run_identities() -> list[str]:
 
 def secure_config(conf, identity: Identity, *, listening: bool, access: dict | None = None):
     """Put mutual TLS with ``identity`` (and, on a router, ``access`` rules) into a
-    Zenoh config made by :func:`isp_hil.transport.zenoh_session.zenoh_config`."""
+    Zenoh config made by :func:`isp_hil.runtime.transport.zenoh_session.zenoh_config`."""
     conf.insert_json5("transport/link/tls", json.dumps(identity.tls_link(listening)))
     if access is not None:
         conf.insert_json5("access_control", json.dumps(access))

@@ -122,7 +122,7 @@ class ZenohLink(MavlinkLink):
     def __init__(self, url: str, name: str, session: zenoh.Session, owns_session: bool):
         import zenoh
 
-        from isp_hil.transport.zenoh_session import on_zenoh_thread
+        from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread
 
         super().__init__(url)
         self.name = name
@@ -276,7 +276,7 @@ def _open_zenoh(url: str, name: str, *, session, zenoh_connect, zenoh_mode, **_)
 def _zenoh_config(mode: str, connect: Sequence[str]) -> zenoh.Config:
     """The project's one Zenoh config helper: multicast scouting off, explicit endpoints,
     no listening."""
-    from isp_hil.transport.zenoh_session import zenoh_config
+    from isp_hil.runtime.transport.zenoh_session import zenoh_config
 
     if mode not in ("client", "peer"):
         raise ValueError(f"zenoh mode must be client or peer, got {mode!r}")

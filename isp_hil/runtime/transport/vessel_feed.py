@@ -11,8 +11,8 @@ import numpy as np
 import zenoh
 
 from bus_schemas import keys, messages
-from isp_hil.base_motion import motion_from_row
-from isp_hil.service import ServiceError
+from isp_hil.core.base_motion import motion_from_row
+from isp_hil.runtime.service import ServiceError
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ environment:
 - ``ISP_HIL_ZENOH_CERTS``: a secured run's certificate folder
   (``ops/start_all.sh --secure``); with it, links are mutual TLS and the session
   presents the certificate ``ISP_HIL_ZENOH_IDENTITY`` (default ``observer``, the
-  read-only identity for outside tools). See isp_hil.transport.security.
+  read-only identity for outside tools). See isp_hil.runtime.transport.security.
 - ``ZENOH_RUNTIME`` (zenoh's own): the thread layout of zenoh's runtime. Unless
   it is set, a client or peer session opened here sets :data:`RUNTIME`, which
   hands the network work over to one application thread: on two cores shared by
@@ -54,7 +54,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import zenoh
 
-from isp_hil.transport.security import (
+from isp_hil.runtime.transport.security import (
     OBSERVER,
     ROUTER_PREFIX,
     Identity,
@@ -248,7 +248,7 @@ def zenoh_config(
 
     ``identity`` (default: from ``ISP_HIL_ZENOH_CERTS``, if set) makes every link
     mutual TLS with that certificate; ``access``, on a router, its access-control
-    rules (:func:`isp_hil.transport.security.access_control`).
+    rules (:func:`isp_hil.runtime.transport.security.access_control`).
     """
     mode = _check_mode(mode) if mode is not None else default_mode()
     if connect is None:

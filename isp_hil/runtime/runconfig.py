@@ -12,8 +12,8 @@ from pathlib import Path
 import tomli_w
 
 from bus_schemas.canopen import DRIVE_NODE_IDS
-from isp_hil.scenario import Scenario, ScenarioError, _build, load_scenario
-from isp_hil.tomlfile import read_toml
+from isp_hil.runtime.scenario import Scenario, ScenarioError, _build, load_scenario
+from isp_hil.runtime.tomlfile import read_toml
 
 CLOCKS = ("lockstep", "realtime")
 #: How the drives run: separate, a process per drive (drive1..3); rack, one process
@@ -49,7 +49,7 @@ class RunSettings:
     controller: str = "stc"
     scenario: str = ""  # scenario TOML; empty: the paper's scenario
     run_dir: str = "runs/latest"
-    faults: str = ""  # fault plan TOML (isp_hil.faults); empty: none
+    faults: str = ""  # fault plan TOML (isp_hil.runtime.faults); empty: none
     record: str = ""  # MCAP file a recorder service writes; empty: no recording
     #: Real time: a cycle whose TPDOs did not all come this long after SYNC runs with
     #: what came (a deadline miss); 0: just before the next SYNC.
@@ -60,7 +60,7 @@ class RunSettings:
     step_timeout_s: float = 10.0
     #: The control (SYNC) rate, Hz; 0: the scenario's (1 kHz, the paper's).
     rate_hz: float = 0.0
-    #: The scenario's preset (isp_hil.scenario.PRESETS); empty: the scenario file's
+    #: The scenario's preset (isp_hil.runtime.scenario.PRESETS); empty: the scenario file's
     #: ``preset`` key, else hardware.
     preset: str = ""
     #: One process per drive (separate) or one for the three (rack): DRIVE_LAYOUTS.
@@ -158,7 +158,7 @@ class RunConfig:
                 "zenoh.listen: a peer needs listen endpoints (the other peers connect to "
                 "them), a client has none"
             )
-        from isp_hil.transport.zenoh_session import ZenohConfigError, parse_endpoints
+        from isp_hil.runtime.transport.zenoh_session import ZenohConfigError, parse_endpoints
 
         try:
             parse_endpoints(self.zenoh.listen)
@@ -194,7 +194,7 @@ def load_run_config(path: str | Path) -> RunConfig:
     config = _build(RunConfig, read_toml(path, "run config", ScenarioError), "")
     config.validate()
     config.scenario()  # fail now, not in the middle of a run
-    from isp_hil.faults import load_fault_plan
+    from isp_hil.runtime.faults import load_fault_plan
 
     load_fault_plan(config.run.faults)
     return config

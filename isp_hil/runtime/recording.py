@@ -185,7 +185,7 @@ class McapRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed by finish)
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=self._compression)
         self._writer.start(library=f"isp-hil recorder ({mcap_writer.LIBRARY_IDENTIFIER})")
-        info = {"recorder": "isp_hil.recording.McapRecorder", "keys": table.SCHEMA_PREFIX}
+        info = {"recorder": "isp_hil.runtime.recording.McapRecorder", "keys": table.SCHEMA_PREFIX}
         info.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in info.items()})
         self._file.flush()

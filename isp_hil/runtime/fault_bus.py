@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import can
 
-from isp_hil.fault_injector import FaultInjector
+from isp_hil.runtime.fault_injector import FaultInjector
 
 
 class FaultyBus:

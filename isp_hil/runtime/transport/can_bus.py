@@ -8,7 +8,7 @@ import threading
 import can
 
 from bus_schemas import keys
-from isp_hil.service import Service, ServiceError
+from isp_hil.runtime.service import Service, ServiceError
 
 
 def open_can_bus(service: Service, ids: list[int], receive_own: bool = False) -> can.BusABC:

@@ -3,7 +3,7 @@ Zenoh CAN channel, both ways.
 
 ::
 
-    python -m isp_hil.transport.can_bridge --can-interface socketcan --can-channel vcan0 \\
+    python -m isp_hil.runtime.transport.can_bridge --can-interface socketcan --can-channel vcan0 \\
         --zenoh-channel can0 --connect tcp/127.0.0.1:7447
 
 No echo loop: a frame forwarded one way never comes back the other way, because
@@ -27,9 +27,9 @@ from collections.abc import Sequence
 
 import can
 
-from isp_hil.ratelimit import RateLimit
-from isp_hil.transport.can_zenoh import DEFAULT_CHANNEL, ZenohCanBus
-from isp_hil.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CONNECT, ENV_MODE
+from isp_hil.runtime.ratelimit import RateLimit
+from isp_hil.runtime.transport.can_zenoh import DEFAULT_CHANNEL, ZenohCanBus
+from isp_hil.runtime.transport.zenoh_session import DEFAULT_ENDPOINT, ENV_CONNECT, ENV_MODE
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@
 its arrival time (``time.time_ns()``) and enqueues it; the service's loop
 puts each control cycle in the bus's order (``CycleOrder``: SYNC, then the
 cycle's frames by CAN identifier, then its other samples) and writes it
-(``isp_hil.recording.McapRecorder``: raw, decoded and rejected channels), so a
+(``isp_hil.runtime.recording.McapRecorder``: raw, decoded and rejected channels), so a
 slow disk never stalls the Zenoh session, whose routers block their publishers
 when a subscriber falls behind. Log times are made non-decreasing, so file order
 and log-time order agree. A CAN frame, on the key of its identifier, is recorded
@@ -30,9 +30,9 @@ import time
 from pathlib import Path
 
 from bus_schemas import keys
-from isp_hil.recording import DEFAULT_CHUNK_SECONDS, CycleOrder, McapRecorder
-from isp_hil.service import Service, ServiceError, service_main
-from isp_hil.transport.zenoh_session import on_zenoh_thread
+from isp_hil.runtime.recording import DEFAULT_CHUNK_SECONDS, CycleOrder, McapRecorder
+from isp_hil.runtime.service import Service, ServiceError, service_main
+from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread
 
 SAMPLE = "sample"
 #: A cycle held for its order is written once nothing has come for this long.

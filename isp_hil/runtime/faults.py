@@ -41,7 +41,7 @@ A plan is TOML; every fault has a kind, a time window and its parameters::
 goes on the bus. Decisions are drawn from a random stream per fault, in the
 order frames are offered, so in lockstep a plan gives the same faults in every
 run. Every injected fault is logged and published on ``isp/v1/fault/event``.
-Plain code: the services call it (``isp_hil.fault_injector``), it touches no bus.
+Plain code: the services call it (``isp_hil.runtime.fault_injector``), it touches no bus.
 """
 
 from __future__ import annotations
@@ -51,8 +51,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas import canopen as wire
-from isp_hil.scenario import ScenarioError
-from isp_hil.tomlfile import read_toml
+from isp_hil.runtime.scenario import ScenarioError
+from isp_hil.runtime.tomlfile import read_toml
 
 CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
 KINDS = CAN_KINDS + (

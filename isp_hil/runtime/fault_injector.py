@@ -1,4 +1,4 @@
-"""A fault plan carried out in one service (``isp_hil.faults`` reads the plan):
+"""A fault plan carried out in one service (``isp_hil.runtime.faults`` reads the plan):
 its decisions drawn from one random stream per fault, and what it injected, to
 log and publish. Plain code: the services call it, it touches no bus."""
 
@@ -8,7 +8,7 @@ import json
 
 import numpy as np
 
-from isp_hil.faults import CAN_KINDS, Fault, FaultPlan, can_object
+from isp_hil.runtime.faults import CAN_KINDS, Fault, FaultPlan, can_object
 
 
 class FaultInjector:

@@ -28,12 +28,12 @@ import zenoh
 
 from bus_schemas import keys, messages
 from bus_schemas.canopen import DRIVE_NODE_IDS
-from isp_hil.ratelimit import RateLimit
-from isp_hil.runconfig import RunConfig, load_run_config
-from isp_hil.scenario import ScenarioError
-from isp_hil.startup import startup_done
-from isp_hil.transport.security import Identity, SecurityError
-from isp_hil.transport.zenoh_session import (
+from isp_hil.runtime.ratelimit import RateLimit
+from isp_hil.runtime.runconfig import RunConfig, load_run_config
+from isp_hil.runtime.scenario import ScenarioError
+from isp_hil.runtime.startup import startup_done
+from isp_hil.runtime.transport.security import Identity, SecurityError
+from isp_hil.runtime.transport.zenoh_session import (
     ZenohSessionError,
     keep_thread_states,
     on_zenoh_thread,
@@ -284,7 +284,7 @@ class Service:
         describe: Callable[[], str] = str,
         after: Callable[[], bool] | None = None,
     ) -> None:
-        """:meth:`run_inline` until ``barrier`` (an :class:`isp_hil.clock.StepBarrier`)
+        """:meth:`run_inline` until ``barrier`` (an :class:`isp_hil.runtime.clock.StepBarrier`)
         has run its last step (and ``after()`` holds, for what comes after it). A
         step that waits longer than the step timeout is a stall, reported with the
         parties it waits for."""

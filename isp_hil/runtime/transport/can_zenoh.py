@@ -69,8 +69,8 @@ import zenoh
 from can import BusState, CanProtocol
 
 from bus_schemas import can_frame, keys
-from isp_hil.ratelimit import RateLimit
-from isp_hil.transport.zenoh_session import (
+from isp_hil.runtime.ratelimit import RateLimit
+from isp_hil.runtime.transport.zenoh_session import (
     EndpointsLike,
     ZenohConfigError,
     ZenohSessionError,

@@ -13,7 +13,7 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from isp_hil.tomlfile import read_toml
+from isp_hil.runtime.tomlfile import read_toml
 from services.controller.config import ControllerConfig
 from services.plant.config import FrictionConfig
 from services.sensors.config import EncoderConfig, InsConfig
