@@ -22,7 +22,7 @@ from functools import cache
 
 import canopen
 
-from bus_schemas.canopen import EDS_PATH
+from bus_schemas.drive_profile import EDS_PATH
 
 #: CiA 301 data types of mappable objects -> struct format characters (little-endian).
 _FORMATS = {

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from bus_schemas import can_frame, keys, messages
-from bus_schemas.canopen import DBC_PATH
+from bus_schemas.drive_profile import DBC_PATH
 
 SCHEMA_PREFIX = f"isp_hil.{keys.VERSION}"
 

@@ -27,17 +27,16 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_schemas import can_frame, keys, messages
-from bus_schemas import canopen as wire
+from bus_schemas import can_frame, drive_profile, keys, messages
 from bus_schemas import recording as table
 from isp_hil.runtime.recording import RecordingError, read_messages, read_samples, recover
 
-NODES = wire.DRIVE_NODE_IDS
+NODES = drive_profile.DRIVE_NODE_IDS
 #: The frames the offline controller replay reads: COB-ID -> (node, DBC signal).
 _PDO_SIGNALS = {
-    **{wire.tpdo_id(n, 1): (n, "PositionActual") for n in NODES},
-    **{wire.tpdo_id(n, 2): (n, "VelocityActual") for n in NODES},
-    **{wire.rpdo_id(n, 1): (n, "TargetTorque") for n in NODES},
+    **{drive_profile.tpdo_id(n, 1): (n, "PositionActual") for n in NODES},
+    **{drive_profile.tpdo_id(n, 2): (n, "VelocityActual") for n in NODES},
+    **{drive_profile.rpdo_id(n, 1): (n, "TargetTorque") for n in NODES},
 }
 _SKIP_FLAGS = (
     can_frame.FLAG_EXTENDED | can_frame.FLAG_REMOTE | can_frame.FLAG_ERROR | can_frame.FLAG_FD
@@ -380,7 +379,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
     cycle = _Cycle()
     import cantools
 
-    db = cantools.database.load_file(str(wire.DBC_PATH))
+    db = cantools.database.load_file(str(drive_profile.DBC_PATH))
 
     def close(c: _Cycle) -> None:
         if c.expected is None:
@@ -396,7 +395,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
             return
         if diff > result.max_abs_diff_permille:
             result.max_abs_diff_permille = diff
-            result.max_abs_diff_nm = wire.permille_to_torque_nm(diff)
+            result.max_abs_diff_nm = drive_profile.permille_to_torque_nm(diff)
         if result.first_difference is None:
             result.first_difference = {
                 "step": c.step,
@@ -432,7 +431,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
             dq = np.array([velocity[n] for n in NODES])
             out = supervisor.step(tel.t, True, q, dq, ins)
             cycle.tau = out.tau
-            cycle.expected = [wire.torque_nm_to_permille(float(x)) for x in out.tau]
+            cycle.expected = [drive_profile.torque_nm_to_permille(float(x)) for x in out.tau]
             tel_diff = float(np.max(np.abs(out.tau - tel.tau_cmd)))
             result.telemetry_max_abs_diff_nm = max(result.telemetry_max_abs_diff_nm, tel_diff)
         elif table.codec_for(key) is table.CAN:
@@ -442,7 +441,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
                 continue
             if flags & _SKIP_FLAGS:
                 continue
-            if cob == wire.SYNC_ID:
+            if cob == drive_profile.SYNC_ID:
                 close(cycle)
                 cycle = _Cycle()
                 continue
@@ -454,9 +453,9 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
             except Exception:  # noqa: BLE001 (wrong length: the master rejects it too)
                 continue
             if signal == "PositionActual":
-                position[node] = wire.counts_to_rad(int(raw[signal]))
+                position[node] = drive_profile.counts_to_rad(int(raw[signal]))
             elif signal == "VelocityActual":
-                velocity[node] = wire.counts_s_to_rad_s(int(raw[signal]))
+                velocity[node] = drive_profile.counts_s_to_rad_s(int(raw[signal]))
             else:
                 cycle.recorded.setdefault(node, int(raw[signal]))
     close(cycle)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from bus_schemas.canopen import SYNC_ID
+from bus_schemas.drive_profile import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from isp_hil.core import quaternion as quat
 from isp_hil.core.base_motion import (

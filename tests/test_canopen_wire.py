@@ -13,13 +13,13 @@ import cantools
 import numpy as np
 import pytest
 
-from bus_schemas import canopen as wire
-from bus_schemas.canopen import Cia402State as S
+from bus_schemas import drive_profile
+from bus_schemas.drive_profile import Cia402State as S
 from services.controller.canopen_master import CanopenMaster, next_controlword
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
 
-NODES = wire.DRIVE_NODE_IDS
+NODES = drive_profile.DRIVE_NODE_IDS
 _channels = itertools.count()
 
 
@@ -50,25 +50,25 @@ def buses(channel):
 
 
 def test_eds_loads_and_has_the_profile_objects():
-    od = canopen.import_od(str(wire.EDS_PATH), 2)
-    assert od[0x1000].default == wire.DEVICE_TYPE == 0x00020192
+    od = canopen.import_od(str(drive_profile.EDS_PATH), 2)
+    assert od[0x1000].default == drive_profile.DEVICE_TYPE == 0x00020192
     assert od[0x1005].default == 0x80
-    assert od[0x1006].default == wire.SYNC_PERIOD_US
+    assert od[0x1006].default == drive_profile.SYNC_PERIOD_US
     assert od[0x1014].default == 0x82  # $NODEID + 0x80
-    assert od[0x1017].default == wire.PRODUCER_HEARTBEAT_MS
-    assert wire.split_consumer_heartbeat_entry(od[0x1016][1].default) == (
-        wire.MASTER_NODE_ID,
-        wire.CONSUMER_HEARTBEAT_MS,
+    assert od[0x1017].default == drive_profile.PRODUCER_HEARTBEAT_MS
+    assert drive_profile.split_consumer_heartbeat_entry(od[0x1016][1].default) == (
+        drive_profile.MASTER_NODE_ID,
+        drive_profile.CONSUMER_HEARTBEAT_MS,
     )
-    assert od[0x1400][5].default == wire.RPDO_TIMEOUT_MS
+    assert od[0x1400][5].default == drive_profile.RPDO_TIMEOUT_MS
     assert od[0x1018][4].default == 0x20250002  # serial number per node
-    assert od[0x6060].default == wire.MODE_CST
+    assert od[0x6060].default == drive_profile.MODE_CST
     assert od[0x6060].data_type == canopen.objectdictionary.INTEGER8
-    assert od[0x6072].default == wire.MAX_TORQUE_PERMILLE
-    assert od[0x6076].default == wire.RATED_TORQUE_MNM
+    assert od[0x6072].default == drive_profile.MAX_TORQUE_PERMILLE
+    assert od[0x6076].default == drive_profile.RATED_TORQUE_MNM
     assert od[0x6076].data_type == canopen.objectdictionary.UNSIGNED32
-    assert od[0x608F][1].default == wire.COUNTS_PER_REV and od[0x608F][2].default == 1
-    assert od[0x6502].default & wire.SUPPORTED_DRIVE_MODES
+    assert od[0x608F][1].default == drive_profile.COUNTS_PER_REV and od[0x608F][2].default == 1
+    assert od[0x6502].default & drive_profile.SUPPORTED_DRIVE_MODES
     for index in (
         0x1001,
         0x603F,
@@ -86,7 +86,9 @@ def test_eds_loads_and_has_the_profile_objects():
         0x1003,
     ):
         assert index in od
-    assert math.isclose(wire.MAX_TORQUE_PERMILLE * wire.RATED_TORQUE_MNM / 1e6, 12.2)
+    assert math.isclose(
+        drive_profile.MAX_TORQUE_PERMILLE * drive_profile.RATED_TORQUE_MNM / 1e6, 12.2
+    )
 
 
 def _maps(node) -> dict[str, object]:
@@ -99,7 +101,9 @@ def _maps(node) -> dict[str, object]:
 @pytest.mark.parametrize("role", ["local", "remote"])
 def test_pdo_mappings_as_specified(role, buses):
     network = canopen.Network(buses())
-    node = (canopen.LocalNode if role == "local" else canopen.RemoteNode)(3, str(wire.EDS_PATH))
+    node = (canopen.LocalNode if role == "local" else canopen.RemoteNode)(
+        3, str(drive_profile.EDS_PATH)
+    )
     network.add_node(node)
     node.tpdo.read(from_od=True)
     node.rpdo.read(from_od=True)
@@ -114,9 +118,9 @@ def test_pdo_mappings_as_specified(role, buses):
         "T1": (0x183, 1, [(0x6041, 0, 16), (0x6064, 0, 32)]),
         "T2": (0x283, 1, [(0x606C, 0, 32), (0x6077, 0, 16)]),
     }
-    assert maps["R1"].length // 8 == wire.RPDO1_DLC
-    assert maps["T1"].length // 8 == wire.TPDO1_DLC
-    assert maps["T2"].length // 8 == wire.TPDO2_DLC
+    assert maps["R1"].length // 8 == drive_profile.RPDO1_DLC
+    assert maps["T1"].length // 8 == drive_profile.TPDO1_DLC
+    assert maps["T2"].length // 8 == drive_profile.TPDO2_DLC
 
 
 # --- DBC ---------------------------------------------------------------------------------------
@@ -124,44 +128,46 @@ def test_pdo_mappings_as_specified(role, buses):
 
 @pytest.fixture(scope="module")
 def dbc():
-    return cantools.database.load_file(str(wire.DBC_PATH))
+    return cantools.database.load_file(str(drive_profile.DBC_PATH))
 
 
 def test_dbc_frames_for_nodes_1_to_3(dbc):
     ids = {m.frame_id: m.length for m in dbc.messages}
     assert ids[0x000] == 2 and ids[0x080] == 0 and ids[0x77F] == 1
     for n in NODES:
-        assert ids[wire.emcy_id(n)] == 8
-        assert ids[wire.tpdo_id(n, 1)] == wire.TPDO1_DLC
-        assert ids[wire.rpdo_id(n, 1)] == wire.RPDO1_DLC
-        assert ids[wire.tpdo_id(n, 2)] == wire.TPDO2_DLC
-        assert ids[wire.sdo_tx_id(n)] == ids[wire.sdo_rx_id(n)] == 8
-        assert ids[wire.heartbeat_id(n)] == 1
+        assert ids[drive_profile.emcy_id(n)] == 8
+        assert ids[drive_profile.tpdo_id(n, 1)] == drive_profile.TPDO1_DLC
+        assert ids[drive_profile.rpdo_id(n, 1)] == drive_profile.RPDO1_DLC
+        assert ids[drive_profile.tpdo_id(n, 2)] == drive_profile.TPDO2_DLC
+        assert ids[drive_profile.sdo_tx_id(n)] == ids[drive_profile.sdo_rx_id(n)] == 8
+        assert ids[drive_profile.heartbeat_id(n)] == 1
 
 
 def test_dbc_scaling_matches_the_conversions(dbc):
     rpdo = dbc.get_message_by_frame_id(0x201)
     tpdo1 = dbc.get_message_by_frame_id(0x181)
     tpdo2 = dbc.get_message_by_frame_id(0x281)
-    assert rpdo.get_signal_by_name("TargetTorque").scale == pytest.approx(wire.TORQUE_FACTOR_NM)
-    assert math.isclose(wire.TORQUE_FACTOR_NM, 0.0061)
+    assert rpdo.get_signal_by_name("TargetTorque").scale == pytest.approx(
+        drive_profile.TORQUE_FACTOR_NM
+    )
+    assert math.isclose(drive_profile.TORQUE_FACTOR_NM, 0.0061)
     assert tpdo1.get_signal_by_name("PositionActual").scale == pytest.approx(
         2 * math.pi / 4194304, rel=1e-15
     )
     assert tpdo2.get_signal_by_name("VelocityActual").scale == pytest.approx(
-        wire.VELOCITY_FACTOR_RAD_S, rel=1e-15
+        drive_profile.VELOCITY_FACTOR_RAD_S, rel=1e-15
     )
     assert tpdo2.get_signal_by_name("TorqueActual").scale == pytest.approx(0.0061)
 
 
 def test_dbc_decodes_tpdos_made_by_canopen(dbc, buses):
     network = canopen.Network(buses())
-    node = canopen.LocalNode(2, str(wire.EDS_PATH))
+    node = canopen.LocalNode(2, str(drive_profile.EDS_PATH))
     network.add_node(node)
     node.tpdo.read(from_od=True)
-    position = wire.rad_to_counts(-1.234)
-    velocity = wire.rad_s_to_counts_s(0.5)
-    torque = wire.torque_nm_to_permille(-3.3)
+    position = drive_profile.rad_to_counts(-1.234)
+    velocity = drive_profile.rad_s_to_counts_s(0.5)
+    torque = drive_profile.torque_nm_to_permille(-3.3)
     node.tpdo[1][0x6041].raw = 0x1637
     node.tpdo[1][0x6064].raw = position
     node.tpdo[2][0x606C].raw = velocity
@@ -169,20 +175,24 @@ def test_dbc_decodes_tpdos_made_by_canopen(dbc, buses):
     t1 = dbc.decode_message(node.tpdo[1].cob_id, bytes(node.tpdo[1].data))
     t2 = dbc.decode_message(node.tpdo[2].cob_id, bytes(node.tpdo[2].data))
     assert t1["Statusword"] == 0x1637
-    assert t1["PositionActual"] == pytest.approx(wire.counts_to_rad(position), abs=1e-12)
-    assert t1["PositionActual"] == pytest.approx(-1.234, abs=wire.POSITION_FACTOR_RAD)
-    assert t2["VelocityActual"] == pytest.approx(wire.counts_s_to_rad_s(velocity), abs=1e-12)
-    assert t2["TorqueActual"] == pytest.approx(wire.permille_to_torque_nm(torque), abs=1e-12)
+    assert t1["PositionActual"] == pytest.approx(drive_profile.counts_to_rad(position), abs=1e-12)
+    assert t1["PositionActual"] == pytest.approx(-1.234, abs=drive_profile.POSITION_FACTOR_RAD)
+    assert t2["VelocityActual"] == pytest.approx(
+        drive_profile.counts_s_to_rad_s(velocity), abs=1e-12
+    )
+    assert t2["TorqueActual"] == pytest.approx(
+        drive_profile.permille_to_torque_nm(torque), abs=1e-12
+    )
 
 
 def test_dbc_and_canopen_agree_on_rpdo1_both_ways(dbc, buses):
     network = canopen.Network(buses())
-    remote = canopen.RemoteNode(1, str(wire.EDS_PATH))
+    remote = canopen.RemoteNode(1, str(drive_profile.EDS_PATH))
     network.add_node(remote)
     remote.rpdo.read(from_od=True)
     pdo = remote.rpdo[1]
-    pdo[0x6040].raw = wire.CMD_ENABLE_OPERATION
-    pdo[0x6071].raw = wire.torque_nm_to_permille(-7.5)
+    pdo[0x6040].raw = drive_profile.CMD_ENABLE_OPERATION
+    pdo[0x6071].raw = drive_profile.torque_nm_to_permille(-7.5)
     decoded = dbc.decode_message(0x201, bytes(pdo.data))
     assert decoded["Controlword"] == 0x0F
     assert decoded["TargetTorque"] == pytest.approx(-1230 * 0.0061)
@@ -197,16 +207,16 @@ def test_dbc_and_canopen_agree_on_rpdo1_both_ways(dbc, buses):
 
 
 def test_torque_conversion_rounds_half_to_even_and_saturates():
-    assert wire.torque_nm_to_permille(12.2) == 2000
-    assert wire.torque_nm_to_permille(1.0) == 164  # 163.93
-    assert wire.torque_nm_to_permille(-1.0) == -164
+    assert drive_profile.torque_nm_to_permille(12.2) == 2000
+    assert drive_profile.torque_nm_to_permille(1.0) == 164  # 163.93
+    assert drive_profile.torque_nm_to_permille(-1.0) == -164
     # Ties go to even, as numpy.rint does in the embedded run (exact ties need exact
     # floats: 1 N m rated torque makes 1 unit = 1 mN m).
     assert [
-        wire.torque_nm_to_permille(x, rated_torque_nm=1.0)
+        drive_profile.torque_nm_to_permille(x, rated_torque_nm=1.0)
         for x in (0.0005, 0.0015, 0.0025, -0.0025)
     ] == [0, 2, 2, -2]
-    assert [wire.round_saturate(x, -9, 9) for x in (0.5, 1.5, -0.5, 8.7, 9.5, -12.0)] == [
+    assert [drive_profile.round_saturate(x, -9, 9) for x in (0.5, 1.5, -0.5, 8.7, 9.5, -12.0)] == [
         0,
         2,
         0,
@@ -214,68 +224,79 @@ def test_torque_conversion_rounds_half_to_even_and_saturates():
         9,
         -9,
     ]
-    assert wire.torque_nm_to_permille(200.0) == 32767  # INTEGER16 limits
-    assert wire.torque_nm_to_permille(-200.0) == -32768
-    assert wire.torque_nm_to_permille(math.inf) == 32767
-    assert wire.torque_nm_to_permille(-math.inf) == -32768
+    assert drive_profile.torque_nm_to_permille(200.0) == 32767  # INTEGER16 limits
+    assert drive_profile.torque_nm_to_permille(-200.0) == -32768
+    assert drive_profile.torque_nm_to_permille(math.inf) == 32767
+    assert drive_profile.torque_nm_to_permille(-math.inf) == -32768
     with pytest.raises(ValueError):
-        wire.torque_nm_to_permille(math.nan)
-    assert wire.torque_nm_to_permille(0.5 * 0.0061) == 0  # 0.5 after tau / rated * 1000
-    assert wire.permille_to_torque_nm(2000) == pytest.approx(12.2)
-    assert wire.permille_to_torque_nm(-32768) == pytest.approx(-199.8848)
-    assert wire.torque_nm_to_permille(1.0, rated_torque_nm=2.0) == 500
+        drive_profile.torque_nm_to_permille(math.nan)
+    assert drive_profile.torque_nm_to_permille(0.5 * 0.0061) == 0  # 0.5 after tau / rated * 1000
+    assert drive_profile.permille_to_torque_nm(2000) == pytest.approx(12.2)
+    assert drive_profile.permille_to_torque_nm(-32768) == pytest.approx(-199.8848)
+    assert drive_profile.torque_nm_to_permille(1.0, rated_torque_nm=2.0) == 500
 
 
 def test_torque_conversion_agrees_with_numpy_rint():
     rng = np.random.default_rng(1)
     taus = np.concatenate([rng.uniform(-15, 15, 2000), (np.arange(-40, 40) + 0.5) * 0.0061])
-    expected = np.clip(np.rint(taus / wire.RATED_TORQUE_NM * 1000.0), -32768, 32767)
-    assert [wire.torque_nm_to_permille(float(x)) for x in taus] == expected.astype(int).tolist()
+    expected = np.clip(np.rint(taus / drive_profile.RATED_TORQUE_NM * 1000.0), -32768, 32767)
+    assert [drive_profile.torque_nm_to_permille(float(x)) for x in taus] == expected.astype(
+        int
+    ).tolist()
 
 
 def test_position_and_velocity_conversions():
-    assert wire.rad_to_counts(2 * math.pi) == 4194304
-    assert wire.rad_to_counts(-math.pi / 2) == -(2**20)
-    assert wire.counts_to_rad(2**21) == pytest.approx(math.pi)
+    assert drive_profile.rad_to_counts(2 * math.pi) == 4194304
+    assert drive_profile.rad_to_counts(-math.pi / 2) == -(2**20)
+    assert drive_profile.counts_to_rad(2**21) == pytest.approx(math.pi)
     for counts in (-123456, -1, 0, 1, 7, 262143):
-        assert wire.rad_to_counts(wire.counts_to_rad(counts)) == counts
-        assert wire.rad_s_to_counts_s(wire.counts_s_to_rad_s(counts)) == counts
-    assert wire.rad_to_counts(1e9) == wire.INT32_MAX
-    assert wire.rad_to_counts(-1e9) == wire.INT32_MIN
-    assert wire.rad_s_to_counts_s(1e9) == wire.INT32_MAX
+        assert drive_profile.rad_to_counts(drive_profile.counts_to_rad(counts)) == counts
+        assert drive_profile.rad_s_to_counts_s(drive_profile.counts_s_to_rad_s(counts)) == counts
+    assert drive_profile.rad_to_counts(1e9) == drive_profile.INT32_MAX
+    assert drive_profile.rad_to_counts(-1e9) == drive_profile.INT32_MIN
+    assert drive_profile.rad_s_to_counts_s(1e9) == drive_profile.INT32_MAX
     with pytest.raises(ValueError):
-        wire.rad_s_to_counts_s(math.nan)
+        drive_profile.rad_s_to_counts_s(math.nan)
 
 
 def test_cob_ids_and_their_description():
-    assert [wire.tpdo_id(2, 1), wire.rpdo_id(2, 1), wire.tpdo_id(2, 2)] == [0x182, 0x202, 0x282]
-    assert (wire.emcy_id(3), wire.sdo_tx_id(3), wire.sdo_rx_id(3), wire.heartbeat_id(3)) == (
+    assert [
+        drive_profile.tpdo_id(2, 1),
+        drive_profile.rpdo_id(2, 1),
+        drive_profile.tpdo_id(2, 2),
+    ] == [0x182, 0x202, 0x282]
+    assert (
+        drive_profile.emcy_id(3),
+        drive_profile.sdo_tx_id(3),
+        drive_profile.sdo_rx_id(3),
+        drive_profile.heartbeat_id(3),
+    ) == (
         0x83,
         0x583,
         0x603,
         0x703,
     )
-    assert wire.describe_cob_id(0x000) == ("NMT", 0)
-    assert wire.describe_cob_id(0x080) == ("SYNC", 0)
-    assert wire.describe_cob_id(0x083) == ("EMCY", 3)
-    assert wire.describe_cob_id(0x281) == ("TPDO2", 1)
-    assert wire.describe_cob_id(0x77F) == ("HEARTBEAT", 0x7F)
-    assert wire.describe_cob_id(0x123) is None
-    assert wire.describe_cob_id(0x180) is None
+    assert drive_profile.describe_cob_id(0x000) == ("NMT", 0)
+    assert drive_profile.describe_cob_id(0x080) == ("SYNC", 0)
+    assert drive_profile.describe_cob_id(0x083) == ("EMCY", 3)
+    assert drive_profile.describe_cob_id(0x281) == ("TPDO2", 1)
+    assert drive_profile.describe_cob_id(0x77F) == ("HEARTBEAT", 0x7F)
+    assert drive_profile.describe_cob_id(0x123) is None
+    assert drive_profile.describe_cob_id(0x180) is None
     with pytest.raises(ValueError):
-        wire.tpdo_id(0)
+        drive_profile.tpdo_id(0)
     with pytest.raises(ValueError):
-        wire.heartbeat_id(128)
+        drive_profile.heartbeat_id(128)
 
 
 def test_bus_load_at_1_mbit_1_khz_3_drives():
-    assert [wire.frame_bits(n) for n in (0, 4, 6, 8)] == [55, 95, 115, 135]
-    assert [wire.frame_bits(n, "none") for n in (0, 4, 6, 8)] == [47, 79, 95, 111]
-    dlcs = wire.cycle_dlcs(3)
+    assert [drive_profile.frame_bits(n) for n in (0, 4, 6, 8)] == [55, 95, 115, 135]
+    assert [drive_profile.frame_bits(n, "none") for n in (0, 4, 6, 8)] == [47, 79, 95, 111]
+    dlcs = drive_profile.cycle_dlcs(3)
     assert sorted(dlcs) == [0, 4, 4, 4, 6, 6, 6, 6, 6, 6]
-    assert wire.bus_load(dlcs, 1e-3) == pytest.approx(1.030)  # worst-case stuffing
-    assert wire.bus_load(dlcs, 1e-3, stuffing="none") == pytest.approx(0.854)
-    heartbeats = wire.bus_load([1] * 4, 0.1)  # 3 drives + master at 100 ms
+    assert drive_profile.bus_load(dlcs, 1e-3) == pytest.approx(1.030)  # worst-case stuffing
+    assert drive_profile.bus_load(dlcs, 1e-3, stuffing="none") == pytest.approx(0.854)
+    heartbeats = drive_profile.bus_load([1] * 4, 0.1)  # 3 drives + master at 100 ms
     assert heartbeats == pytest.approx(0.0026)
 
 
@@ -376,15 +397,15 @@ def test_boot_enable_torque_and_feedback(buses):
     assert sorted(rig.ids()) == [0x701, 0x702, 0x703]  # boot-up frames
     assert all(data == b"\x00" for _, _, data in rig.frames)
     for n, st in rig.master.states().items():
-        assert st.bootups == 1 and st.nmt_state == wire.NMT_PRE_OPERATIONAL
-        assert rig.drives[n].nmt_state == wire.NMT_PRE_OPERATIONAL
+        assert st.bootups == 1 and st.nmt_state == drive_profile.NMT_PRE_OPERATIONAL
+        assert rig.drives[n].nmt_state == drive_profile.NMT_PRE_OPERATIONAL
 
     cycles = run_to_enabled(rig)
     assert cycles <= 5
-    assert all(d.nmt_state == wire.NMT_OPERATIONAL for d in rig.drives.values())
+    assert all(d.nmt_state == drive_profile.NMT_OPERATIONAL for d in rig.drives.values())
 
     def feedback(n, t):
-        return wire.rad_to_counts(0.1 * n + t), wire.rad_s_to_counts_s(-0.2 * n)
+        return drive_profile.rad_to_counts(0.1 * n + t), drive_profile.rad_s_to_counts_s(-0.2 * n)
 
     torques = {1: 1.0, 2: -2.5, 3: 20.0}
     for _ in range(3):
@@ -392,16 +413,16 @@ def test_boot_enable_torque_and_feedback(buses):
     t = rig.t
     for n, st in rig.master.states().items():
         assert st.state == S.OPERATION_ENABLED
-        assert st.statusword & wire.SW_CST_FOLLOWS_COMMAND
-        assert st.position_rad == pytest.approx(0.1 * n + t, abs=wire.POSITION_FACTOR_RAD)
-        assert st.velocity_rad_s == pytest.approx(-0.2 * n, abs=wire.VELOCITY_FACTOR_RAD_S)
+        assert st.statusword & drive_profile.SW_CST_FOLLOWS_COMMAND
+        assert st.position_rad == pytest.approx(0.1 * n + t, abs=drive_profile.POSITION_FACTOR_RAD)
+        assert st.velocity_rad_s == pytest.approx(-0.2 * n, abs=drive_profile.VELOCITY_FACTOR_RAD_S)
         assert st.last_tpdo1_t == st.last_tpdo2_t == t
         assert st.fresh(t, 1e-3)
     # Torque actual is what the drive applied at this SYNC (the RPDO of the previous cycle).
     assert rig.master.state(1).torque_actual_nm == pytest.approx(164 * 0.0061)
     assert rig.master.state(2).torque_actual_nm == pytest.approx(-410 * 0.0061)
     assert rig.master.state(3).torque_actual_nm == pytest.approx(12.2)  # saturated
-    assert rig.master.state(3).statusword & wire.SW_INTERNAL_LIMIT
+    assert rig.master.state(3).statusword & drive_profile.SW_INTERNAL_LIMIT
     # The plant side gets the applied torque on every SYNC.
     assert rig.torques[3][-1] == (t, pytest.approx(12.2))
     assert [tt for tt, _ in rig.torques[1][-3:]] == pytest.approx([t - 2e-3, t - 1e-3, t])
@@ -432,7 +453,7 @@ def test_stopping_rpdos_faults_the_drive_with_emcy_on_the_bus(buses):
         assert data[3] == S.OPERATION_ENABLED
     for n, st in rig.master.states().items():
         assert st.state == S.FAULT
-        assert st.last_emcy.code == wire.EMCY_RPDO_TIMEOUT
+        assert st.last_emcy.code == drive_profile.EMCY_RPDO_TIMEOUT
         assert st.torque_actual == 0
         assert rig.drives[n].torque_nm == 0.0
         assert rig.torques[n][-1][1] == 0.0
@@ -446,7 +467,7 @@ def test_stopping_rpdos_faults_the_drive_with_emcy_on_the_bus(buses):
     for _ in range(8):
         rig.cycle({1: 2.0, 2: 2.0, 3: 2.0})
     assert rig.master.all_in(S.OPERATION_ENABLED)
-    assert rig.master.state(1).last_emcy.code == wire.EMCY_ERROR_RESET
+    assert rig.master.state(1).last_emcy.code == drive_profile.EMCY_ERROR_RESET
     assert rig.master.state(1).torque_actual_nm == pytest.approx(328 * 0.0061)
 
 
@@ -515,7 +536,7 @@ def test_master_heartbeat_loss_faults_the_drives(buses):
         rig.cycle({1: 1.0, 2: 1.0, 3: 1.0})
     for st in rig.master.states().values():
         assert st.state == S.FAULT
-        assert st.last_emcy.code == wire.EMCY_HEARTBEAT
+        assert st.last_emcy.code == drive_profile.EMCY_HEARTBEAT
         assert st.last_emcy.t == pytest.approx(last_hb + 0.251)  # > 250 ms consumer time
 
 
@@ -523,9 +544,9 @@ def test_nmt_reset_node_reboots_the_drive(buses):
     rig = LockstepRig(buses)
     rig.boot()
     run_to_enabled(rig)
-    rig.master.send_nmt(wire.NMT_RESET_NODE, 2)
+    rig.master.send_nmt(drive_profile.NMT_RESET_NODE, 2)
     rig.pump()
-    assert rig.drives[2].nmt_state == wire.NMT_PRE_OPERATIONAL
+    assert rig.drives[2].nmt_state == drive_profile.NMT_PRE_OPERATIONAL
     assert rig.drives[2].outputs.state == S.SWITCH_ON_DISABLED
     st = rig.master.state(2)
     assert st.bootups == 2 and not st.started
@@ -538,15 +559,15 @@ def test_nmt_stop_silences_pdos_and_faults_an_enabled_drive(buses):
     rig = LockstepRig(buses)
     rig.boot()
     run_to_enabled(rig)
-    rig.master.send_nmt(wire.NMT_STOP, 3)
+    rig.master.send_nmt(drive_profile.NMT_STOP, 3)
     rig.pump()
-    assert rig.drives[3].nmt_state == wire.NMT_STOPPED
+    assert rig.drives[3].nmt_state == drive_profile.NMT_STOPPED
     assert rig.drives[3].outputs.state == S.FAULT  # abort connection option 1
     since = rig.t + 1e-4
     rig.cycle()
     assert 0x183 not in rig.ids(since) and 0x283 not in rig.ids(since)
     assert 0x181 in rig.ids(since)
-    assert rig.master.state(3).last_emcy.code == wire.EMCY_COMMUNICATION
+    assert rig.master.state(3).last_emcy.code == drive_profile.EMCY_COMMUNICATION
 
 
 def test_tpdo_transmission_type_and_valid_bit_are_honoured(buses):
@@ -621,7 +642,7 @@ def test_sdo_configuration_with_notifier_threads(buses):
             for n in NODES:
                 sdo = master.remotes[n].sdo
                 assert sdo[0x1017].raw == 50
-                assert sdo[0x6060].raw == wire.MODE_CST
+                assert sdo[0x6060].raw == drive_profile.MODE_CST
                 assert sdo[0x6041].raw == 0x0240  # live value: Switch on disabled
                 assert sdo[0x1018][1].raw == 0x49535048
                 assert sdo[0x1008].raw == "ISP-HIL CiA402 torque drive"  # segmented
@@ -663,7 +684,7 @@ def test_pdo_codecs_follow_the_eds_mapping_and_the_dbc_agrees(dbc):
         0x6040: "Controlword",
         0x6071: "TargetTorque",
     }
-    od = canopen.import_od(str(wire.EDS_PATH), 1)
+    od = canopen.import_od(str(drive_profile.EDS_PATH), 1)
     for layout in (pdo.TPDO1, pdo.TPDO2, pdo.RPDO1):
         mapping = od[layout.map_index]
         entries = [pdo.split_mapping(mapping[i].default) for i in range(1, mapping[0].default + 1)]
@@ -692,7 +713,7 @@ def test_the_embedded_run_lays_out_pdos_as_the_eds_says():
 def test_a_remapped_pdo_gets_a_codec_of_its_own_and_bad_mappings_are_refused():
     from bus_schemas import pdo
 
-    od = canopen.import_od(str(wire.EDS_PATH), 1)
+    od = canopen.import_od(str(drive_profile.EDS_PATH), 1)
     codec = pdo.codec_of(od, [(0x6077, 0, 16), (0x6041, 0, 16), (0x6064, 0, 32)])
     assert codec.format == "<hHi"
     with pytest.raises(pdo.PdoLayoutError):

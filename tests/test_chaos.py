@@ -11,11 +11,10 @@ import random
 import numpy as np
 from e2e import start_all
 
-from bus_schemas import canopen as wire
-from bus_schemas import keys
+from bus_schemas import drive_profile, keys
 from isp_hil.runtime.recording import read_samples
 
-HEARTBEAT_S = wire.PRODUCER_HEARTBEAT_MS / 1000.0
+HEARTBEAT_S = drive_profile.PRODUCER_HEARTBEAT_MS / 1000.0
 DURATION_S = 24.0
 
 

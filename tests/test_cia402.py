@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from bus_schemas import canopen as wire
-from bus_schemas.canopen import Cia402State as S
+from bus_schemas import drive_profile
+from bus_schemas.drive_profile import Cia402State as S
 from services.drive.cia402 import (
     CiA402Drive,
     DriveInputs,
@@ -14,11 +14,15 @@ from services.drive.cia402 import (
     statusword_for,
 )
 
-SHUTDOWN, SWITCH_ON, ENABLE = wire.CMD_SHUTDOWN, wire.CMD_SWITCH_ON, wire.CMD_ENABLE_OPERATION
+SHUTDOWN, SWITCH_ON, ENABLE = (
+    drive_profile.CMD_SHUTDOWN,
+    drive_profile.CMD_SWITCH_ON,
+    drive_profile.CMD_ENABLE_OPERATION,
+)
 DISABLE_VOLTAGE, QUICK_STOP, RESET = (
-    wire.CMD_DISABLE_VOLTAGE,
-    wire.CMD_QUICK_STOP,
-    wire.CMD_FAULT_RESET,
+    drive_profile.CMD_DISABLE_VOLTAGE,
+    drive_profile.CMD_QUICK_STOP,
+    drive_profile.CMD_FAULT_RESET,
 )
 
 
@@ -35,7 +39,7 @@ class Driver:
         cw: int,
         torque: int = 0,
         *,
-        mode: int = wire.MODE_CST,
+        mode: int = drive_profile.MODE_CST,
         velocity: int = 0,
         rpdo: bool = True,
         heartbeat_t: float | None = None,
@@ -64,7 +68,7 @@ class Driver:
 
 
 def pattern(state: S) -> tuple[int, int]:
-    return wire.STATE_PATTERNS[state]
+    return drive_profile.STATE_PATTERNS[state]
 
 
 def shows(statusword: int, state: S) -> bool:
@@ -78,8 +82,8 @@ def shows(statusword: int, state: S) -> bool:
 @pytest.mark.parametrize("state", list(S))
 def test_statusword_of_each_state_decodes_to_that_state(state):
     sw = statusword_for(state)
-    assert wire.state_from_statusword(sw) == state
-    assert sw & wire.SW_REMOTE
+    assert drive_profile.state_from_statusword(sw) == state
+    assert sw & drive_profile.SW_REMOTE
 
 
 def test_statusword_reference_values():
@@ -91,7 +95,7 @@ def test_statusword_reference_values():
     assert statusword_for(S.QUICK_STOP_ACTIVE) == 0x0217
     assert statusword_for(S.FAULT_REACTION_ACTIVE) == 0x020F
     assert statusword_for(S.FAULT) == 0x0208
-    assert wire.state_from_statusword(0x0001) is None  # not a valid pattern
+    assert drive_profile.state_from_statusword(0x0001) is None  # not a valid pattern
 
 
 @pytest.mark.parametrize(
@@ -133,8 +137,8 @@ def test_enable_sequence_and_statuswords():
     assert out.state == S.SWITCHED_ON and shows(out.statusword, S.SWITCHED_ON)
     out = d.step(ENABLE, 100)  # 4
     assert out.state == S.OPERATION_ENABLED and shows(out.statusword, S.OPERATION_ENABLED)
-    assert out.statusword & wire.SW_CST_FOLLOWS_COMMAND
-    assert out.statusword & wire.SW_TARGET_REACHED
+    assert out.statusword & drive_profile.SW_CST_FOLLOWS_COMMAND
+    assert out.statusword & drive_profile.SW_TARGET_REACHED
     assert out.torque == 100
 
 
@@ -154,7 +158,7 @@ def test_switch_on_disabled_needs_shutdown_first():
 @pytest.mark.parametrize(
     ("cw", "state"),
     [
-        (wire.CMD_DISABLE_OPERATION, S.SWITCHED_ON),  # 5
+        (drive_profile.CMD_DISABLE_OPERATION, S.SWITCHED_ON),  # 5
         (SHUTDOWN, S.READY_TO_SWITCH_ON),  # 8
         (DISABLE_VOLTAGE, S.SWITCH_ON_DISABLED),  # 9
         (
@@ -202,7 +206,7 @@ def test_torque_only_in_cst_mode():
     out = d.step(ENABLE, 500, mode=0)
     assert out.state == S.OPERATION_ENABLED
     assert out.torque == 0
-    assert not out.statusword & wire.SW_CST_FOLLOWS_COMMAND
+    assert not out.statusword & drive_profile.SW_CST_FOLLOWS_COMMAND
     assert out.modes_of_operation_display == 0
     assert d.step(ENABLE, 500).torque == 500
 
@@ -223,8 +227,8 @@ def test_torque_saturates_to_max_torque(target, applied):
     out = d.step(ENABLE, target)
     assert out.torque == applied
     assert out.limited == (target != applied)
-    assert bool(out.statusword & wire.SW_INTERNAL_LIMIT) == out.limited
-    assert bool(out.statusword & wire.SW_TARGET_REACHED) == (not out.limited)
+    assert bool(out.statusword & drive_profile.SW_INTERNAL_LIMIT) == out.limited
+    assert bool(out.statusword & drive_profile.SW_TARGET_REACHED) == (not out.limited)
 
 
 def test_max_torque_is_12_2_nm():
@@ -243,7 +247,7 @@ def test_max_torque_parameter():
 
 
 def fast(rad_s: float) -> int:
-    return wire.rad_s_to_counts_s(rad_s)
+    return drive_profile.rad_s_to_counts_s(rad_s)
 
 
 def test_quick_stop_brakes_then_switch_on_disabled():
@@ -251,7 +255,7 @@ def test_quick_stop_brakes_then_switch_on_disabled():
     d.enable()
     out = d.step(QUICK_STOP, 1000, velocity=fast(1.0))  # 11
     assert out.state == S.QUICK_STOP_ACTIVE and shows(out.statusword, S.QUICK_STOP_ACTIVE)
-    assert not out.statusword & wire.SW_QUICK_STOP
+    assert not out.statusword & drive_profile.SW_QUICK_STOP
     assert out.torque < 0  # braking against the motion, not the target torque
     assert out.torque_nm == pytest.approx(-2.0, abs=0.01)  # damping 2 N m s/rad * 1 rad/s
     out = d.step(ENABLE, 1000, velocity=fast(0.5))  # no transition 16 with option 2
@@ -275,7 +279,7 @@ def test_quick_stop_option_6_stays_and_can_reenable():
     d.step(QUICK_STOP, velocity=fast(1.0))
     out = d.step(QUICK_STOP, velocity=0)
     assert out.state == S.QUICK_STOP_ACTIVE
-    assert out.statusword & wire.SW_TARGET_REACHED  # standstill reached
+    assert out.statusword & drive_profile.SW_TARGET_REACHED  # standstill reached
     assert out.torque == 0
     assert d.step(ENABLE, 300).state == S.OPERATION_ENABLED  # 16
 
@@ -312,12 +316,12 @@ def test_rpdo_timeout_faults_with_emcy_and_torque_off():
     assert out.state == S.FAULT  # fault reaction 0: through Fault reaction active at once
     assert shows(out.statusword, S.FAULT)
     assert out.torque == 0
-    assert out.error_code == wire.EMCY_RPDO_TIMEOUT
-    assert out.error_register == wire.ERR_REG_GENERIC | wire.ERR_REG_COMMUNICATION
+    assert out.error_code == drive_profile.EMCY_RPDO_TIMEOUT
+    assert out.error_register == drive_profile.ERR_REG_GENERIC | drive_profile.ERR_REG_COMMUNICATION
     (emcy,) = out.emcy
     assert emcy.code == 0x8250
     assert emcy.register == 0x11
-    assert emcy.data == wire.emcy_manufacturer_data(S.OPERATION_ENABLED, 4)
+    assert emcy.data == drive_profile.emcy_manufacturer_data(S.OPERATION_ENABLED, 4)
     assert d.drive.error_history == [0x8250 | (4 << 16)]
     # The EMCY is reported once; torque stays off.
     out = d.step(ENABLE, 800, rpdo=False)
@@ -335,7 +339,7 @@ def test_fault_is_left_only_through_reset_and_the_state_machine():
     out = d.step(RESET)  # rising edge of bit 7: 15
     assert out.state == S.SWITCH_ON_DISABLED
     assert out.error_code == 0 and out.error_register == 0
-    assert [e.code for e in out.emcy] == [wire.EMCY_ERROR_RESET]
+    assert [e.code for e in out.emcy] == [drive_profile.EMCY_ERROR_RESET]
     assert d.step(ENABLE, 800).state == S.SWITCH_ON_DISABLED  # needs shutdown first
     d.step(SHUTDOWN)
     d.step(SWITCH_ON)
@@ -377,7 +381,7 @@ def test_raise_fault_other_code_and_register():
     out = d.step(ENABLE, 500)
     assert out.state == S.FAULT and out.torque == 0
     assert out.error_code == 0x2310
-    assert out.error_register == wire.ERR_REG_GENERIC | wire.ERR_REG_CURRENT
+    assert out.error_register == drive_profile.ERR_REG_GENERIC | drive_profile.ERR_REG_CURRENT
     assert out.emcy[0].data[:3] == bytes((S.OPERATION_ENABLED, 7, 0))
 
 
@@ -400,7 +404,7 @@ def test_heartbeat_consumer_timeout_faults_per_abort_connection_option():
     assert out.state == S.OPERATION_ENABLED
     out = d.step(ENABLE, 100, heartbeat_t=0.0, dt=0.002)
     assert out.state == S.FAULT
-    assert out.emcy[0].code == wire.EMCY_HEARTBEAT
+    assert out.emcy[0].code == drive_profile.EMCY_HEARTBEAT
 
 
 @pytest.mark.parametrize(

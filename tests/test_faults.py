@@ -111,8 +111,7 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
     faults through the state machine, boots the drives and controls again."""
     from e2e import start_all
 
-    from bus_schemas import can_frame, keys
-    from bus_schemas import canopen as wire
+    from bus_schemas import can_frame, drive_profile, keys
     from isp_hil.runtime.recording import read_samples
 
     # 100 Hz: at 250 Hz the eight processes keep two cores so busy that the drives'
@@ -157,13 +156,13 @@ def test_a_killed_controller_faults_the_drives_and_a_restarted_one_resumes(tmp_p
         # the frames of the outage only once the new controller is up (seen: 3.8 s late).
         _, _, _, cob, sent, _ = can_frame.HEADER.unpack_from(s.payload)
         data, node = s.payload[can_frame.HEADER_SIZE :], cob & 0x7F
-        if cob - node == wire.EMCY_BASE and node in emcy and sent > kill["wall"] - 0.5:
+        if cob - node == drive_profile.EMCY_BASE and node in emcy and sent > kill["wall"] - 0.5:
             emcy[node].append(int.from_bytes(data[:2], "little"))  # the kill is logged late
-        elif node in states and cob == wire.tpdo_id(node):
-            states[node].append((sent, wire.state_from_statusword(data[0] | data[1] << 8)))
-    S = wire.Cia402State
+        elif node in states and cob == drive_profile.tpdo_id(node):
+            states[node].append((sent, drive_profile.state_from_statusword(data[0] | data[1] << 8)))
+    S = drive_profile.Cia402State
     for n in (1, 2, 3):
-        assert wire.EMCY_RPDO_TIMEOUT in emcy[n], n
+        assert drive_profile.EMCY_RPDO_TIMEOUT in emcy[n], n
         # No SYNC while the master is away, so no TPDO: the first one after the restart
         # answers the new master's first SYNC, in Fault; the way back to Operation
         # enabled goes through Fault reset -> Switch on disabled.

@@ -16,7 +16,7 @@ import canopen
 import pytest
 from e2e import START_ALL, log_tails
 
-from bus_schemas import canopen as wire
+from bus_schemas import drive_profile
 
 pytestmark = pytest.mark.slow
 
@@ -72,7 +72,10 @@ def test_can_logger_records_the_bus(running, tmp_path):
     _, err = proc.communicate(timeout=30)
     frames = list(can.ASCReader(str(log)))
     ids = {m.arbitration_id for m in frames}
-    assert wire.SYNC_ID in ids and wire.tpdo_id(1) in ids, (len(frames), err[-2000:])
+    assert drive_profile.SYNC_ID in ids and drive_profile.tpdo_id(1) in ids, (
+        len(frames),
+        err[-2000:],
+    )
 
 
 def test_can_viewer_shows_the_bus(running):
@@ -110,8 +113,8 @@ def test_a_canopen_master_reads_every_drive(running, monkeypatch):
     network = canopen.Network()
     network.connect(interface="zenoh", channel="can0")
     try:
-        for n in wire.DRIVE_NODE_IDS:
-            node = canopen.RemoteNode(n, str(wire.EDS_PATH))
+        for n in drive_profile.DRIVE_NODE_IDS:
+            node = canopen.RemoteNode(n, str(drive_profile.EDS_PATH))
             network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = 2.0
             device_type = node.sdo[0x1000].raw

@@ -17,8 +17,7 @@ import pytest
 from e2e import ROOT, free_port, wait_port
 from mcap.reader import make_reader
 
-from bus_schemas import can_frame, keys, messages
-from bus_schemas import canopen as wire
+from bus_schemas import can_frame, drive_profile, keys, messages
 from bus_schemas import recording as table
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
 from isp_hil.core.ins_sample import InsSample
@@ -78,15 +77,15 @@ def telemetry(k: int, active: bool = True, tau=None) -> messages.ControllerTelem
 def every_kind() -> tuple[list[tuple[str, bytes]], dict]:
     """One run's worth of samples of every kind, garbage included; what to expect."""
     samples: list[tuple[str, bytes]] = []
-    position = wire.rad_to_counts(0.25)
+    position = drive_profile.rad_to_counts(0.25)
     tpdo1 = (0x1237).to_bytes(2, "little") + position.to_bytes(4, "little", signed=True)
     rpdo1 = (0x000F).to_bytes(2, "little") + (-150).to_bytes(2, "little", signed=True)
     mav = b"".join(InsEncoder().encode(ins_sample(i * 0.005)) for i in range(4))
     for i in range(5):
         samples += [
-            (CAN_KEY, frame(wire.SYNC_ID)),
-            (CAN_KEY, frame(wire.tpdo_id(1), tpdo1)),
-            (CAN_KEY, frame(wire.rpdo_id(2), rpdo1)),
+            (CAN_KEY, frame(drive_profile.SYNC_ID)),
+            (CAN_KEY, frame(drive_profile.tpdo_id(1), tpdo1)),
+            (CAN_KEY, frame(drive_profile.rpdo_id(2), rpdo1)),
             (CAN_KEY, frame(0x7E4, b"\x01\x02")),  # LSS: not in the DBC, raw only
             (keys.plant_truth(), truth(i).encode()),
             (keys.controller_telemetry(), telemetry(i).encode()),
@@ -112,7 +111,7 @@ def every_kind_garbage() -> list[tuple[str, bytes]]:
         (CAN_KEY, b"\x02not a frame"),
         (keys.health("ins"), b"{not json"),
         (keys.controller_telemetry(), b""),
-        (CAN_KEY, frame(wire.tpdo_id(3), b"\x00")),  # valid frame, wrong DLC for the DBC
+        (CAN_KEY, frame(drive_profile.tpdo_id(3), b"\x00")),  # valid frame, wrong DLC for the DBC
         (MAV_KEY, b"\x00\x01garbage"),  # recorded raw; the parser reports bad data
     ]
 
@@ -197,9 +196,11 @@ def test_every_kind_is_recorded_and_reads_back_with_mcaps_reader(tmp_path):
     got = list(read_messages(path, [f"{CAN_KEY}/decoded/TPDO1_Drive1"]))
     assert len(got) == n
     assert got[0].message["Statusword"] == 0x1237
-    assert got[0].message["PositionActual"] == pytest.approx(0.25, abs=wire.POSITION_FACTOR_RAD)
     assert got[0].message["PositionActual"] == pytest.approx(
-        expect["position"] * wire.POSITION_FACTOR_RAD, rel=1e-12
+        0.25, abs=drive_profile.POSITION_FACTOR_RAD
+    )
+    assert got[0].message["PositionActual"] == pytest.approx(
+        expect["position"] * drive_profile.POSITION_FACTOR_RAD, rel=1e-12
     )
     rpdo = [m.message for m in read_messages(path, [f"{CAN_KEY}/decoded/RPDO1_Drive2"])]
     assert rpdo[0] == {"Controlword": 15, "TargetTorque": pytest.approx(-150 * 0.0061)}
@@ -625,38 +626,43 @@ def synthetic_controller_recording(
 
     for k in range(cycles):
         t = k * h
-        put(CAN_KEY, frame(wire.SYNC_ID))
+        put(CAN_KEY, frame(drive_profile.SYNC_ID))
         q = np.array([0.02 * np.sin(3 * t), -0.01 + 0.005 * t, 0.03 * np.cos(2 * t)])
         dq = np.array([0.06 * np.cos(3 * t), 0.005, -0.06 * np.sin(2 * t)])
-        counts = [wire.rad_to_counts(x) for x in q]
-        rates = [wire.rad_s_to_counts_s(x) for x in dq]
-        for i, n in enumerate(wire.DRIVE_NODE_IDS):
+        counts = [drive_profile.rad_to_counts(x) for x in q]
+        rates = [drive_profile.rad_s_to_counts_s(x) for x in dq]
+        for i, n in enumerate(drive_profile.DRIVE_NODE_IDS):
             sw = (0x1237).to_bytes(2, "little")
             put(
                 CAN_KEY,
-                frame(wire.tpdo_id(n, 1), sw + counts[i].to_bytes(4, "little", signed=True)),
+                frame(
+                    drive_profile.tpdo_id(n, 1), sw + counts[i].to_bytes(4, "little", signed=True)
+                ),
             )
             put(
                 CAN_KEY,
-                frame(wire.tpdo_id(n, 2), rates[i].to_bytes(4, "little", signed=True) + b"\0\0"),
+                frame(
+                    drive_profile.tpdo_id(n, 2),
+                    rates[i].to_bytes(4, "little", signed=True) + b"\0\0",
+                ),
             )
         if k % 5 == 0:
             data = enc.encode(ins_sample(t, 0.01 * np.sin(t)))
             put(MAV_KEY, data)  # one Zenoh sample: the INS sample's whole packets
             for s in dec.feed(data, datagram=True):
                 ins = s
-        q_meas = np.array([wire.counts_to_rad(c) for c in counts])
-        dq_meas = np.array([wire.counts_s_to_rad_s(c) for c in rates])
+        q_meas = np.array([drive_profile.counts_to_rad(c) for c in counts])
+        dq_meas = np.array([drive_profile.counts_s_to_rad_s(c) for c in rates])
         active = k >= 3 and not (hold[0] <= k < hold[1])
         if sup is not None:
             tau = sup.step(t, active, q_meas, dq_meas, ins).tau
         else:
             tau = law.step(t, q_meas, dq_meas, ins).tau if active else np.zeros(3)
         put(keys.controller_telemetry(), telemetry(k, active, tau).encode())
-        for i, n in enumerate(wire.DRIVE_NODE_IDS):
-            torque = wire.torque_nm_to_permille(float(tau[i])) if active else 0
+        for i, n in enumerate(drive_profile.DRIVE_NODE_IDS):
+            torque = drive_profile.torque_nm_to_permille(float(tau[i])) if active else 0
             payload = (0x000F).to_bytes(2, "little") + torque.to_bytes(2, "little", signed=True)
-            put(CAN_KEY, frame(wire.rpdo_id(n, 1), payload))
+            put(CAN_KEY, frame(drive_profile.rpdo_id(n, 1), payload))
         put(keys.drive_torque(1), messages.DriveTorque(k, t, 0.0).encode())
     rec.finish()
     return cycles - 3 - (hold[1] - hold[0])
@@ -687,7 +693,7 @@ def test_replay_finds_the_first_differing_cycle(tmp_path):
             step = messages.ControllerTelemetry.decode(payload).step
         elif s.key == CAN_KEY and step == 70 and not done:
             msg = can_frame.decode(payload)
-            if msg.arbitration_id == wire.rpdo_id(2):
+            if msg.arbitration_id == drive_profile.rpdo_id(2):
                 torque = int.from_bytes(msg.data[2:4], "little", signed=True) + 1
                 payload = frame(
                     msg.arbitration_id,

@@ -11,8 +11,7 @@ import pytest
 import zenoh
 from e2e import free_port
 
-from bus_schemas import can_frame, keys
-from bus_schemas import canopen as wire
+from bus_schemas import can_frame, drive_profile, keys
 from isp_hil.cli import main as cli_main
 from isp_hil.runtime.transport.security import (
     Identity,
@@ -115,17 +114,22 @@ def test_drive1_may_put_only_its_own_identifiers(certs, router):
     try:
         seen = Seen(observer, keys.ALL)
         time.sleep(0.3)  # the subscription reaches the router
-        for cob_id in (wire.NMT_ID, wire.rpdo_id(1), wire.tpdo_id(2), wire.SYNC_ID):
+        for cob_id in (
+            drive_profile.NMT_ID,
+            drive_profile.rpdo_id(1),
+            drive_profile.tpdo_id(2),
+            drive_profile.SYNC_ID,
+        ):
             drive1.put(can_key(cob_id), b"refused")
         drive1.put(keys.plant_truth(), b"refused")
         # As the services publish: a declared publisher, which sends only where it
         # knows of a subscriber (here, the observer's isp/v1/**).
-        tpdo1 = drive1.declare_publisher(can_key(wire.tpdo_id(1)))
+        tpdo1 = drive1.declare_publisher(can_key(drive_profile.tpdo_id(1)))
         time.sleep(0.3)
         tpdo1.put(b"allowed")  # the last one
-        assert seen.wait_for(can_key(wire.tpdo_id(1)))
+        assert seen.wait_for(can_key(drive_profile.tpdo_id(1)))
         time.sleep(0.3)
-        assert seen.keys == [can_key(wire.tpdo_id(1))]
+        assert seen.keys == [can_key(drive_profile.tpdo_id(1))]
     finally:
         drive1.close()
         observer.close()
@@ -136,16 +140,16 @@ def test_the_controller_may_command_the_drives_and_the_observer_may_put_nothing(
     controller = client(certs, router, "controller")
     observer = client(certs, router, "observer")
     try:
-        at_drive = Seen(drive2, can_key(wire.rpdo_id(2)))
-        nmt = Seen(drive2, can_key(wire.NMT_ID))
+        at_drive = Seen(drive2, can_key(drive_profile.rpdo_id(2)))
+        nmt = Seen(drive2, can_key(drive_profile.NMT_ID))
         time.sleep(0.3)
-        observer.put(can_key(wire.NMT_ID), b"\x02\x00")  # NMT stop: refused
-        controller.put(can_key(wire.rpdo_id(2)), b"\x0f\x00\x10\x00")
-        controller.put(can_key(wire.NMT_ID), b"\x01\x00")
-        assert at_drive.wait_for(can_key(wire.rpdo_id(2)))
-        assert nmt.wait_for(can_key(wire.NMT_ID))
+        observer.put(can_key(drive_profile.NMT_ID), b"\x02\x00")  # NMT stop: refused
+        controller.put(can_key(drive_profile.rpdo_id(2)), b"\x0f\x00\x10\x00")
+        controller.put(can_key(drive_profile.NMT_ID), b"\x01\x00")
+        assert at_drive.wait_for(can_key(drive_profile.rpdo_id(2)))
+        assert nmt.wait_for(can_key(drive_profile.NMT_ID))
         time.sleep(0.3)
-        assert nmt.keys == [can_key(wire.NMT_ID)]  # the controller's only
+        assert nmt.keys == [can_key(drive_profile.NMT_ID)]  # the controller's only
     finally:
         for s in (drive2, controller, observer):
             s.close()
@@ -195,8 +199,8 @@ def test_a_secured_run_refuses_an_intruder_with_a_drive_certificate_and_is_recor
             for line in (run_dir / "zenoh.env").read_text().splitlines()
         )
         intruder = client(run_dir / "certs", env["ISP_HIL_ZENOH"], "drive1")
-        nmt = intruder.declare_publisher(can_key(wire.NMT_ID))
-        rpdo = intruder.declare_publisher(can_key(wire.rpdo_id(2)))
+        nmt = intruder.declare_publisher(can_key(drive_profile.NMT_ID))
+        rpdo = intruder.declare_publisher(can_key(drive_profile.rpdo_id(2)))
 
         def frame(cob_id, data):
             import can
@@ -206,8 +210,8 @@ def test_a_secured_run_refuses_an_intruder_with_a_drive_certificate_and_is_recor
             )
 
         while proc.poll() is None:
-            nmt.put(frame(wire.NMT_ID, nmt_stop))
-            rpdo.put(frame(wire.rpdo_id(2), rpdo_full))
+            nmt.put(frame(drive_profile.NMT_ID, nmt_stop))
+            rpdo.put(frame(drive_profile.rpdo_id(2), rpdo_full))
             time.sleep(0.01)
         out, err = proc.communicate(timeout=60)
     finally:
@@ -222,5 +226,7 @@ def test_a_secured_run_refuses_an_intruder_with_a_drive_certificate_and_is_recor
     seen = [s.payload for s in read_samples(mcap) if s.key == keys.can_frames("can0")]
     assert len(seen) > 5000
     decoded = [can_frame.decode(p) for p in seen]
-    assert not [m for m in decoded if m.arbitration_id == wire.NMT_ID and bytes(m.data) == nmt_stop]
+    assert not [
+        m for m in decoded if m.arbitration_id == drive_profile.NMT_ID and bytes(m.data) == nmt_stop
+    ]
     assert not [m for m in decoded if bytes(m.data) == rpdo_full]

@@ -50,7 +50,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bus_schemas import canopen as wire
+from bus_schemas import drive_profile
 from isp_hil.runtime.scenario import ScenarioError
 from isp_hil.runtime.tomlfile import read_toml
 
@@ -73,10 +73,10 @@ OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 def can_object(cob_id: int) -> tuple[str, int | None]:
     """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set).
 
-    The object is the service ``wire.describe_cob_id`` names, without its number or
+    The object is the service ``drive_profile.describe_cob_id`` names, without its number or
     direction (TPDO2 -> TPDO, SDO_TX -> SDO); node None for the broadcast services.
     """
-    described = wire.describe_cob_id(cob_id)
+    described = drive_profile.describe_cob_id(cob_id)
     if described is None:
         return "OTHER", None
     service, node = described

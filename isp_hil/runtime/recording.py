@@ -38,7 +38,7 @@ from mcap.writer import CompressionType, Writer
 
 from bus_schemas import can_frame, keys
 from bus_schemas import recording as table
-from bus_schemas.canopen import SYNC_ID
+from bus_schemas.drive_profile import SYNC_ID
 
 log = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import tomli_w
 
-from bus_schemas.canopen import DRIVE_NODE_IDS
+from bus_schemas.drive_profile import DRIVE_NODE_IDS
 from isp_hil.runtime.scenario import Scenario, ScenarioError, _build, load_scenario
 from isp_hil.runtime.tomlfile import read_toml
 

@@ -27,7 +27,7 @@ from collections.abc import Callable
 import zenoh
 
 from bus_schemas import keys, messages
-from bus_schemas.canopen import DRIVE_NODE_IDS
+from bus_schemas.drive_profile import DRIVE_NODE_IDS
 from isp_hil.runtime.ratelimit import RateLimit
 from isp_hil.runtime.runconfig import RunConfig, load_run_config
 from isp_hil.runtime.scenario import ScenarioError

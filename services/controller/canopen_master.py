@@ -47,8 +47,8 @@ from dataclasses import dataclass, replace
 import can
 import canopen
 
-from bus_schemas import canopen as wire
-from bus_schemas.canopen import Cia402State as S
+from bus_schemas import drive_profile
+from bus_schemas.drive_profile import Cia402State as S
 from bus_schemas.pdo import codec_of
 from isp_hil.runtime.transport.canopen_glue import (
     CountingNetwork,
@@ -72,11 +72,11 @@ class Emergency:
     t: float
     code: int
     register: int
-    data: bytes  # 5 manufacturer bytes (bus_schemas.canopen.emcy_manufacturer_data)
+    data: bytes  # 5 manufacturer bytes (bus_schemas.drive_profile.emcy_manufacturer_data)
 
     @property
     def name(self) -> str:
-        return wire.EMCY_NAMES.get(self.code, f"0x{self.code:04X}")
+        return drive_profile.EMCY_NAMES.get(self.code, f"0x{self.code:04X}")
 
 
 @dataclass
@@ -85,7 +85,7 @@ class NodeState:
 
     node_id: int
     # NMT, from heartbeats
-    nmt_state: int | None = None  # heartbeat byte without the toggle bit (wire.NMT_*)
+    nmt_state: int | None = None  # heartbeat byte without the toggle bit (drive_profile.NMT_*)
     bootups: int = 0
     last_heartbeat_t: float | None = None
     started: bool = False  # NMT start sent since the last boot-up
@@ -129,7 +129,7 @@ def _codec(remote: canopen.RemoteNode, pdo_map) -> tuple[struct.Struct, tuple[in
 
 def _rpdo1_packer(codec: struct.Struct, indices: tuple[int, ...]) -> Callable[[int, int], bytes]:
     """``pack(controlword, target_torque)``: RPDO1's data in the EDS's mapping order."""
-    fields = (wire.OD_CONTROLWORD, wire.OD_TARGET_TORQUE)
+    fields = (drive_profile.OD_CONTROLWORD, drive_profile.OD_TARGET_TORQUE)
     if sorted(indices) != sorted(fields):
         raise ValueError(f"RPDO1 maps {[hex(i) for i in indices]}, not controlword and torque")
     if indices == fields:
@@ -145,25 +145,25 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
     rising edge (0x00 first if the previous controlword had it set).
     """
     if state == S.FAULT:
-        if fault_reset and not previous & wire.CW_FAULT_RESET:
-            return wire.CMD_FAULT_RESET
-        return wire.CMD_DISABLE_VOLTAGE
+        if fault_reset and not previous & drive_profile.CW_FAULT_RESET:
+            return drive_profile.CMD_FAULT_RESET
+        return drive_profile.CMD_DISABLE_VOLTAGE
     if state is None or state in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE):
-        return wire.CMD_DISABLE_VOLTAGE
+        return drive_profile.CMD_DISABLE_VOLTAGE
     if target == QUICK_STOP:
-        return wire.CMD_QUICK_STOP
+        return drive_profile.CMD_QUICK_STOP
     if target == DISABLED:
-        return wire.CMD_SHUTDOWN
+        return drive_profile.CMD_SHUTDOWN
     return _TOWARDS_ENABLED[state]
 
 
 #: The controlword that moves a drive one step towards Operation enabled.
 _TOWARDS_ENABLED = {
-    S.SWITCH_ON_DISABLED: wire.CMD_SHUTDOWN,
-    S.READY_TO_SWITCH_ON: wire.CMD_SWITCH_ON,
-    S.SWITCHED_ON: wire.CMD_ENABLE_OPERATION,
-    S.OPERATION_ENABLED: wire.CMD_ENABLE_OPERATION,
-    S.QUICK_STOP_ACTIVE: wire.CMD_ENABLE_OPERATION,  # 16 if the drive allows it
+    S.SWITCH_ON_DISABLED: drive_profile.CMD_SHUTDOWN,
+    S.READY_TO_SWITCH_ON: drive_profile.CMD_SWITCH_ON,
+    S.SWITCHED_ON: drive_profile.CMD_ENABLE_OPERATION,
+    S.OPERATION_ENABLED: drive_profile.CMD_ENABLE_OPERATION,
+    S.QUICK_STOP_ACTIVE: drive_profile.CMD_ENABLE_OPERATION,  # 16 if the drive allows it
 }
 
 
@@ -175,18 +175,18 @@ class CanopenMaster(FrameTime):
     def __init__(
         self,
         bus: can.BusABC,
-        node_ids: Iterable[int] = wire.DRIVE_NODE_IDS,
+        node_ids: Iterable[int] = drive_profile.DRIVE_NODE_IDS,
         *,
-        eds: str | os.PathLike[str] = wire.EDS_PATH,
-        node_id: int = wire.MASTER_NODE_ID,
-        heartbeat_period_s: float = wire.PRODUCER_HEARTBEAT_MS / 1000.0,
+        eds: str | os.PathLike[str] = drive_profile.EDS_PATH,
+        node_id: int = drive_profile.MASTER_NODE_ID,
+        heartbeat_period_s: float = drive_profile.PRODUCER_HEARTBEAT_MS / 1000.0,
         notifier: bool = False,
         clock: Callable[[], float] | None = None,
     ):
         self.node_id = node_id
         self.node_ids = tuple(sorted(node_ids))
         self.heartbeat_period_s = heartbeat_period_s  # 0 = no master heartbeat
-        self.counters = wire.FrameCounters()
+        self.counters = drive_profile.FrameCounters()
         self.emergencies: deque[tuple[int, Emergency]] = deque(maxlen=self.EMERGENCY_LOG)
         self._lock = threading.RLock()
         self._clock = clock
@@ -216,12 +216,15 @@ class CanopenMaster(FrameTime):
                     self._rx[pdo_map.cob_id] = ((codec.size,), self._on_tpdo)
             rpdo1 = remote.rpdo[1]
             self._rpdo_codecs[n] = (rpdo1.cob_id, _rpdo1_packer(*_codec(remote, rpdo1)))
-            self._rx[wire.emcy_id(n)] = ((wire.EMCY_DLC,), self._on_emcy)
-            self._rx[wire.sdo_tx_id(n)] = ((wire.SDO_DLC,), self._notify)
-            self._rx[wire.heartbeat_id(n)] = ((wire.HEARTBEAT_DLC,), self._on_heartbeat)
+            self._rx[drive_profile.emcy_id(n)] = ((drive_profile.EMCY_DLC,), self._on_emcy)
+            self._rx[drive_profile.sdo_tx_id(n)] = ((drive_profile.SDO_DLC,), self._notify)
+            self._rx[drive_profile.heartbeat_id(n)] = (
+                (drive_profile.HEARTBEAT_DLC,),
+                self._on_heartbeat,
+            )
         od = self.remotes[self.node_ids[0]].object_dictionary
-        self.rated_torque_nm = od[wire.OD_RATED_TORQUE].default / 1000.0
-        resolution = od[wire.OD_ENCODER_RESOLUTION]
+        self.rated_torque_nm = od[drive_profile.OD_RATED_TORQUE].default / 1000.0
+        resolution = od[drive_profile.OD_ENCODER_RESOLUTION]
         self.counts_per_rev = resolution[1].default // max(1, resolution[2].default)
 
         self._notifier = can.Notifier(bus, [HandleListener(self, "master")]) if notifier else None
@@ -261,39 +264,41 @@ class CanopenMaster(FrameTime):
     def _on_tpdo(self, cob_id: int, data: bytes, t: float) -> None:
         st, number, codec, indices = self._tpdo_codecs[cob_id]
         for index, value in zip(indices, codec.unpack(data), strict=True):
-            if index == wire.OD_STATUSWORD:
+            if index == drive_profile.OD_STATUSWORD:
                 st.statusword = value
-                st.state = wire.state_from_statusword(value)
+                st.state = drive_profile.state_from_statusword(value)
                 if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
                     st.fault_reset = False  # done (or never needed)
-            elif index == wire.OD_POSITION_ACTUAL:
+            elif index == drive_profile.OD_POSITION_ACTUAL:
                 st.position_counts = value
-                st.position_rad = wire.counts_to_rad(value, self.counts_per_rev)
-            elif index == wire.OD_VELOCITY_ACTUAL:
+                st.position_rad = drive_profile.counts_to_rad(value, self.counts_per_rev)
+            elif index == drive_profile.OD_VELOCITY_ACTUAL:
                 st.velocity_counts_s = value
-                st.velocity_rad_s = wire.counts_s_to_rad_s(value, self.counts_per_rev)
-            elif index == wire.OD_TORQUE_ACTUAL:
+                st.velocity_rad_s = drive_profile.counts_s_to_rad_s(value, self.counts_per_rev)
+            elif index == drive_profile.OD_TORQUE_ACTUAL:
                 st.torque_actual = value
-                st.torque_actual_nm = wire.permille_to_torque_nm(value, self.rated_torque_nm)
+                st.torque_actual_nm = drive_profile.permille_to_torque_nm(
+                    value, self.rated_torque_nm
+                )
         if number == 1:
             st.last_tpdo1_t = t
         else:
             st.last_tpdo2_t = t
 
     def _on_heartbeat(self, cob_id: int, data: bytes, t: float) -> None:
-        st = self._nodes[cob_id - wire.HEARTBEAT_BASE]
+        st = self._nodes[cob_id - drive_profile.HEARTBEAT_BASE]
         state = data[0] & 0x7F
         st.last_heartbeat_t = t
-        if state == wire.NMT_BOOTUP:
+        if state == drive_profile.NMT_BOOTUP:
             st.bootups += 1
             st.started = False  # a rebooted node waits for NMT start again
-            st.nmt_state = wire.NMT_PRE_OPERATIONAL
+            st.nmt_state = drive_profile.NMT_PRE_OPERATIONAL
         else:
             st.nmt_state = state
         self._notify(cob_id, data, t)
 
     def _on_emcy(self, cob_id: int, data: bytes, t: float) -> None:
-        node_id = cob_id - wire.EMCY_BASE
+        node_id = cob_id - drive_profile.EMCY_BASE
         code, register, extra = struct.unpack("<HB5s", data)
         emcy = Emergency(t, code, register, extra)
         st = self._nodes[node_id]
@@ -312,7 +317,8 @@ class CanopenMaster(FrameTime):
                 return
             if self._next_hb_t is None or t + _EPS >= self._next_hb_t:
                 self.network.send_frame(
-                    wire.heartbeat_id(self.node_id), bytes((wire.NMT_OPERATIONAL,))
+                    drive_profile.heartbeat_id(self.node_id),
+                    bytes((drive_profile.NMT_OPERATIONAL,)),
                 )
                 nxt = (self._next_hb_t or t) + self.heartbeat_period_s
                 self._next_hb_t = nxt if nxt > t else t + self.heartbeat_period_s
@@ -321,13 +327,13 @@ class CanopenMaster(FrameTime):
         """Send SYNC (drives sample and send TPDOs, apply the last RPDO); heartbeat when due."""
         with self._lock:
             self.tick(t)
-            self.network.send_frame(wire.SYNC_ID, b"")
+            self.network.send_frame(drive_profile.SYNC_ID, b"")
 
     def start_sync(self, period_s: float) -> can.broadcastmanager.CyclicSendTaskABC:
         """SYNC from the bus's cyclic send task from now on, python-can's
         ``send_periodic``: on SocketCAN a CAN_BCM task, the kernel's broadcast manager
         timing it, elsewhere a thread. The heartbeat stays ``tick``'s. Returns the task."""
-        sync = can.Message(arbitration_id=wire.SYNC_ID, data=b"", is_extended_id=False)
+        sync = can.Message(arbitration_id=drive_profile.SYNC_ID, data=b"", is_extended_id=False)
         self._sync_task = self.network.bus.send_periodic(sync, period_s)
         return self._sync_task
 
@@ -347,25 +353,27 @@ class CanopenMaster(FrameTime):
                 cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
                 torque = 0
                 if st.target == ENABLED and st.state == S.OPERATION_ENABLED:
-                    torque = wire.torque_nm_to_permille(st.torque_command_nm, self.rated_torque_nm)
+                    torque = drive_profile.torque_nm_to_permille(
+                        st.torque_command_nm, self.rated_torque_nm
+                    )
                 cob_id, pack = self._rpdo_codecs[n]
                 self.network.send_frame(cob_id, pack(cw, torque))
                 st.controlword = cw
                 st.target_torque = torque
 
     def send_nmt(self, command: int, node_id: int = 0) -> None:
-        """An NMT command (wire.NMT_START, ...) to one node, or to all with node_id 0."""
+        """An NMT command (drive_profile.NMT_START, ...) to one node, or to all with node_id 0."""
         with self._lock:
-            self.network.send_message(wire.NMT_ID, bytes((command, node_id)))
+            self.network.send_message(drive_profile.NMT_ID, bytes((command, node_id)))
             targets = self.node_ids if node_id == 0 else (node_id,)
             for n in targets:
                 if n in self._nodes:
-                    self._nodes[n].started = command == wire.NMT_START
+                    self._nodes[n].started = command == drive_profile.NMT_START
 
     def start_nodes(self, node_ids: Iterable[int] | None = None) -> None:
         """NMT start (to OPERATIONAL): PDOs flow from the next SYNC on."""
         for n in self._select(node_ids):
-            self.send_nmt(wire.NMT_START, n)
+            self.send_nmt(drive_profile.NMT_START, n)
 
     # --- commands ------------------------------------------------------------------------------
 
@@ -456,9 +464,9 @@ class CanopenMaster(FrameTime):
         self,
         node_ids: Iterable[int] | None = None,
         *,
-        producer_heartbeat_ms: int = wire.PRODUCER_HEARTBEAT_MS,
-        consumer_heartbeat_ms: int | None = wire.CONSUMER_HEARTBEAT_MS,
-        mode: int = wire.MODE_CST,
+        producer_heartbeat_ms: int = drive_profile.PRODUCER_HEARTBEAT_MS,
+        consumer_heartbeat_ms: int | None = drive_profile.CONSUMER_HEARTBEAT_MS,
+        mode: int = drive_profile.MODE_CST,
         rpdo_timeout_ms: int | None = None,
     ) -> None:
         """Configure drives by SDO (in PRE-OPERATIONAL): check the device type, set the
@@ -472,22 +480,22 @@ class CanopenMaster(FrameTime):
             for n in self._select(node_ids):
                 sdo = self.remotes[n].sdo
                 device_type = sdo[0x1000].raw
-                if device_type != wire.DEVICE_TYPE:
+                if device_type != drive_profile.DEVICE_TYPE:
                     raise ValueError(
                         f"node {n}: device type 0x{device_type:08X}, "
-                        f"expected 0x{wire.DEVICE_TYPE:08X} (CiA 402 servo)"
+                        f"expected 0x{drive_profile.DEVICE_TYPE:08X} (CiA 402 servo)"
                     )
-                sdo[wire.OD_PRODUCER_HEARTBEAT].raw = producer_heartbeat_ms
+                sdo[drive_profile.OD_PRODUCER_HEARTBEAT].raw = producer_heartbeat_ms
                 if consumer_heartbeat_ms is not None:
                     entry = (
-                        wire.consumer_heartbeat_entry(self.node_id, consumer_heartbeat_ms)
+                        drive_profile.consumer_heartbeat_entry(self.node_id, consumer_heartbeat_ms)
                         if consumer_heartbeat_ms
                         else 0
                     )
-                    sdo[wire.OD_CONSUMER_HEARTBEAT][1].raw = entry
-                sdo[wire.OD_MODES_OF_OPERATION].raw = mode
+                    sdo[drive_profile.OD_CONSUMER_HEARTBEAT][1].raw = entry
+                sdo[drive_profile.OD_MODES_OF_OPERATION].raw = mode
                 if rpdo_timeout_ms is not None:
-                    sdo[wire.OD_RPDO1_COMM][5].raw = rpdo_timeout_ms
+                    sdo[drive_profile.OD_RPDO1_COMM][5].raw = rpdo_timeout_ms
 
     @contextmanager
     def receiving(self) -> Iterator[None]:

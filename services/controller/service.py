@@ -27,9 +27,8 @@ import time
 
 import numpy as np
 
-from bus_schemas import canopen as wire
-from bus_schemas import keys, messages
-from bus_schemas.canopen import Cia402State
+from bus_schemas import drive_profile, keys, messages
+from bus_schemas.drive_profile import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil.core import quaternion as quat
 from isp_hil.core.ins_sample import InsSample
@@ -45,7 +44,7 @@ from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
 
-NODES = wire.DRIVE_NODE_IDS
+NODES = drive_profile.DRIVE_NODE_IDS
 #: The columns of controller_series.npz, one row per control step (record()).
 SERIES_COLUMNS = {
     "k": 1,
@@ -68,11 +67,11 @@ DRIVE_OF_COB_ID = {
     cob_id(n): n
     for n in NODES
     for cob_id in (
-        wire.emcy_id,
-        wire.tpdo_id,
-        lambda n: wire.tpdo_id(n, 2),
-        wire.sdo_tx_id,
-        wire.heartbeat_id,
+        drive_profile.emcy_id,
+        drive_profile.tpdo_id,
+        lambda n: drive_profile.tpdo_id(n, 2),
+        drive_profile.sdo_tx_id,
+        drive_profile.heartbeat_id,
     )
 }
 
@@ -114,7 +113,7 @@ class ControllerService:
         # opens the cycle (the Zenoh bus's task is this bus).
         self.bus = open_can_bus(
             service,
-            [*DRIVE_OF_COB_ID] + ([wire.SYNC_ID] if self.cyclic_sync else []),
+            [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.cyclic_sync else []),
             receive_own=self.cyclic_sync,
         )
         self.injector = FaultInjector(
@@ -321,7 +320,11 @@ class ControllerService:
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
         #: The TPDOs each cycle waits for.
-        self.tpdos = {f(n) for n in NODES for f in (wire.tpdo_id, lambda n: wire.tpdo_id(n, 2))}
+        self.tpdos = {
+            f(n)
+            for n in NODES
+            for f in (drive_profile.tpdo_id, lambda n: drive_profile.tpdo_id(n, 2))
+        }
         s.handle_inline(self.on_realtime_event)
         s.ready()
         # Wait for the plant's clock before starting to cycle.
@@ -431,7 +434,7 @@ class ControllerService:
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.service
         if kind == "can":
-            if self.cyclic_sync and payload.arbitration_id == wire.SYNC_ID:
+            if self.cyclic_sync and payload.arbitration_id == drive_profile.SYNC_ID:
                 if self.offset is not None:
                     self.open_cycle_at_sync(payload)
                 return

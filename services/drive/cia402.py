@@ -39,8 +39,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from bus_schemas import canopen as wire
-from bus_schemas.canopen import Cia402State as S
+from bus_schemas import drive_profile
+from bus_schemas.drive_profile import Cia402State as S
 from services.checks import require_finite_non_negative
 
 _EPS = 1e-9
@@ -50,13 +50,13 @@ _EPS = 1e-9
 class DriveParameters:
     """Drive parameters; most mirror an object of the EDS (given in brackets)."""
 
-    rated_torque_mnm: int = wire.RATED_TORQUE_MNM  # (0x6076)
-    max_torque_permille: int = wire.MAX_TORQUE_PERMILLE  # (0x6072)
-    counts_per_rev: int = wire.COUNTS_PER_REV  # (0x608F)
+    rated_torque_mnm: int = drive_profile.RATED_TORQUE_MNM  # (0x6076)
+    max_torque_permille: int = drive_profile.MAX_TORQUE_PERMILLE  # (0x6072)
+    counts_per_rev: int = drive_profile.COUNTS_PER_REV  # (0x608F)
     quick_stop_option: int = 2  # (0x605A)
     fault_reaction_option: int = 0  # (0x605E)
     abort_connection_option: int = 1  # (0x6007)
-    rpdo_timeout_s: float = wire.RPDO_TIMEOUT_MS / 1000.0  # (0x1400 sub5); 0 = off
+    rpdo_timeout_s: float = drive_profile.RPDO_TIMEOUT_MS / 1000.0  # (0x1400 sub5); 0 = off
     heartbeat_consumer_s: float = 0.0  # (0x1016 sub1 time); 0 = off
     brake_damping_nm_s_per_rad: float = 2.0  # braking torque = -d * velocity
     standstill_rad_s: float = 0.01  # |velocity| below which a stop is complete
@@ -65,7 +65,7 @@ class DriveParameters:
     def validate(self) -> None:
         if not 0 < self.rated_torque_mnm <= 0xFFFFFFFF:
             raise ValueError(f"rated_torque_mnm must be > 0, got {self.rated_torque_mnm}")
-        if not 0 <= self.max_torque_permille <= wire.UINT16_MAX:
+        if not 0 <= self.max_torque_permille <= drive_profile.UINT16_MAX:
             raise ValueError(
                 f"max_torque_permille must be 0..65535, got {self.max_torque_permille}"
             )
@@ -99,7 +99,7 @@ class DriveInputs:
 
     controlword: int = 0
     target_torque: int = 0  # per mille of rated torque (0x6071)
-    modes_of_operation: int = wire.MODE_CST  # (0x6060)
+    modes_of_operation: int = drive_profile.MODE_CST  # (0x6060)
     velocity: int = 0  # increments per second (0x606C), for braking and standstill
     last_rpdo_t: float | None = None  # s; None = deadline monitoring not (yet) active
     last_heartbeat_t: float | None = None  # s, of the monitored master; None = not active
@@ -143,26 +143,28 @@ class _Pending:
 
 _STATE_BITS = {
     S.NOT_READY_TO_SWITCH_ON: 0x0000,
-    S.SWITCH_ON_DISABLED: wire.SW_SWITCH_ON_DISABLED,
-    S.READY_TO_SWITCH_ON: wire.SW_READY_TO_SWITCH_ON | wire.SW_QUICK_STOP | wire.SW_VOLTAGE_ENABLED,
-    S.SWITCHED_ON: wire.SW_READY_TO_SWITCH_ON
-    | wire.SW_SWITCHED_ON
-    | wire.SW_QUICK_STOP
-    | wire.SW_VOLTAGE_ENABLED,
-    S.OPERATION_ENABLED: wire.SW_READY_TO_SWITCH_ON
-    | wire.SW_SWITCHED_ON
-    | wire.SW_OPERATION_ENABLED
-    | wire.SW_QUICK_STOP
-    | wire.SW_VOLTAGE_ENABLED,
-    S.QUICK_STOP_ACTIVE: wire.SW_READY_TO_SWITCH_ON
-    | wire.SW_SWITCHED_ON
-    | wire.SW_OPERATION_ENABLED
-    | wire.SW_VOLTAGE_ENABLED,
-    S.FAULT_REACTION_ACTIVE: wire.SW_READY_TO_SWITCH_ON
-    | wire.SW_SWITCHED_ON
-    | wire.SW_OPERATION_ENABLED
-    | wire.SW_FAULT,
-    S.FAULT: wire.SW_FAULT,
+    S.SWITCH_ON_DISABLED: drive_profile.SW_SWITCH_ON_DISABLED,
+    S.READY_TO_SWITCH_ON: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_QUICK_STOP
+    | drive_profile.SW_VOLTAGE_ENABLED,
+    S.SWITCHED_ON: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_SWITCHED_ON
+    | drive_profile.SW_QUICK_STOP
+    | drive_profile.SW_VOLTAGE_ENABLED,
+    S.OPERATION_ENABLED: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_SWITCHED_ON
+    | drive_profile.SW_OPERATION_ENABLED
+    | drive_profile.SW_QUICK_STOP
+    | drive_profile.SW_VOLTAGE_ENABLED,
+    S.QUICK_STOP_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_SWITCHED_ON
+    | drive_profile.SW_OPERATION_ENABLED
+    | drive_profile.SW_VOLTAGE_ENABLED,
+    S.FAULT_REACTION_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_SWITCHED_ON
+    | drive_profile.SW_OPERATION_ENABLED
+    | drive_profile.SW_FAULT,
+    S.FAULT: drive_profile.SW_FAULT,
 }
 
 # Controlword commands, decoded from bits 0..3 (bit 7 handled separately).
@@ -171,20 +173,20 @@ _DISABLE_VOLTAGE, _QUICK_STOP, _SHUTDOWN, _SWITCH_ON, _ENABLE = range(5)
 
 def decode_command(controlword: int) -> int:
     """The state machine command of a controlword's bits 0..3 (bit 7 not considered)."""
-    if not controlword & wire.CW_ENABLE_VOLTAGE:
+    if not controlword & drive_profile.CW_ENABLE_VOLTAGE:
         return _DISABLE_VOLTAGE
-    if not controlword & wire.CW_QUICK_STOP:
+    if not controlword & drive_profile.CW_QUICK_STOP:
         return _QUICK_STOP
-    if not controlword & wire.CW_SWITCH_ON:
+    if not controlword & drive_profile.CW_SWITCH_ON:
         return _SHUTDOWN
-    if not controlword & wire.CW_ENABLE_OPERATION:
+    if not controlword & drive_profile.CW_ENABLE_OPERATION:
         return _SWITCH_ON  # = disable operation from Operation enabled
     return _ENABLE
 
 
 def statusword_for(state: S) -> int:
     """The statusword's state bits plus bit 9 (remote) for a state."""
-    return _STATE_BITS[state] | wire.SW_REMOTE
+    return _STATE_BITS[state] | drive_profile.SW_REMOTE
 
 
 class CiA402Drive:
@@ -213,7 +215,7 @@ class CiA402Drive:
             t=0.0,
             state=self.state,
             statusword=statusword_for(self.state),
-            modes_of_operation_display=wire.MODE_CST,
+            modes_of_operation_display=drive_profile.MODE_CST,
             torque=0,
             torque_nm=0.0,
             limited=False,
@@ -244,7 +246,7 @@ class CiA402Drive:
     def step(self, t: float, inputs: DriveInputs) -> DriveOutputs:
         p = self.params
         emcy: list[Emcy] = []
-        velocity_rad_s = wire.counts_s_to_rad_s(inputs.velocity, p.counts_per_rev)
+        velocity_rad_s = drive_profile.counts_s_to_rad_s(inputs.velocity, p.counts_per_rev)
 
         if self.state == S.NOT_READY_TO_SWITCH_ON:
             self.state = S.SWITCH_ON_DISABLED  # transition 1: initialisation done
@@ -257,15 +259,15 @@ class CiA402Drive:
             emcy.append(self._enter_fault(t, fault))
 
         cw = inputs.controlword & 0xFFFF
-        rising_reset = bool(cw & wire.CW_FAULT_RESET) and not (
-            self._prev_controlword & wire.CW_FAULT_RESET
+        rising_reset = bool(cw & drive_profile.CW_FAULT_RESET) and not (
+            self._prev_controlword & drive_profile.CW_FAULT_RESET
         )
         self._prev_controlword = cw
         if self.state == S.FAULT and rising_reset:
             self.state = S.SWITCH_ON_DISABLED  # transition 15
             self.error_code = 0
             self.error_register = 0
-            emcy.append(Emcy(wire.EMCY_ERROR_RESET, 0, bytes(5)))
+            emcy.append(Emcy(drive_profile.EMCY_ERROR_RESET, 0, bytes(5)))
         elif self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
             command = decode_command(cw)
             if pending.disable_voltage:
@@ -277,13 +279,13 @@ class CiA402Drive:
         torque, limited, target_reached = self._torque(t, inputs, velocity_rad_s)
         mode = inputs.modes_of_operation
         sw = statusword_for(self.state)
-        if self.state == S.OPERATION_ENABLED and mode == wire.MODE_CST:
-            sw |= wire.SW_CST_FOLLOWS_COMMAND
+        if self.state == S.OPERATION_ENABLED and mode == drive_profile.MODE_CST:
+            sw |= drive_profile.SW_CST_FOLLOWS_COMMAND
         if limited:
-            sw |= wire.SW_INTERNAL_LIMIT
+            sw |= drive_profile.SW_INTERNAL_LIMIT
         if target_reached:
-            sw |= wire.SW_TARGET_REACHED
-        torque_nm = wire.permille_to_torque_nm(torque, p.rated_torque_mnm / 1000.0)
+            sw |= drive_profile.SW_TARGET_REACHED
+        torque_nm = drive_profile.permille_to_torque_nm(torque, p.rated_torque_mnm / 1000.0)
         self.outputs = DriveOutputs(
             t=t,
             state=self.state,
@@ -312,7 +314,7 @@ class CiA402Drive:
             and t - stamp > p.rpdo_timeout_s + _EPS
         ):
             self._rpdo_stamp_faulted = stamp
-            self.raise_fault(wire.EMCY_RPDO_TIMEOUT, round((t - stamp) * 1000.0))
+            self.raise_fault(drive_profile.EMCY_RPDO_TIMEOUT, round((t - stamp) * 1000.0))
         stamp = inputs.last_heartbeat_t
         if (
             p.heartbeat_consumer_s > 0
@@ -322,11 +324,11 @@ class CiA402Drive:
         ):
             self._hb_stamp_reported = stamp
             if watching:
-                self.abort_connection(wire.EMCY_HEARTBEAT, round((t - stamp) * 1000.0))
+                self.abort_connection(drive_profile.EMCY_HEARTBEAT, round((t - stamp) * 1000.0))
 
     def _enter_fault(self, t: float, fault: _Fault) -> Emcy:
         before = self.state
-        register = wire.error_register_for(fault.code)
+        register = drive_profile.error_register_for(fault.code)
         self.error_history.insert(0, (fault.code & 0xFFFF) | ((fault.info & 0xFFFF) << 16))
         del self.error_history[self.HISTORY_LENGTH :]
         if self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
@@ -334,7 +336,7 @@ class CiA402Drive:
             self.error_code = fault.code
             self._brake_start = t
         self.error_register |= register
-        data = wire.emcy_manufacturer_data(before, fault.info)
+        data = drive_profile.emcy_manufacturer_data(before, fault.info)
         return Emcy(fault.code, self.error_register, data)
 
     def _transition(self, t: float, command: int) -> None:
@@ -382,8 +384,10 @@ class CiA402Drive:
         else:
             nm = -p.brake_damping_nm_s_per_rad * velocity_rad_s
             demand = nm * 1e6 / p.rated_torque_mnm
-        return wire.saturate(
-            wire.round_saturate(demand, wire.INT16_MIN, wire.INT16_MAX), -limit, limit
+        return drive_profile.saturate(
+            drive_profile.round_saturate(demand, drive_profile.INT16_MIN, drive_profile.INT16_MAX),
+            -limit,
+            limit,
         )
 
     def _torque(
@@ -393,11 +397,13 @@ class CiA402Drive:
         p = self.params
         standstill = abs(velocity_rad_s) <= p.standstill_rad_s
         if self.state == S.OPERATION_ENABLED:
-            if inputs.modes_of_operation != wire.MODE_CST:
+            if inputs.modes_of_operation != drive_profile.MODE_CST:
                 return 0, False, False
-            target = wire.saturate(int(inputs.target_torque), wire.INT16_MIN, wire.INT16_MAX)
+            target = drive_profile.saturate(
+                int(inputs.target_torque), drive_profile.INT16_MIN, drive_profile.INT16_MAX
+            )
             limit = p.max_torque_permille
-            torque = wire.saturate(target, -limit, limit)
+            torque = drive_profile.saturate(target, -limit, limit)
             return torque, torque != target, torque == target
         if self.state == S.QUICK_STOP_ACTIVE:
             option = p.quick_stop_option

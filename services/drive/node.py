@@ -43,8 +43,8 @@ import can
 import canopen
 from canopen.sdo import SdoAbortedError
 
-from bus_schemas import canopen as wire
-from bus_schemas.canopen import Cia402State
+from bus_schemas import drive_profile
+from bus_schemas.drive_profile import Cia402State
 from bus_schemas.pdo import PdoLayoutError, codec_of
 from isp_hil.runtime.transport.canopen_glue import (
     CountingNetwork,
@@ -62,7 +62,7 @@ log = logging.getLogger(__name__)
 TorqueCallback = Callable[[float, float], None]
 
 _EPS = 1e-9
-_SUPPORTED_MODES = (0, wire.MODE_CST)
+_SUPPORTED_MODES = (0, drive_profile.MODE_CST)
 
 # SDO abort codes (CiA 301).
 _ABORT_VALUE_RANGE = 0x06090030
@@ -100,14 +100,14 @@ class DriveNode(FrameTime):
         node_id: int,
         drive: CiA402Drive,
         *,
-        eds: str | os.PathLike[str] = wire.EDS_PATH,
+        eds: str | os.PathLike[str] = drive_profile.EDS_PATH,
         notifier: bool = False,
         on_torque: TorqueCallback | None = None,
         clock: Callable[[], float] | None = None,
     ):
         self.node_id = node_id
         self.drive = drive
-        self.counters = wire.FrameCounters()
+        self.counters = drive_profile.FrameCounters()
         self._lock = threading.RLock()
         self._on_torque = on_torque
         self._clock = clock
@@ -137,7 +137,7 @@ class DriveNode(FrameTime):
         self._tpdo_last: dict[int, bytes] = {}
         self._last_delivered: float | None = None
         self._rx: dict[int, _Rx] = {}
-        self._mode = wire.MODE_CST
+        self._mode = drive_profile.MODE_CST
         self._monitored_id = 0
         self._rpdo_sync = True
         #: The fast path: RPDO COB-ID -> (codec, mapped indices); TPDOs on SYNC as
@@ -179,7 +179,9 @@ class DriveNode(FrameTime):
             if self._nmt is not None:
                 self._refresh_pdo_config()
                 if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
-                    self.network.send_frame(wire.heartbeat_id(self.node_id), bytes((self._nmt,)))
+                    self.network.send_frame(
+                        drive_profile.heartbeat_id(self.node_id), bytes((self._nmt,))
+                    )
                     self._next_hb_t += self._hb_period_s
                     if self._next_hb_t <= t:
                         self._next_hb_t = t + self._hb_period_s
@@ -190,17 +192,21 @@ class DriveNode(FrameTime):
     def set_feedback(self, position_counts: int, velocity_counts_s: int) -> None:
         """Encoder feedback from the plant/encoder model (0x6064, 0x606C units)."""
         with self._lock:
-            self._position = wire.saturate(int(position_counts), wire.INT32_MIN, wire.INT32_MAX)
-            self._velocity = wire.saturate(int(velocity_counts_s), wire.INT32_MIN, wire.INT32_MAX)
+            self._position = drive_profile.saturate(
+                int(position_counts), drive_profile.INT32_MIN, drive_profile.INT32_MAX
+            )
+            self._velocity = drive_profile.saturate(
+                int(velocity_counts_s), drive_profile.INT32_MIN, drive_profile.INT32_MAX
+            )
 
     def set_encoder_resolution(self, counts_per_rev: int) -> None:
         """The encoder this drive is fitted with (0x608F, read-only on the bus)."""
         with self._lock:
-            od = self.node.object_dictionary[wire.OD_ENCODER_RESOLUTION]
+            od = self.node.object_dictionary[drive_profile.OD_ENCODER_RESOLUTION]
             self.node.set_data(
-                wire.OD_ENCODER_RESOLUTION, 1, od[1].encode_raw(counts_per_rev), False
+                drive_profile.OD_ENCODER_RESOLUTION, 1, od[1].encode_raw(counts_per_rev), False
             )
-            self.node.set_data(wire.OD_ENCODER_RESOLUTION, 2, od[2].encode_raw(1), False)
+            self.node.set_data(drive_profile.OD_ENCODER_RESOLUTION, 2, od[2].encode_raw(1), False)
             self.drive.params.counts_per_rev = counts_per_rev
 
     def raise_fault(self, code: int, info: int = 0, t: float | None = None) -> None:
@@ -215,7 +221,7 @@ class DriveNode(FrameTime):
 
     @property
     def nmt_state(self) -> int | None:
-        """NMT state as the heartbeat byte (wire.NMT_*), None before start()."""
+        """NMT state as the heartbeat byte (drive_profile.NMT_*), None before start()."""
         with self._lock:
             return self._nmt
 
@@ -230,7 +236,7 @@ class DriveNode(FrameTime):
         with self._lock:
             return self.drive.outputs.torque_nm
 
-    def counters_snapshot(self) -> wire.FrameCounters:
+    def counters_snapshot(self) -> drive_profile.FrameCounters:
         with self._lock:
             return replace(self.counters)
 
@@ -279,21 +285,21 @@ class DriveNode(FrameTime):
         command, target = data[0], data[1]
         if target not in (0, self.node_id):
             return "foreign"
-        if command == wire.NMT_START:
-            if self._nmt != wire.NMT_OPERATIONAL:
+        if command == drive_profile.NMT_START:
+            if self._nmt != drive_profile.NMT_OPERATIONAL:
                 self._refresh_pdo_config(force=True)
                 self._last_rpdo_t = None  # deadline monitoring restarts with the next RPDO
                 self._sync_count = 0
                 self._tpdo_last.clear()
-                self._nmt = wire.NMT_OPERATIONAL
-        elif command == wire.NMT_STOP:
+                self._nmt = drive_profile.NMT_OPERATIONAL
+        elif command == drive_profile.NMT_STOP:
             self._abort_connection_if_powered(t)
-            self._nmt = wire.NMT_STOPPED
-        elif command == wire.NMT_ENTER_PRE_OPERATIONAL:
-            self._nmt = wire.NMT_PRE_OPERATIONAL
-        elif command == wire.NMT_RESET_NODE:
+            self._nmt = drive_profile.NMT_STOPPED
+        elif command == drive_profile.NMT_ENTER_PRE_OPERATIONAL:
+            self._nmt = drive_profile.NMT_PRE_OPERATIONAL
+        elif command == drive_profile.NMT_RESET_NODE:
             self._reset(t, application=True)
-        elif command == wire.NMT_RESET_COMMUNICATION:
+        elif command == drive_profile.NMT_RESET_COMMUNICATION:
             self._abort_connection_if_powered(t)
             self._reset(t, application=False)
         else:
@@ -301,35 +307,35 @@ class DriveNode(FrameTime):
         return "handled"
 
     def _on_sync(self, cob_id: int, data: bytes, t: float) -> str:
-        if self._nmt == wire.NMT_STOPPED:
+        if self._nmt == drive_profile.NMT_STOPPED:
             return "ignored"
         if self._rpdo_sync:
             self._applied.take(self._received)  # synchronous RPDO: actuate on SYNC
         out = self._step(t, sync=True)
-        if self._nmt == wire.NMT_OPERATIONAL:
+        if self._nmt == drive_profile.NMT_OPERATIONAL:
             self._sync_count += 1
             self._transmit_tpdos(out)
         return "handled"
 
     def _on_sdo(self, cob_id: int, data: bytes, t: float) -> str:
-        if self._nmt == wire.NMT_STOPPED:
+        if self._nmt == drive_profile.NMT_STOPPED:
             return "ignored"
         self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO server answers
         return "handled"
 
     def _on_rpdo_frame(self, cob_id: int, data: bytes, t: float) -> str:
-        if self._nmt != wire.NMT_OPERATIONAL:
+        if self._nmt != drive_profile.NMT_OPERATIONAL:
             return "ignored"
         codec, indices = self._rpdo_codecs[cob_id]
         received = self._received
         for index, value in zip(indices, codec.unpack(data), strict=True):
-            if index == wire.OD_CONTROLWORD:
+            if index == drive_profile.OD_CONTROLWORD:
                 received.controlword = value
-            elif index == wire.OD_TARGET_TORQUE:
+            elif index == drive_profile.OD_TARGET_TORQUE:
                 received.target_torque = value
-            elif index == wire.OD_MODES_OF_OPERATION and value in _SUPPORTED_MODES:
+            elif index == drive_profile.OD_MODES_OF_OPERATION and value in _SUPPORTED_MODES:
                 self._mode = value
-            elif index == wire.OD_MAX_TORQUE:
+            elif index == drive_profile.OD_MAX_TORQUE:
                 self.drive.params.max_torque_permille = value
         self._last_rpdo_t = t
         if not self._rpdo_sync:  # event-driven RPDO: actuate at once
@@ -355,7 +361,10 @@ class DriveNode(FrameTime):
                 last_heartbeat_t=self._last_hb_t,
             ),
         )
-        if out.emcy and self._nmt in (wire.NMT_PRE_OPERATIONAL, wire.NMT_OPERATIONAL):
+        if out.emcy and self._nmt in (
+            drive_profile.NMT_PRE_OPERATIONAL,
+            drive_profile.NMT_OPERATIONAL,
+        ):
             for e in out.emcy:  # no EMCY in STOPPED (CiA 301)
                 self.node.emcy.send(e.code, e.register, e.data)
         if sync or out.torque_nm != self._last_delivered:
@@ -365,19 +374,19 @@ class DriveNode(FrameTime):
 
     def _abort_connection_if_powered(self, t: float) -> None:
         if self.drive.state in (Cia402State.OPERATION_ENABLED, Cia402State.QUICK_STOP_ACTIVE):
-            self.drive.abort_connection(wire.EMCY_COMMUNICATION)
+            self.drive.abort_connection(drive_profile.EMCY_COMMUNICATION)
             self._step(t, sync=False)
 
     def _transmit_tpdos(self, out: DriveOutputs) -> None:
         values = {
-            wire.OD_STATUSWORD: out.statusword,
-            wire.OD_POSITION_ACTUAL: self._position,
-            wire.OD_VELOCITY_ACTUAL: self._velocity,
-            wire.OD_TORQUE_ACTUAL: out.torque,
-            wire.OD_TORQUE_DEMAND: out.torque,
-            wire.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
-            wire.OD_ERROR_CODE: out.error_code,
-            wire.OD_ERROR_REGISTER: out.error_register,
+            drive_profile.OD_STATUSWORD: out.statusword,
+            drive_profile.OD_POSITION_ACTUAL: self._position,
+            drive_profile.OD_VELOCITY_ACTUAL: self._velocity,
+            drive_profile.OD_TORQUE_ACTUAL: out.torque,
+            drive_profile.OD_TORQUE_DEMAND: out.torque,
+            drive_profile.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
+            drive_profile.OD_ERROR_CODE: out.error_code,
+            drive_profile.OD_ERROR_REGISTER: out.error_register,
         }
         for number, cob_id, tt, codec, indices in self._tpdo_codecs:
             if tt >= 1 and self._sync_count % tt:
@@ -392,8 +401,10 @@ class DriveNode(FrameTime):
     # --- NMT state and configuration -----------------------------------------------------------
 
     def _boot(self, t: float) -> None:
-        self.network.send_message(wire.heartbeat_id(self.node_id), bytes((wire.NMT_BOOTUP,)))
-        self._nmt = wire.NMT_PRE_OPERATIONAL
+        self.network.send_message(
+            drive_profile.heartbeat_id(self.node_id), bytes((drive_profile.NMT_BOOTUP,))
+        )
+        self._nmt = drive_profile.NMT_PRE_OPERATIONAL
         self._next_hb_t = t + self._hb_period_s
 
     def _reset(self, t: float, application: bool) -> None:
@@ -433,23 +444,23 @@ class DriveNode(FrameTime):
     def _load_od_settings(self) -> None:
         """Object dictionary -> drive parameters, heartbeat and mode (the OD is authoritative)."""
         p = self.drive.params
-        p.rated_torque_mnm = self._od_value(wire.OD_RATED_TORQUE)
-        p.max_torque_permille = self._od_value(wire.OD_MAX_TORQUE)
-        p.quick_stop_option = self._od_value(wire.OD_QUICK_STOP_OPTION)
-        p.fault_reaction_option = self._od_value(wire.OD_FAULT_REACTION_OPTION)
-        p.abort_connection_option = self._od_value(wire.OD_ABORT_CONNECTION)
-        increments = self._od_value(wire.OD_ENCODER_RESOLUTION, 1)
-        revolutions = self._od_value(wire.OD_ENCODER_RESOLUTION, 2)
+        p.rated_torque_mnm = self._od_value(drive_profile.OD_RATED_TORQUE)
+        p.max_torque_permille = self._od_value(drive_profile.OD_MAX_TORQUE)
+        p.quick_stop_option = self._od_value(drive_profile.OD_QUICK_STOP_OPTION)
+        p.fault_reaction_option = self._od_value(drive_profile.OD_FAULT_REACTION_OPTION)
+        p.abort_connection_option = self._od_value(drive_profile.OD_ABORT_CONNECTION)
+        increments = self._od_value(drive_profile.OD_ENCODER_RESOLUTION, 1)
+        revolutions = self._od_value(drive_profile.OD_ENCODER_RESOLUTION, 2)
         p.counts_per_rev = max(1, increments // max(1, revolutions))
-        p.rpdo_timeout_s = self._od_value(wire.OD_RPDO1_COMM, 5) / 1000.0
-        self._set_consumer(self._od_value(wire.OD_CONSUMER_HEARTBEAT, 1))
-        self._hb_period_s = self._od_value(wire.OD_PRODUCER_HEARTBEAT) / 1000.0
-        mode = self._od_value(wire.OD_MODES_OF_OPERATION)
-        self._mode = mode if mode in _SUPPORTED_MODES else wire.MODE_CST
+        p.rpdo_timeout_s = self._od_value(drive_profile.OD_RPDO1_COMM, 5) / 1000.0
+        self._set_consumer(self._od_value(drive_profile.OD_CONSUMER_HEARTBEAT, 1))
+        self._hb_period_s = self._od_value(drive_profile.OD_PRODUCER_HEARTBEAT) / 1000.0
+        mode = self._od_value(drive_profile.OD_MODES_OF_OPERATION)
+        self._mode = mode if mode in _SUPPORTED_MODES else drive_profile.MODE_CST
         p.validate()
 
     def _set_consumer(self, entry: int) -> None:
-        node_id, time_ms = wire.split_consumer_heartbeat_entry(entry)
+        node_id, time_ms = drive_profile.split_consumer_heartbeat_entry(entry)
         valid = 1 <= node_id <= 127 and time_ms > 0
         self._monitored_id = node_id if valid else 0
         self.drive.params.heartbeat_consumer_s = time_ms / 1000.0 if valid else 0.0
@@ -466,9 +477,9 @@ class DriveNode(FrameTime):
         self.node.tpdo.read()
         sync_id = self._od_value(0x1005) & 0x7FF
         rx = {
-            wire.NMT_ID: _Rx((wire.NMT_DLC,), self._on_nmt),
+            drive_profile.NMT_ID: _Rx((drive_profile.NMT_DLC,), self._on_nmt),
             sync_id: _Rx((0, 1), self._on_sync),
-            wire.sdo_rx_id(self.node_id): _Rx((wire.SDO_DLC,), self._on_sdo),
+            drive_profile.sdo_rx_id(self.node_id): _Rx((drive_profile.SDO_DLC,), self._on_sdo),
         }
         self._rpdo_sync = True
         self._rpdo_codecs = {}
@@ -490,8 +501,8 @@ class DriveNode(FrameTime):
             if codec is not None:
                 self._tpdo_codecs.append((number, pdo_map.cob_id, tt, *codec))
         if self._monitored_id:
-            rx[wire.heartbeat_id(self._monitored_id)] = _Rx(
-                (wire.HEARTBEAT_DLC,), self._on_heartbeat
+            rx[drive_profile.heartbeat_id(self._monitored_id)] = _Rx(
+                (drive_profile.HEARTBEAT_DLC,), self._on_heartbeat
             )
         self._rx = rx
 
@@ -501,20 +512,20 @@ class DriveNode(FrameTime):
         out = self.drive.outputs
         if subindex == 0:
             live = {
-                wire.OD_STATUSWORD: out.statusword,
-                wire.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
-                wire.OD_POSITION_ACTUAL: self._position,
-                wire.OD_VELOCITY_ACTUAL: self._velocity,
-                wire.OD_TORQUE_ACTUAL: out.torque,
-                wire.OD_TORQUE_DEMAND: out.torque,
-                wire.OD_ERROR_CODE: out.error_code,
-                wire.OD_ERROR_REGISTER: out.error_register,
-                wire.OD_CONTROLWORD: self._applied.controlword,
-                wire.OD_TARGET_TORQUE: self._applied.target_torque,
+                drive_profile.OD_STATUSWORD: out.statusword,
+                drive_profile.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
+                drive_profile.OD_POSITION_ACTUAL: self._position,
+                drive_profile.OD_VELOCITY_ACTUAL: self._velocity,
+                drive_profile.OD_TORQUE_ACTUAL: out.torque,
+                drive_profile.OD_TORQUE_DEMAND: out.torque,
+                drive_profile.OD_ERROR_CODE: out.error_code,
+                drive_profile.OD_ERROR_REGISTER: out.error_register,
+                drive_profile.OD_CONTROLWORD: self._applied.controlword,
+                drive_profile.OD_TARGET_TORQUE: self._applied.target_torque,
             }
             if index in live:
                 return live[index]
-        if index == wire.OD_PREDEFINED_ERROR_FIELD:
+        if index == drive_profile.OD_PREDEFINED_ERROR_FIELD:
             history = self.drive.error_history
             if subindex == 0:
                 return len(history)
@@ -524,45 +535,45 @@ class DriveNode(FrameTime):
     def _on_od_write(self, index: int, subindex: int, od, data: bytes) -> None:
         value = od.decode_raw(data)
         p = self.drive.params
-        if index == wire.OD_PRODUCER_HEARTBEAT:
+        if index == drive_profile.OD_PRODUCER_HEARTBEAT:
             self._hb_period_s = value / 1000.0
             self._next_hb_t = self._now + self._hb_period_s
-        elif index == wire.OD_CONSUMER_HEARTBEAT and subindex == 1:
+        elif index == drive_profile.OD_CONSUMER_HEARTBEAT and subindex == 1:
             self._set_consumer(value)
             self._pdo_dirty = True  # the rx table follows the monitored node
-        elif index == wire.OD_PREDEFINED_ERROR_FIELD:
+        elif index == drive_profile.OD_PREDEFINED_ERROR_FIELD:
             if subindex != 0 or value != 0:
                 raise SdoAbortedError(_ABORT_VALUE_RANGE)
             self.drive.error_history.clear()
-        elif index == wire.OD_CONTROLWORD:
+        elif index == drive_profile.OD_CONTROLWORD:
             self._received.controlword = self._applied.controlword = value
             self._step(self._now, sync=False)  # an SDO write acts at once
-        elif index == wire.OD_TARGET_TORQUE:
+        elif index == drive_profile.OD_TARGET_TORQUE:
             self._received.target_torque = self._applied.target_torque = value
-        elif index == wire.OD_MODES_OF_OPERATION:
+        elif index == drive_profile.OD_MODES_OF_OPERATION:
             if value not in _SUPPORTED_MODES:
                 raise SdoAbortedError(_ABORT_VALUE_RANGE)
             self._mode = value
-        elif index == wire.OD_MAX_TORQUE:
+        elif index == drive_profile.OD_MAX_TORQUE:
             p.max_torque_permille = value
-        elif index == wire.OD_RATED_TORQUE:
+        elif index == drive_profile.OD_RATED_TORQUE:
             if value <= 0:
                 raise SdoAbortedError(_ABORT_VALUE_TOO_LOW)
             p.rated_torque_mnm = value
         elif index in (
-            wire.OD_QUICK_STOP_OPTION,
-            wire.OD_FAULT_REACTION_OPTION,
-            wire.OD_ABORT_CONNECTION,
+            drive_profile.OD_QUICK_STOP_OPTION,
+            drive_profile.OD_FAULT_REACTION_OPTION,
+            drive_profile.OD_ABORT_CONNECTION,
         ):
             name, top = {
-                wire.OD_QUICK_STOP_OPTION: ("quick_stop_option", 8),
-                wire.OD_FAULT_REACTION_OPTION: ("fault_reaction_option", 4),
-                wire.OD_ABORT_CONNECTION: ("abort_connection_option", 3),
+                drive_profile.OD_QUICK_STOP_OPTION: ("quick_stop_option", 8),
+                drive_profile.OD_FAULT_REACTION_OPTION: ("fault_reaction_option", 4),
+                drive_profile.OD_ABORT_CONNECTION: ("abort_connection_option", 3),
             }[index]
             if not 0 <= value <= top:
                 raise SdoAbortedError(_ABORT_VALUE_RANGE)
             setattr(p, name, value)
-        elif index == wire.OD_RPDO1_COMM and subindex == 5:
+        elif index == drive_profile.OD_RPDO1_COMM and subindex == 5:
             p.rpdo_timeout_s = value / 1000.0
         if 0x1400 <= index <= 0x1BFF or index == 0x1005:
             self._pdo_dirty = True

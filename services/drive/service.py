@@ -33,8 +33,7 @@ import time
 import can
 import numpy as np
 
-from bus_schemas import canopen as wire
-from bus_schemas import keys, messages
+from bus_schemas import drive_profile, keys, messages
 from isp_hil.core.random_streams import rng_streams
 from isp_hil.runtime.clock import StepBarrier
 from isp_hil.runtime.fault_bus import FaultyBus
@@ -52,11 +51,11 @@ def consumed_ids(node_id: int) -> tuple[int, ...]:
     """What a drive consumes: NMT, SYNC, its RPDO and SDO requests, the master's
     heartbeat."""
     return (
-        wire.NMT_ID,
-        wire.SYNC_ID,
-        wire.rpdo_id(node_id),
-        wire.sdo_rx_id(node_id),
-        wire.heartbeat_id(wire.MASTER_NODE_ID),
+        drive_profile.NMT_ID,
+        drive_profile.SYNC_ID,
+        drive_profile.rpdo_id(node_id),
+        drive_profile.sdo_rx_id(node_id),
+        drive_profile.heartbeat_id(drive_profile.MASTER_NODE_ID),
     )
 
 
@@ -78,12 +77,12 @@ class DriveAxis:
         self.faulty = FaultyBus(bus, self.faults)
         self.node = DriveNode(self.faulty, node_id, CiA402Drive(), notifier=False)
         # As a commissioning tool would set them: RPDO1's transmission type and watchdog.
-        rpdo1 = self.node.node.sdo[wire.OD_RPDO1_COMM]
+        rpdo1 = self.node.node.sdo[drive_profile.OD_RPDO1_COMM]
         rpdo1[2].raw = scenario.drive.rpdo_transmission_type
         self.node.set_encoder_resolution(scenario.encoder.counts_per_rev)
         if cfg.run.rpdo_timeout_ms:
             rpdo1[5].raw = cfg.run.rpdo_timeout_ms
-        self.rpdo_id = wire.rpdo_id(node_id)
+        self.rpdo_id = drive_profile.rpdo_id(node_id)
         self.sent_before = 0  # lockstep: frames put on the bus before this cycle's
         self.latencies_us: list[float] = []
         self.cycles = 0  # real time: SYNCs received while operational
@@ -117,7 +116,7 @@ class DriveAxis:
     def on_sync_realtime(self, msg: can.Message) -> None:
         """CiA 301: a cycle is missed when its RPDO is not in by the next SYNC; SYNCs
         the master never sent (a gap of whole periods) are cycles missed."""
-        if self.node.nmt_state == wire.NMT_OPERATIONAL and self.sync_wall is not None:
+        if self.node.nmt_state == drive_profile.NMT_OPERATIONAL and self.sync_wall is not None:
             periods = max(1, round((msg.timestamp - self.sync_wall) / self.h))
             self.cycles += periods
             self.missed_cycles += periods - 1 + (not self.rpdo_seen)
@@ -200,7 +199,7 @@ class DriveService:
         if kind == "truth":
             self.barrier.arrive("truth", payload.step, payload)
         elif kind == "can":
-            if payload.arbitration_id == wire.SYNC_ID:
+            if payload.arbitration_id == drive_profile.SYNC_ID:
                 if self.on_reception and self.syncs and not self.held:
                     k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
                     for axis in self.axes:
@@ -237,7 +236,7 @@ class DriveService:
                 axis.publish_torque(k, t, sent - axis.sent_before)
             axis.sent_before = sent
         held = self.held
-        while held and held[0].arbitration_id != wire.SYNC_ID:
+        while held and held[0].arbitration_id != drive_profile.SYNC_ID:
             self.handle(held.popleft(), t)
         s.step, s.t = k + 1, t + self.h
         s.health()
@@ -281,7 +280,7 @@ class DriveService:
             msg = payload
             cob_id = msg.arbitration_id
             for axis in self.consumers.get(cob_id, ()):
-                if cob_id == wire.SYNC_ID:
+                if cob_id == drive_profile.SYNC_ID:
                     axis.on_sync_realtime(msg)
                     axis.faulty.advance(s.step, s.t)
                     axis.node.tick(t)
@@ -335,7 +334,7 @@ def main(argv=None) -> int:
             nargs="+",
             action=_NodeIds,
             required=True,
-            choices=wire.DRIVE_NODE_IDS,
+            choices=drive_profile.DRIVE_NODE_IDS,
             help="CANopen node id (1..3); several: a rack of drives in this process",
         ),
         name_of=lambda args: drive_process_name(args.node_id),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from bus_schemas.canopen import COUNTS_PER_REV
+from bus_schemas.drive_profile import COUNTS_PER_REV
 from services.checks import require_finite_non_negative
 
 

@@ -2,7 +2,7 @@
 
 Plain Python, one formula (``counts``): a drive process runs it as it is, with no
 compiler in the process; the embedded run compiles the same function into its
-fused loop (isp_hil.sim), so both quantize alike, bit for bit (bus_schemas.canopen
+fused loop (isp_hil.sim), so both quantize alike, bit for bit (bus_schemas.drive_profile
 uses the same units). The noise is drawn from the encoder's own stream in
 blocks: the same numbers, in the same order, as one ``normal`` call per reading
 would give (numpy's Generator fills arrays with the draws of successive calls),

@@ -17,8 +17,7 @@ from __future__ import annotations
 
 import sys
 
-from bus_schemas import canopen as wire
-from bus_schemas import keys, messages
+from bus_schemas import drive_profile, keys, messages
 from bus_schemas.mavlink_ins import InsEncoder
 from isp_hil.core.random_streams import rng_streams
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
@@ -55,7 +54,7 @@ def run(service: Service) -> int:
     steps_done = [0]
     syncs = [0]  # lockstep: SYNC frames seen
     if lockstep:
-        bus = open_can_bus(service, [wire.SYNC_ID])
+        bus = open_can_bus(service, [drive_profile.SYNC_ID])
     else:
         bus = None
         service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
@@ -97,7 +96,7 @@ def run(service: Service) -> int:
     def on_clock(kind: str, key: str, payload) -> None:
         if kind == "truth":
             backlog.append(payload.step)
-        elif kind == "can" and payload.arbitration_id == wire.SYNC_ID:
+        elif kind == "can" and payload.arbitration_id == drive_profile.SYNC_ID:
             backlog.append(syncs[0])
             syncs[0] += 1
         work_through()

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import can
 import canopen
 
-from bus_schemas import canopen as wire
+from bus_schemas import drive_profile
 
 log = logging.getLogger(__name__)
 
@@ -16,7 +16,7 @@ log = logging.getLogger(__name__)
 class CountingNetwork(canopen.Network):
     """A canopen Network that never starts a Notifier of its own and counts sends."""
 
-    def __init__(self, bus: can.BusABC, counters: wire.FrameCounters):
+    def __init__(self, bus: can.BusABC, counters: drive_profile.FrameCounters):
         super().__init__(bus)
         self._counters = counters
 
@@ -66,7 +66,7 @@ class HandleListener(can.Listener):
         log.error("%s: bus receive error: %s", self._name, exc)
 
 
-def screen(msg: can.Message, counters: wire.FrameCounters) -> tuple[int, bytes] | None:
+def screen(msg: can.Message, counters: drive_profile.FrameCounters) -> tuple[int, bytes] | None:
     """(COB-ID, data) of a frame a CANopen endpoint may consume, counting it as
     received; None, counted as ignored or unknown, for a frame it never consumes."""
     counters.received += 1
@@ -79,9 +79,9 @@ def screen(msg: can.Message, counters: wire.FrameCounters) -> tuple[int, bytes] 
     return msg.arbitration_id, bytes(msg.data)
 
 
-def count_unconsumed(cob_id: int, counters: wire.FrameCounters) -> None:
+def count_unconsumed(cob_id: int, counters: drive_profile.FrameCounters) -> None:
     """Count a frame with no handler: foreign if it is a CANopen object, else unknown."""
-    if wire.describe_cob_id(cob_id) is None:
+    if drive_profile.describe_cob_id(cob_id) is None:
         counters.unknown_id += 1
     else:
         counters.foreign += 1

@@ -25,8 +25,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from bus_schemas import canopen as wire
-from bus_schemas import keys
+from bus_schemas import drive_profile, keys
 
 CA_NAME = "ca"
 OBSERVER = "observer"
@@ -35,11 +34,11 @@ ROUTER_PREFIX = "router-"
 CERT_VALID_DAYS = 365
 #: The identifiers a drive sends: EMCY, TPDO1, TPDO2, SDO response, heartbeat.
 DRIVE_SENDS = (
-    wire.emcy_id,
-    wire.tpdo_id,
-    lambda n: wire.tpdo_id(n, 2),
-    wire.sdo_tx_id,
-    wire.heartbeat_id,
+    drive_profile.emcy_id,
+    drive_profile.tpdo_id,
+    lambda n: drive_profile.tpdo_id(n, 2),
+    drive_profile.sdo_tx_id,
+    drive_profile.heartbeat_id,
 )
 
 
@@ -101,8 +100,8 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
     def own(name: str) -> tuple[str, ...]:
         return (keys.health(name), keys.clock_done(name), f"{keys.clock_done(name)}/**")
 
-    nodes = wire.DRIVE_NODE_IDS
-    master_heartbeat = wire.heartbeat_id(wire.MASTER_NODE_ID)
+    nodes = drive_profile.DRIVE_NODE_IDS
+    master_heartbeat = drive_profile.heartbeat_id(drive_profile.MASTER_NODE_ID)
     table = {
         "vessel": Access(put=own("vessel"), answer=(keys.vessel_motion(),)),
         "plant": Access(
@@ -118,16 +117,16 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
                 keys.plant_truth(),
                 keys.clock_tick(),
                 keys.mavlink_bytes("ins"),
-                *can(wire.SYNC_ID),
+                *can(drive_profile.SYNC_ID),
             ),
             query=(keys.vessel_motion(),),
         ),
         "controller": Access(
             put=(
                 *own("controller"),
-                *can(wire.NMT_ID, wire.SYNC_ID, master_heartbeat),
-                *can(*(wire.rpdo_id(n) for n in nodes)),
-                *can(*(wire.sdo_rx_id(n) for n in nodes)),
+                *can(drive_profile.NMT_ID, drive_profile.SYNC_ID, master_heartbeat),
+                *can(*(drive_profile.rpdo_id(n) for n in nodes)),
+                *can(*(drive_profile.sdo_rx_id(n) for n in nodes)),
                 keys.controller_telemetry(),
                 keys.fault_event(),
             ),
@@ -155,7 +154,11 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
             ),
             subscribe=(
                 *can(
-                    wire.NMT_ID, wire.SYNC_ID, wire.rpdo_id(n), wire.sdo_rx_id(n), master_heartbeat
+                    drive_profile.NMT_ID,
+                    drive_profile.SYNC_ID,
+                    drive_profile.rpdo_id(n),
+                    drive_profile.sdo_rx_id(n),
+                    master_heartbeat,
                 ),
                 keys.plant_truth(),
                 keys.clock_done_all(),

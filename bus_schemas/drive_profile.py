@@ -1,4 +1,5 @@
-"""CANopen wire format of the ISP-HIL drive bus: the one place that spells it.
+"""The drive profile on the ISP-HIL drive bus: its CANopen (CiA 301) and CiA 402
+wire format, the one place that spells it.
 
 Plain constants and helpers, no transport: COB-ID builders, NMT codes, CiA 402
 controlword / statusword bits, EMCY codes, unit conversions between SI and the
