@@ -27,8 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_schemas import can_frame, drive_profile, keys, messages
-from bus_schemas import recording as table
+from bus_schemas import can_frame, drive_profile, keys, mcap_channels, messages
 from isp_hil.runtime.recording import RecordingError, read_messages, read_samples, recover
 
 NODES = drive_profile.DRIVE_NODE_IDS
@@ -108,7 +107,7 @@ def series_from_recording(path: str | Path) -> tuple[dict, dict]:
     telemetry: dict[int, messages.ControllerTelemetry] = {}
     truth_log: list[int] = []
     for rec in read_messages(path, topics=[keys.plant_truth(), keys.controller_telemetry()]):
-        payload = table.unb64(rec.message["payload"])
+        payload = mcap_channels.unb64(rec.message["payload"])
         if rec.topic == keys.plant_truth():
             msg = messages.PlantTruthMsg.decode(payload)
             truth[msg.step] = msg
@@ -220,7 +219,7 @@ def report_main(argv=None) -> int:
         metrics[name] = info[name]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    clean = json.loads(table.to_json_bytes(metrics))
+    clean = json.loads(mcap_channels.to_json_bytes(metrics))
     (out / "metrics.json").write_text(json.dumps(clean, indent=2) + "\n")
     paths = save_plots(series, kind, out)
     if args.json:
@@ -277,7 +276,7 @@ def republish(path, speed: float | None, session, can_bus=None) -> dict:
             delay = start + (sample.log_time_ns - first_log) / 1e9 / speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        is_can = table.codec_for(sample.key) is table.CAN
+        is_can = mcap_channels.codec_for(sample.key) is mcap_channels.CAN
         key = _can_frame_key(sample.key, sample.payload) if is_can else sample.key
         pub = publishers.get(key)
         if pub is None:
@@ -434,7 +433,7 @@ def compare_controller(path, controller_config, link: str = "ins") -> Comparison
             cycle.expected = [drive_profile.torque_nm_to_permille(float(x)) for x in out.tau]
             tel_diff = float(np.max(np.abs(out.tau - tel.tau_cmd)))
             result.telemetry_max_abs_diff_nm = max(result.telemetry_max_abs_diff_nm, tel_diff)
-        elif table.codec_for(key) is table.CAN:
+        elif mcap_channels.codec_for(key) is mcap_channels.CAN:
             try:
                 flags, _, cob, _, _, data = can_frame.unpack(payload)
             except can_frame.CanFrameError:

@@ -17,8 +17,7 @@ import pytest
 from e2e import ROOT, free_port, wait_port
 from mcap.reader import make_reader
 
-from bus_schemas import can_frame, drive_profile, keys, messages
-from bus_schemas import recording as table
+from bus_schemas import can_frame, drive_profile, keys, mcap_channels, messages
 from bus_schemas.mavlink_ins import InsDecoder, InsEncoder
 from isp_hil.core.ins_sample import InsSample
 from isp_hil.recording_cli import (
@@ -223,7 +222,7 @@ def test_every_kind_is_recorded_and_reads_back_with_mcaps_reader(tmp_path):
     assert rec.rejected == 6
     rejected = {m.topic: m.message for m in read_messages(path) if m.topic.endswith("/rejected")}
     bad_truth = rejected[f"{keys.plant_truth()}/rejected"]
-    assert table.unb64(bad_truth["data"]) == b"\x01garbage"
+    assert mcap_channels.unb64(bad_truth["data"]) == b"\x01garbage"
     assert "PlantTruth" in bad_truth["error"] and bad_truth["raw_recorded"] is False
     assert rejected[f"{MAV_KEY}/rejected"]["raw_recorded"] is True
     # the NaN of the telemetry is JSON null
@@ -242,7 +241,7 @@ def test_the_samples_come_back_byte_for_byte_for_replay(tmp_path):
 
 
 def test_the_decoder_never_raises(tmp_path):
-    decoder = table.SampleDecoder()
+    decoder = mcap_channels.SampleDecoder()
     rng = np.random.default_rng(3)
     for key in (
         CAN_KEY,
@@ -257,7 +256,7 @@ def test_the_decoder_never_raises(tmp_path):
             records = decoder.channel_for(key, payload)
             assert records and all(isinstance(r.message, dict) for r in records)
             for r in records:
-                table.to_json_bytes(r.message)
+                mcap_channels.to_json_bytes(r.message)
     assert decoder.channel_for("not/an/isp/key", b"x")[0].schema_name == "isp_hil.v1.RawBytes"
 
 
@@ -518,7 +517,7 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     counts = json.loads((tmp_path / "f.mcap.counts.json").read_text())
     assert counts == summary_counts(out)
     # what the same samples give offline, in the order they were published
-    decoder = table.SampleDecoder()
+    decoder = mcap_channels.SampleDecoder()
     expected: dict[str, int] = {}
     for _ in range(n // 5):
         for key, payload in samples:

@@ -1,7 +1,7 @@
 """MCAP recordings of a run: the recorder, the recovery of a file cut short, and a reader.
 
 ``McapRecorder(path).write(key, payload, log_time_ns)`` turns each Zenoh sample
-into MCAP messages through ``bus_schemas.recording.SampleDecoder`` (raw,
+into MCAP messages through ``bus_schemas.mcap_channels.SampleDecoder`` (raw,
 decoded and rejected channels; JSON messages with JSON schemas) and writes them
 in compressed chunks.
 
@@ -36,8 +36,7 @@ from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Message, M
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from bus_schemas import can_frame, keys
-from bus_schemas import recording as table
+from bus_schemas import can_frame, keys, mcap_channels
 from bus_schemas.drive_profile import SYNC_ID
 
 log = logging.getLogger(__name__)
@@ -185,11 +184,14 @@ class McapRecorder:
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed by finish)
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=self._compression)
         self._writer.start(library=f"isp-hil recorder ({mcap_writer.LIBRARY_IDENTIFIER})")
-        info = {"recorder": "isp_hil.runtime.recording.McapRecorder", "keys": table.SCHEMA_PREFIX}
+        info = {
+            "recorder": "isp_hil.runtime.recording.McapRecorder",
+            "keys": mcap_channels.SCHEMA_PREFIX,
+        }
         info.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, {k: str(v) for k, v in info.items()})
         self._file.flush()
-        self.decoder = table.SampleDecoder(decoded=decoded)
+        self.decoder = mcap_channels.SampleDecoder(decoded=decoded)
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -226,7 +228,7 @@ class McapRecorder:
                 self._writer.add_message(
                     channel_id,
                     log_time=log_time_ns,
-                    data=table.to_json_bytes(rec.message),
+                    data=mcap_channels.to_json_bytes(rec.message),
                     publish_time=log_time_ns,
                     sequence=self._counts[rec.topic] & 0xFFFFFFFF,
                 )
@@ -234,17 +236,17 @@ class McapRecorder:
             self.samples += 1
         return len(records)
 
-    def _channel(self, key: str, rec: table.Record) -> int:
+    def _channel(self, key: str, rec: mcap_channels.Record) -> int:
         channel_id = self._channels.get(rec.topic)
         if channel_id is None:
             schema_id = self._schemas.get(rec.schema_name)
             if schema_id is None:
                 schema_id = self._writer.register_schema(
-                    rec.schema_name, "jsonschema", table.to_json_bytes(rec.schema)
+                    rec.schema_name, "jsonschema", mcap_channels.to_json_bytes(rec.schema)
                 )
                 self._schemas[rec.schema_name] = schema_id
             channel_id = self._writer.register_channel(
-                rec.topic, "json", schema_id, table.channel_metadata(key, rec.topic)
+                rec.topic, "json", schema_id, mcap_channels.channel_metadata(key, rec.topic)
             )
             self._channels[rec.topic] = channel_id
         return channel_id
@@ -502,13 +504,13 @@ def read_samples(path: str | Path, include_rejected: bool = True) -> Iterator[Re
     for schema, channel, message in iter_channel_messages(path):
         meta = channel.metadata
         kind = meta.get("kind")
-        if kind == table.RAW or (kind == table.REJECTED and include_rejected):
+        if kind == mcap_channels.RAW or (kind == mcap_channels.REJECTED and include_rejected):
             record = json.loads(message.data)
-            if kind == table.REJECTED and record.get("raw_recorded"):
+            if kind == mcap_channels.REJECTED and record.get("raw_recorded"):
                 continue
             name = schema.name if schema is not None else ""
             try:
-                payload = table.payload_of(name, record)
+                payload = mcap_channels.payload_of(name, record)
             except (ValueError, KeyError, TypeError) as exc:
                 log.warning("cannot rebuild a sample of %s: %s", channel.topic, exc)
                 continue

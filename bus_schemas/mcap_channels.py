@@ -1,5 +1,6 @@
-"""The subject-to-schema table of the MCAP recorder: one Zenoh sample in, the MCAP
-messages to write out (JSON messages with JSON schemas, which Foxglove plots).
+"""The MCAP channels of a recording, the recorder's subject-to-schema table: one
+Zenoh sample in, the MCAP messages to write out (JSON messages with JSON schemas,
+which Foxglove plots).
 
 Every sample gives, on topics named after its key:
 
