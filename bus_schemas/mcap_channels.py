@@ -213,7 +213,7 @@ RAW_BYTES = _bytes_codec("RawBytes", "The bytes of a sample on a key with no sch
 SUBJECTS: tuple[tuple[str, Codec], ...] = (
     ("can/*", CAN),
     ("mavlink/*", MAVLINK),
-    ("plant/truth", _binary(messages.PlantTruthMsg, "PlantTruth")),
+    ("plant/truth", _binary(messages.PlantTruth, "PlantTruth")),
     ("controller/telemetry", _binary(messages.ControllerTelemetry, "ControllerTelemetry")),
     ("drive/*/torque", _binary(messages.DriveTorque, "DriveTorque")),
     ("vessel/motion", _binary(messages.VesselChunk, "VesselChunk")),

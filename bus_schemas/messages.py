@@ -162,7 +162,7 @@ _TRUTH = struct.Struct("<BQd" + "d" * 12)
 
 
 @dataclass(frozen=True)
-class PlantTruthMsg:
+class PlantTruth:
     """The plant's truth at step k: for the drive and sensor emulators, never the controller."""
 
     step: int
@@ -178,10 +178,10 @@ class PlantTruthMsg:
         )
 
     @staticmethod
-    def decode(payload: bytes) -> PlantTruthMsg:
+    def decode(payload: bytes) -> PlantTruth:
         v = _unpack("PlantTruth", _TRUTH, payload)
         a = np.array(v[2:])
-        return PlantTruthMsg(v[0], v[1], a[0:3], a[3:6], a[6:9], a[9:12])
+        return PlantTruth(v[0], v[1], a[0:3], a[3:6], a[6:9], a[9:12])
 
     def to_json(self) -> dict:
         return {

@@ -103,13 +103,13 @@ def series_from_recording(path: str | Path) -> tuple[dict, dict]:
     summary.py; ``sliding_accuracy_measured`` is as in a run folder. ``wall_s`` is
     the log-time span of the PlantTruth samples.
     """
-    truth: dict[int, messages.PlantTruthMsg] = {}
+    truth: dict[int, messages.PlantTruth] = {}
     telemetry: dict[int, messages.ControllerTelemetry] = {}
     truth_log: list[int] = []
     for rec in read_messages(path, topics=[keys.plant_truth(), keys.controller_telemetry()]):
         payload = mcap_channels.unb64(rec.message["payload"])
         if rec.topic == keys.plant_truth():
-            msg = messages.PlantTruthMsg.decode(payload)
+            msg = messages.PlantTruth.decode(payload)
             truth[msg.step] = msg
             truth_log.append(rec.log_time_ns)
         else:

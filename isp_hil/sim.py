@@ -244,7 +244,7 @@ class Recording:
         self.write(
             t,
             keys.plant_truth(),
-            m.PlantTruthMsg(k, t, state.q, state.dq, self._tau, rpy_err).encode(),
+            m.PlantTruth(k, t, state.q, state.dq, self._tau, rpy_err).encode(),
         )
         if k % m.TICK_EVERY_STEPS == 0:
             self.write(t, keys.clock_tick(), m.ClockTick(k, t).encode())

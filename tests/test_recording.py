@@ -59,8 +59,8 @@ def ins_sample(t: float, angle: float = 0.0) -> InsSample:
     )
 
 
-def truth(k: int, h: float = 1e-3) -> messages.PlantTruthMsg:
-    return messages.PlantTruthMsg(
+def truth(k: int, h: float = 1e-3) -> messages.PlantTruth:
+    return messages.PlantTruth(
         k, k * h, np.full(3, 0.1 * k), np.full(3, 0.01), np.array([k, -k, 0.5]), np.zeros(3)
     )
 
@@ -543,7 +543,7 @@ def synthetic_run(path: Path, steps: int = 1200, h: float = 0.01) -> dict:
     t0 = 1_700_000_000 * NS
     for k in range(steps + 1):
         applied = tau[k - 1] if k else np.zeros(3)  # truth k: the torque of step k - 1
-        msg = messages.PlantTruthMsg(k, k * h, np.zeros(3), dq[k], applied, rpy[k])
+        msg = messages.PlantTruth(k, k * h, np.zeros(3), dq[k], applied, rpy[k])
         rec.write(keys.plant_truth(), msg.encode(), t0 + k * 2 * int(h * NS))  # RTF 0.5
         if k < steps:
             tel = messages.ControllerTelemetry(

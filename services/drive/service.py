@@ -91,7 +91,7 @@ class DriveAxis:
         self.rpdo_seen = False
         self.last_torque: float | None = None
 
-    def feedback(self, truth: messages.PlantTruthMsg) -> None:
+    def feedback(self, truth: messages.PlantTruth) -> None:
         i = self.node_id - 1
         if self.faults.plan.faults:
             self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
@@ -299,7 +299,7 @@ class DriveService:
 
 def run(service: Service) -> int:
     drives = DriveService(service, service.args.node_id)
-    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
+    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
     try:
         drives.run_lockstep() if drives.lockstep else drives.run_realtime()
     finally:

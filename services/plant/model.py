@@ -114,8 +114,8 @@ class PlantState:
 
 
 @dataclass(frozen=True)
-class PlantTruth:
-    """What the plant knows and a real controller never sees."""
+class PlantSnapshot:
+    """What the plant knows at an instant and a real controller never sees."""
 
     t: float
     q: np.ndarray
@@ -196,13 +196,15 @@ class Plant:
         self.state = PlantState(s.t + h, x[0:3].copy(), x[3:6].copy())
         return self.state
 
-    def truth(self, base: BaseMotion) -> PlantTruth:
+    def truth(self, base: BaseMotion) -> PlantSnapshot:
         s = self.state
         R, p = self.dynamics.camera_pose(s.q, base)
         R0c = base.R.T @ R
         w_cam = camera_jacobian(s.q) @ s.dq + R0c.T @ base.w
         x = self._x
-        return PlantTruth(s.t, s.q.copy(), s.dq.copy(), x[6:9].copy(), x[9:12].copy(), R, p, w_cam)
+        return PlantSnapshot(
+            s.t, s.q.copy(), s.dq.copy(), x[6:9].copy(), x[9:12].copy(), R, p, w_cam
+        )
 
 
 def camera_jacobian(q: np.ndarray, axes: np.ndarray | None = None) -> np.ndarray:

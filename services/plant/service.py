@@ -106,7 +106,7 @@ class PlantRun:
         rpy_err, s_y = self.truth_errors.evaluate(t, s.q, s.dq, self.feed.at(k, 0))
         self.service.step, self.service.t = k, t
         self.service.publish(
-            keys.plant_truth(), messages.PlantTruthMsg(k, t, s.q, s.dq, self.tau, rpy_err).encode()
+            keys.plant_truth(), messages.PlantTruth(k, t, s.q, s.dq, self.tau, rpy_err).encode()
         )
         if k % messages.TICK_EVERY_STEPS == 0:
             self.service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())

@@ -57,7 +57,7 @@ def run(service: Service) -> int:
         bus = open_can_bus(service, [drive_profile.SYNC_ID])
     else:
         bus = None
-        service.subscribe(keys.plant_truth(), "truth", messages.PlantTruthMsg.decode)
+        service.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
 
     biased = bool(faults.plan.of("gyro_bias", "attitude_bias"))  # else the biases stay
 
