@@ -11,7 +11,8 @@ from isp_hil.runtime.fault_injector import FaultInjector
 
 
 class FaultyBus:
-    """Sends through ``bus`` what the injector lets through; ``on_sent`` sees every
+    """A bus to python-can's and canopen's eyes (``send``, ``send_periodic``) that
+    sends through ``bus`` what the injector lets through; ``on_sent`` sees every
     frame actually put on the bus, so lockstep counts stay exact. With no CAN fault
     in the plan a frame goes straight to ``bus`` (or ``on_sent``), untouched."""
 
@@ -29,21 +30,17 @@ class FaultyBus:
         self._delayed: list[tuple[int, can.Message]] = []
         self.sent = 0  # frames put on the bus
         if injector is None or not injector.touches_can:
-            self.send = self._put_counted
+            self.send = self._put
 
-    def _put_counted(self, msg: can.Message, timeout: float | None = None) -> int:
-        self._put(msg)
-        return 1
-
-    def _put(self, msg: can.Message) -> None:
+    def _put(self, msg: can.Message, timeout: float | None = None) -> None:
         self.bus.send(msg)
         self.sent += 1
         if self.on_sent is not None:
             self.on_sent(msg)
 
-    def send(self, msg: can.Message, timeout: float | None = None) -> int:
-        """Returns the number of frames put on the bus now."""
-        sent = 0
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """As python-can's ``send``: returns nothing; the frames put on the bus are
+        counted in ``sent`` (a delayed one when :meth:`advance` puts it there)."""
         for cob_id, data, delay in self.injector.can_frame(
             self.t, msg.arbitration_id, bytes(msg.data)
         ):
@@ -52,8 +49,6 @@ class FaultyBus:
                 self._delayed.append((self.cycle + delay, out))
             else:
                 self._put(out)
-                sent += 1
-        return sent
 
     def send_periodic(self, msg: can.Message, period: float, duration: float | None = None):
         """The bus's own cyclic task (on SocketCAN the kernel's broadcast manager): its
