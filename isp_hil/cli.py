@@ -64,21 +64,21 @@ def _scenario_from_args(args):
 
 def cmd_sim(args) -> int:
     from isp_hil.metrics import process_launch_perf_counter
-    from isp_hil.runtime.scenario import ScenarioError
+    from isp_hil.runtime.scenario import ConfigError
     from isp_hil.sim import run
 
     launched = process_launch_perf_counter()
 
     try:
         scenario = _scenario_from_args(args)
-    except ScenarioError as exc:
+    except ConfigError as exc:
         print(f"isp-hil sim: {exc}", file=sys.stderr)
         return 2
     from isp_hil.runtime.faults import load_fault_plan
 
     try:
         plan = load_fault_plan(args.faults)
-    except ScenarioError as exc:
+    except ConfigError as exc:
         print(f"isp-hil sim: {exc}", file=sys.stderr)
         return 2
     from services.controller.config import KINDS

@@ -51,7 +51,7 @@ from isp_hil.runtime.runconfig import (
     drive_processes,
     service_names,
 )
-from isp_hil.runtime.scenario import PRESETS, ScenarioError
+from isp_hil.runtime.scenario import PRESETS, ConfigError
 from isp_hil.runtime.transport.security import (
     OBSERVER,
     ROUTER_PREFIX,
@@ -279,7 +279,7 @@ def run_config(args, run_dir: Path, connect: list[str], certs: Path | None = Non
     )
     try:
         config.validate()
-    except ScenarioError as exc:
+    except ConfigError as exc:
         raise LaunchError(f"bad run config: {exc}") from exc
     return config
 

@@ -484,11 +484,11 @@ def replay_main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.controller:
-            from isp_hil.runtime.scenario import ScenarioError, load_scenario
+            from isp_hil.runtime.scenario import ConfigError, load_scenario
 
             try:
                 scenario = load_scenario(args.scenario)
-            except ScenarioError as exc:
+            except ConfigError as exc:
                 print(f"isp-hil replay: {exc}", file=sys.stderr)
                 return 2
             config = scenario.controller

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from isp_hil.runtime.faults import FaultPlan, load_fault_plan
-from isp_hil.runtime.scenario import Scenario, ScenarioError, load_scenario, to_dict
+from isp_hil.runtime.scenario import ConfigError, Scenario, load_scenario, to_dict
 from isp_hil.runtime.tomlfile import read_toml
 from services.controller.config import KINDS
 
@@ -280,7 +280,7 @@ def parse_plan(data: dict, path: Path | None = None) -> SweepPlan:
         raise PlanError(f"unknown plan key(s): {', '.join(sorted(unknown))}")
     try:
         base = load_scenario(here / data["base"] if "base" in data else None)
-    except ScenarioError as exc:
+    except ConfigError as exc:
         raise PlanError(f"base: {exc}") from exc
     if "duration_s" in data:
         d = data["duration_s"]
@@ -354,7 +354,7 @@ def parse_plan(data: dict, path: Path | None = None) -> SweepPlan:
     for name in names:
         try:
             fault_plans[name] = None if name == "none" else load_fault_plan(here / name)
-        except ScenarioError as exc:
+        except ConfigError as exc:
             raise PlanError(f"faults plans {name!r}: {exc}") from exc
         fault_texts[name] = None if name == "none" else (here / name).read_text()
     fault_hash_texts = {name: _faults_text(p) for name, p in fault_plans.items()}
@@ -428,7 +428,7 @@ def _validate_point(point_dict: dict, values: dict, controllers: list[str]) -> N
         d["controller"]["kind"] = controller
         try:
             scenario_from_dict(d)
-        except ScenarioError as exc:
+        except ConfigError as exc:
             at = ", ".join(f"{k} = {v!r}" for k, v in values.items()) or "the base scenario"
             raise PlanError(f"grid point {at}: {exc}") from exc
 

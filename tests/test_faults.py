@@ -7,7 +7,7 @@ import pytest
 
 from isp_hil.runtime.fault_injector import FaultInjector
 from isp_hil.runtime.faults import can_object, load_fault_plan
-from isp_hil.runtime.scenario import Scenario, ScenarioError
+from isp_hil.runtime.scenario import ConfigError, Scenario
 from isp_hil.sim import run
 
 
@@ -39,7 +39,7 @@ def test_cob_ids_map_to_canopen_objects():
     ],
 )
 def test_bad_plans_are_refused_with_a_clear_message(tmp_path, text, message):
-    with pytest.raises(ScenarioError, match=message):
+    with pytest.raises(ConfigError, match=message):
         plan(tmp_path, text)
 
 

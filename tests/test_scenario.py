@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from isp_hil.runtime.scenario import (
+    ConfigError,
     Scenario,
-    ScenarioError,
     load_scenario,
     scenario_from_dict,
     to_dict,
@@ -86,7 +86,7 @@ def test_transmission_type_sets_the_actuation_delay():
     ],
 )
 def test_bad_presets_and_transmission_types_are_refused_by_name(data, words):
-    with pytest.raises(ScenarioError) as info:
+    with pytest.raises(ConfigError) as info:
         scenario_from_dict(data)
     for word in words:
         assert word in str(info.value)

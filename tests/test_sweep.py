@@ -326,7 +326,7 @@ def test_failing_runs_are_rows_and_the_sweep_goes_on(tmp_path):
     assert len(rows) == 4
     for r in rows:
         if r["index"] in bad:
-            assert "ScenarioError" in r["error"] and "hs_m" in r["error"]
+            assert "ConfigError" in r["error"] and "hs_m" in r["error"]
             assert r["torque_rms_nm"] is None
         else:
             assert r["error"] is None and len(r["torque_rms_nm"]) == 3

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas import drive_profile
-from isp_hil.runtime.scenario import ScenarioError
+from isp_hil.runtime.scenario import ConfigError
 from isp_hil.runtime.tomlfile import read_toml
 
 CAN_KINDS = ("can_drop", "can_duplicate", "can_corrupt", "can_delay")
@@ -121,54 +121,54 @@ class FaultPlan:
 def _fault_from_dict(i: int, d: dict) -> Fault:
     where = f"fault[{i}]"
     if not isinstance(d, dict) or "kind" not in d:
-        raise ScenarioError(f"{where} needs a kind (one of {', '.join(KINDS)})")
+        raise ConfigError(f"{where} needs a kind (one of {', '.join(KINDS)})")
     known = set(Fault.__dataclass_fields__)
     unknown = set(d) - known
     if unknown:
-        raise ScenarioError(f"unknown key(s) in {where}: {', '.join(sorted(unknown))}")
+        raise ConfigError(f"unknown key(s) in {where}: {', '.join(sorted(unknown))}")
     f = Fault(
         **{k: (float(v) if isinstance(v, int) and k.endswith("_s") else v) for k, v in d.items()}
     )
     if f.kind not in KINDS:
-        raise ScenarioError(f"{where}.kind must be one of {', '.join(KINDS)}, got {f.kind!r}")
+        raise ConfigError(f"{where}.kind must be one of {', '.join(KINDS)}, got {f.kind!r}")
     if not (isinstance(f.fraction, (int, float)) and 0 <= f.fraction <= 1):
-        raise ScenarioError(f"{where}.fraction must be within 0..1, got {f.fraction!r}")
+        raise ConfigError(f"{where}.fraction must be within 0..1, got {f.fraction!r}")
     if not (
         isinstance(f.start_s, float)
         and isinstance(f.end_s, float)
         and f.start_s <= f.end_s
         and not math.isnan(f.start_s)
     ):
-        raise ScenarioError(f"{where}: start_s and end_s must be numbers, start_s <= end_s")
+        raise ConfigError(f"{where}: start_s and end_s must be numbers, start_s <= end_s")
     bad = [o for o in f.objects if o not in OBJECTS]
     if bad:
-        raise ScenarioError(f"{where}.objects: unknown {', '.join(bad)} (use {', '.join(OBJECTS)})")
+        raise ConfigError(f"{where}.objects: unknown {', '.join(bad)} (use {', '.join(OBJECTS)})")
     if f.kind in ("encoder_offset", "drive_outage") and f.node not in (1, 2, 3):
-        raise ScenarioError(f"{where}.node must be 1, 2 or 3")
+        raise ConfigError(f"{where}.node must be 1, 2 or 3")
     if f.kind == "kill" and f.service not in KILLABLE:
-        raise ScenarioError(f"{where}.service must be one of {', '.join(KILLABLE)}")
+        raise ConfigError(f"{where}.service must be one of {', '.join(KILLABLE)}")
     if not isinstance(f.restart_after_s, (int, float)) or math.isnan(f.restart_after_s):
-        raise ScenarioError(f"{where}.restart_after_s must be a number")
+        raise ConfigError(f"{where}.restart_after_s must be a number")
     if not (isinstance(f.cycles, int) and 0 <= f.cycles <= 1000):
-        raise ScenarioError(f"{where}.cycles must be an integer within 0..1000")
+        raise ConfigError(f"{where}.cycles must be an integer within 0..1000")
     for name in ("dps", "deg"):
         vec = getattr(f, name)
         if len(vec) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in vec):
-            raise ScenarioError(f"{where}.{name} must be 3 finite numbers")
+            raise ConfigError(f"{where}.{name} must be 3 finite numbers")
     return f
 
 
 def load_fault_plan(path: str | Path | None) -> FaultPlan:
     if not path:
         return FaultPlan()
-    data = read_toml(path, "fault plan", ScenarioError)
+    data = read_toml(path, "fault plan", ConfigError)
     unknown = set(data) - {"fault", "seed"}
     if unknown:
-        raise ScenarioError(f"unknown key(s) in fault plan: {', '.join(sorted(unknown))}")
+        raise ConfigError(f"unknown key(s) in fault plan: {', '.join(sorted(unknown))}")
     faults = data.get("fault", [])
     if not isinstance(faults, list):
-        raise ScenarioError("fault plan: use [[fault]] tables")
+        raise ConfigError("fault plan: use [[fault]] tables")
     seed = data.get("seed")
     if seed is not None and not isinstance(seed, int):
-        raise ScenarioError("fault plan seed must be an integer")
+        raise ConfigError("fault plan seed must be an integer")
     return FaultPlan([_fault_from_dict(i, d) for i, d in enumerate(faults)], seed)

@@ -12,7 +12,7 @@ from pathlib import Path
 import tomli_w
 
 from bus_schemas.drive_profile import DRIVE_NODE_IDS
-from isp_hil.runtime.scenario import Scenario, ScenarioError, _build, load_scenario
+from isp_hil.runtime.scenario import ConfigError, Scenario, _build, load_scenario
 from isp_hil.runtime.tomlfile import read_toml
 
 CLOCKS = ("lockstep", "realtime")
@@ -113,48 +113,48 @@ class RunConfig:
     def validate(self) -> None:
         r = self.run
         if r.clock not in CLOCKS:
-            raise ScenarioError(f"run.clock must be one of {', '.join(CLOCKS)}, got {r.clock!r}")
+            raise ConfigError(f"run.clock must be one of {', '.join(CLOCKS)}, got {r.clock!r}")
         if not r.duration_s > 0:
-            raise ScenarioError(f"run.duration_s must be > 0, got {r.duration_s}")
+            raise ConfigError(f"run.duration_s must be > 0, got {r.duration_s}")
         if not (r.cycle_deadline_ms == 0 or 0.05 <= r.cycle_deadline_ms <= 100):
-            raise ScenarioError(
+            raise ConfigError(
                 f"run.cycle_deadline_ms must be 0 (the next SYNC) or within 0.05..100, "
                 f"got {r.cycle_deadline_ms}"
             )
         if not 0 <= r.rpdo_timeout_ms <= 65535:
-            raise ScenarioError(
+            raise ConfigError(
                 f"run.rpdo_timeout_ms must be within 0..65535, got {r.rpdo_timeout_ms}"
             )
         if not r.step_timeout_s > 0:
-            raise ScenarioError("run.step_timeout_s must be > 0")
+            raise ConfigError("run.step_timeout_s must be > 0")
         if not (r.rate_hz == 0 or 1 <= r.rate_hz <= 10000):
-            raise ScenarioError(
+            raise ConfigError(
                 f"run.rate_hz must be 0 (the scenario's) or 1..10000, got {r.rate_hz}"
             )
         if r.drives not in DRIVE_LAYOUTS:
-            raise ScenarioError(
+            raise ConfigError(
                 f"run.drives must be one of {', '.join(DRIVE_LAYOUTS)}, got {r.drives!r}"
             )
         if self.can.sync not in SYNC_PRODUCERS:
-            raise ScenarioError(
+            raise ConfigError(
                 f"can.sync must be one of {', '.join(SYNC_PRODUCERS)}, got {self.can.sync!r}"
             )
         if self.can.sync == "cyclic" and r.clock != "realtime":
-            raise ScenarioError(
+            raise ConfigError(
                 "can.sync = cyclic needs run.clock realtime: in lockstep SYNC is the step"
             )
         if self.can.sync == "cyclic" and r.cycle_deadline_ms:
-            raise ScenarioError(
+            raise ConfigError(
                 "run.cycle_deadline_ms needs can.sync controller: with a cyclic SYNC a "
                 "cycle closes at the next SYNC"
             )
         if self.zenoh.mode not in ("client", "peer"):
-            raise ScenarioError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
+            raise ConfigError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")
         if self.zenoh.certs and self.zenoh.mode != "client":
             # A peer link bypasses the routers, and with them the access control.
-            raise ScenarioError("zenoh.certs (a secured run) needs zenoh.mode client")
+            raise ConfigError("zenoh.certs (a secured run) needs zenoh.mode client")
         if (self.zenoh.mode == "peer") != bool(self.zenoh.listen):
-            raise ScenarioError(
+            raise ConfigError(
                 "zenoh.listen: a peer needs listen endpoints (the other peers connect to "
                 "them), a client has none"
             )
@@ -164,7 +164,7 @@ class RunConfig:
             parse_endpoints(self.zenoh.listen)
             parse_endpoints(self.zenoh.connect)
         except ZenohConfigError as exc:
-            raise ScenarioError(f"zenoh.connect: {exc}") from exc
+            raise ConfigError(f"zenoh.connect: {exc}") from exc
 
     def scenario(self) -> Scenario:
         """The scenario with this run's duration, seed and controller."""
@@ -191,7 +191,7 @@ class RunConfig:
 
 
 def load_run_config(path: str | Path) -> RunConfig:
-    config = _build(RunConfig, read_toml(path, "run config", ScenarioError), "")
+    config = _build(RunConfig, read_toml(path, "run config", ConfigError), "")
     config.validate()
     config.scenario()  # fail now, not in the middle of a run
     from isp_hil.runtime.faults import load_fault_plan

@@ -20,8 +20,8 @@ from services.sensors.config import EncoderConfig, InsConfig
 from services.vessel.config import VesselConfig
 
 
-class ScenarioError(ValueError):
-    """A scenario file or value that cannot be used."""
+class ConfigError(ValueError):
+    """A scenario, run config or fault plan (a file or a value) that cannot be used."""
 
 
 @dataclass
@@ -96,7 +96,7 @@ def preset_data(name: str, rate_hz: float) -> dict:
                 "gyro_resolution": 0.0,
             },
         }
-    raise ScenarioError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
+    raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got {name!r}")
 
 
 @dataclass
@@ -118,12 +118,12 @@ class Scenario:
         actuation delay is the drives' RPDO transmission type, one fact."""
         tt = self.drive.rpdo_transmission_type
         if tt not in SYNCHRONOUS_RPDO_TYPES and tt not in EVENT_DRIVEN_RPDO_TYPES:
-            raise ScenarioError(
+            raise ConfigError(
                 "scenario value drive.rpdo_transmission_type must be 0..240 (synchronous) "
                 f"or 254/255 (on reception), got {tt}"
             )
         if self.preset not in PRESETS:
-            raise ScenarioError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+            raise ConfigError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         self.controller.actuation_delay_steps = self.drive.actuation_delay_steps
         checks = [
             ("duration_s", self.duration_s > 0 and self.duration_s < 1e6),
@@ -133,7 +133,7 @@ class Scenario:
         ]
         for name, ok in checks:
             if not ok:
-                raise ScenarioError(f"scenario value {name} is out of range")
+                raise ConfigError(f"scenario value {name} is out of range")
         try:
             self.controller.validate()
             self.vessel.validate()
@@ -141,19 +141,17 @@ class Scenario:
             self.encoder.validate()
             self.plant.friction.validate()
         except ValueError as exc:
-            raise ScenarioError(str(exc)) from exc
+            raise ConfigError(str(exc)) from exc
 
 
 def _build(cls, data: dict, where: str):
     if not isinstance(data, dict):
-        raise ScenarioError(f"{where or 'scenario'} must be a table, got {type(data).__name__}")
+        raise ConfigError(f"{where or 'scenario'} must be a table, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
-        raise ScenarioError(
-            f"unknown key(s) in {where or 'scenario'}: {', '.join(sorted(unknown))}"
-        )
+        raise ConfigError(f"unknown key(s) in {where or 'scenario'}: {', '.join(sorted(unknown))}")
     kwargs = {}
     for key, value in data.items():
         path = f"{where}.{key}" if where else key
@@ -167,26 +165,26 @@ def _convert(hint, value, path):
     origin = typing.get_origin(hint)
     if origin is list:
         if not isinstance(value, list):
-            raise ScenarioError(f"{path} must be a list, got {value!r}")
+            raise ConfigError(f"{path} must be a list, got {value!r}")
         (item,) = typing.get_args(hint)
         return [_convert(item, v, f"{path}[{i}]") for i, v in enumerate(value)]
     if hint is bool:
         if not isinstance(value, bool):
-            raise ScenarioError(f"{path} must be true or false, got {value!r}")
+            raise ConfigError(f"{path} must be true or false, got {value!r}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{path} must be an integer, got {value!r}")
+            raise ConfigError(f"{path} must be an integer, got {value!r}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ScenarioError(f"{path} must be a number, got {value!r}")
+            raise ConfigError(f"{path} must be a number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
-            raise ScenarioError(f"{path} must be a string, got {value!r}")
+            raise ConfigError(f"{path} must be a string, got {value!r}")
         return value
-    raise ScenarioError(f"{path}: unsupported type {hint}")  # pragma: no cover
+    raise ConfigError(f"{path}: unsupported type {hint}")  # pragma: no cover
 
 
 def merge(base: dict, top: dict) -> dict:
@@ -204,16 +202,16 @@ def scenario_from_dict(data: dict, preset: str | None = None) -> Scenario:
     """The scenario of ``data`` (a scenario file's tables) on top of a preset: the
     ``preset`` argument, else the file's top-level ``preset``, else hardware."""
     if not isinstance(data, dict):
-        raise ScenarioError(f"scenario must be a table, got {type(data).__name__}")
+        raise ConfigError(f"scenario must be a table, got {type(data).__name__}")
     controller = data.get("controller")
     if isinstance(controller, dict) and "actuation_delay_steps" in controller:
-        raise ScenarioError(
+        raise ConfigError(
             "controller.actuation_delay_steps follows the drives: set "
             "drive.rpdo_transmission_type (1: next SYNC, 255: on reception) instead"
         )
     name = preset if preset is not None else data.get("preset", DEFAULT_PRESET)
     if not isinstance(name, str):
-        raise ScenarioError(f"preset must be a string, got {name!r}")
+        raise ConfigError(f"preset must be a string, got {name!r}")
     rate = ControllerConfig().rate_hz
     if isinstance(controller, dict) and "rate_hz" in controller:
         rate = _convert(float, controller["rate_hz"], "controller.rate_hz")
@@ -230,7 +228,7 @@ def load_scenario(
     """The scenario of a TOML file (None: the defaults) on top of ``preset`` (None:
     the file's top-level ``preset`` key, else hardware), with ``overrides`` (tables
     as in a file, e.g. from command-line options) on top of the file."""
-    data = {} if path is None else read_toml(path, "scenario", ScenarioError)
+    data = {} if path is None else read_toml(path, "scenario", ConfigError)
     return scenario_from_dict(merge(data, overrides or {}), preset)
 
 

@@ -30,7 +30,7 @@ from bus_schemas import keys, messages
 from bus_schemas.drive_profile import DRIVE_NODE_IDS
 from isp_hil.runtime.ratelimit import RateLimit
 from isp_hil.runtime.runconfig import RunConfig, load_run_config
-from isp_hil.runtime.scenario import ScenarioError
+from isp_hil.runtime.scenario import ConfigError
 from isp_hil.runtime.startup import startup_done
 from isp_hil.runtime.transport.security import Identity, SecurityError
 from isp_hil.runtime.transport.zenoh_session import (
@@ -435,7 +435,7 @@ def service_main(
     log = setup_logging(full_name, args.log_level)
     try:
         config = load_run_config(args.config)
-    except ScenarioError as exc:
+    except ConfigError as exc:
         log.error(f"bad config: {exc}")
         return 2
     try:
