@@ -9,8 +9,9 @@ checks, argument checks, context manager) and a backend implements ``_write``,
 URL forms:
 
 - ``zenoh:<name>``: raw bytes on the Zenoh key ``keys.mavlink_bytes(name)``,
-  through a session passed in or one opened here (client mode, multicast
-  scouting off, explicit endpoints). Both ends publish and subscribe on the
+  through a session passed in or one opened here by
+  ``zenoh_session.open_session`` (client mode, multicast scouting off, explicit
+  endpoints). Both ends publish and subscribe on the
   one key, and a link hears only other sessions (``Locality.REMOTE``), so the
   two ends must be on different sessions, as they are in two processes.
 - ``udpin:HOST:PORT`` (listen), ``udpout:HOST:PORT`` (send to): pymavlink's
@@ -256,12 +257,19 @@ def _open_zenoh(url: str, name: str, *, session, zenoh_connect, zenoh_mode, **_)
         raise ValueError(f"bad Zenoh link name in {url!r}: use letters, digits, '_', '.', '-'")
     if session is not None:
         return ZenohLink(url, name, session, owns_session=False)
-    import zenoh
+    from isp_hil.runtime.transport.zenoh_session import (
+        ZenohConfigError,
+        ZenohSessionError,
+        open_session,
+    )
 
-    config = _zenoh_config(zenoh_mode, zenoh_connect)
+    if zenoh_mode not in ("client", "peer"):
+        raise ValueError(f"zenoh mode must be client or peer, got {zenoh_mode!r}")
     try:
-        own = zenoh.open(config)
-    except zenoh.ZError as exc:
+        own = open_session(zenoh_mode, zenoh_connect, [])
+    except ZenohConfigError:
+        raise  # a bad endpoint: a ValueError, as a bad URL is
+    except ZenohSessionError as exc:
         raise LinkError(
             f"cannot open Zenoh session for {url!r} ({zenoh_mode} mode, "
             f"connect {list(zenoh_connect)}): {exc}"
@@ -271,16 +279,6 @@ def _open_zenoh(url: str, name: str, *, session, zenoh_connect, zenoh_mode, **_)
     except Exception:
         own.close()
         raise
-
-
-def _zenoh_config(mode: str, connect: Sequence[str]) -> zenoh.Config:
-    """The project's one Zenoh config helper: multicast scouting off, explicit endpoints,
-    no listening."""
-    from isp_hil.runtime.transport.zenoh_session import zenoh_config
-
-    if mode not in ("client", "peer"):
-        raise ValueError(f"zenoh mode must be client or peer, got {mode!r}")
-    return zenoh_config(mode, connect, [])
 
 
 def _open_udp(url: str, rest: str, **_) -> PymavlinkLink:
