@@ -362,13 +362,13 @@ class LockstepRig:
         self.pump()
 
     def cycle(self, torques=None, rpdos: bool = True, feedback=None) -> None:
-        """One 1 ms step: drives tick, SYNC, TPDOs, controller output, RPDOs."""
+        """One 1 ms step: drives advance, SYNC, TPDOs, controller output, RPDOs."""
         self.k += 1
         self.t = self.k * 1e-3
         for n, drive in self.drives.items():
             if feedback is not None:
                 drive.set_feedback(*feedback(n, self.t))
-            drive.tick(self.t)
+            drive.advance_to(self.t)
         self.master.sync(self.t)
         self.pump()
         if torques is not None:
@@ -657,7 +657,7 @@ def test_sdo_configuration_with_notifier_threads(buses):
         while not master.all_in(S.OPERATION_ENABLED) and time.monotonic() < deadline:
             now = clock()
             for d in drives.values():
-                d.tick(now)
+                d.advance_to(now)
             master.sync(now)
             while (msg := master_bus.recv(0.002)) is not None:
                 master.handle(msg)

@@ -309,7 +309,7 @@ class CanopenMaster(FrameTime):
 
     # --- frames out ----------------------------------------------------------------------------
 
-    def tick(self, t: float) -> None:
+    def send_heartbeat_if_due(self, t: float) -> None:
         """Advance time: the master's heartbeat (0x700 + node id) when due."""
         with self._lock:
             self._now = t
@@ -326,13 +326,14 @@ class CanopenMaster(FrameTime):
     def sync(self, t: float) -> None:
         """Send SYNC (drives sample and send TPDOs, apply the last RPDO); heartbeat when due."""
         with self._lock:
-            self.tick(t)
+            self.send_heartbeat_if_due(t)
             self.network.send_frame(drive_profile.SYNC_ID, b"")
 
     def start_sync(self, period_s: float) -> can.broadcastmanager.CyclicSendTaskABC:
         """SYNC from the bus's cyclic send task from now on, python-can's
         ``send_periodic``: on SocketCAN a CAN_BCM task, the kernel's broadcast manager
-        timing it, elsewhere a thread. The heartbeat stays ``tick``'s. Returns the task."""
+        timing it, elsewhere a thread. The heartbeat stays ``send_heartbeat_if_due``'s.
+        Returns the task."""
         sync = can.Message(arbitration_id=drive_profile.SYNC_ID, data=b"", is_extended_id=False)
         self._sync_task = self.network.bus.send_periodic(sync, period_s)
         return self._sync_task

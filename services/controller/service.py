@@ -399,7 +399,7 @@ class ControllerService:
         k = int(round(t / self.h))
         self.faulty.advance(k, t)
         self.supervise()
-        self.master.tick(t)
+        self.master.send_heartbeat_if_due(t)
         self.awaited = set(self.tpdos)
         self.open_cycle = (k, t, now)
 

@@ -8,27 +8,29 @@ pre-operational, reset node, reset communication), the heartbeat producer
 (0x1017) and consumer (0x1016), the TPDOs on SYNC, RPDO decoding into the model,
 and the EMCYs the model reports.
 
-Time is handed in, never read: ``tick(t)`` produces heartbeats and runs the
+Time is handed in, never read: ``advance_to(t)`` produces heartbeats and runs the
 drive's monitors; ``handle(msg, t)`` processes one received frame. Two ways to
 feed frames:
 
 - lockstep (default, ``notifier=False``): the service reads the bus itself and
-  calls ``handle(msg, t)`` for every frame in arrival order, then ``tick(t)``;
-  nothing runs in the background, so a run is a deterministic function of the
-  frames and times handed in.
+  calls ``handle(msg, t)`` for every frame in arrival order, then
+  ``advance_to(t)``; nothing runs in the background, so a run is a deterministic
+  function of the frames and times handed in.
 - real time (``notifier=True``): a python-can Notifier thread calls
   ``handle(msg)``; frames are stamped with ``clock()`` if a clock is given,
-  else with the time of the last ``tick``. The service still calls ``tick(t)``.
+  else with the time of the last ``advance_to``. The service still calls
+  ``advance_to(t)``.
 
-All state is guarded by one lock, so ``handle``, ``tick``, ``set_feedback`` and
-the readers may be called from different threads. The torque callback runs
+All state is guarded by one lock, so ``handle``, ``advance_to``, ``set_feedback``
+and the readers may be called from different threads. The torque callback runs
 outside the lock.
 
 Deliberate simplifications: the EMCY COB-ID is fixed at 0x80 + node id (0x1014
 writes are stored, not applied); TPDO transmission types 1..240 (every n-th
 SYNC) and 0 (on SYNC when changed) are served, 254/255 (event-driven) are not
 sent; RTR requests are ignored; PDO configuration written by SDO takes effect at
-the next frame or tick (CiA 301 asks masters to change it in PRE-OPERATIONAL).
+the next frame or ``advance_to`` (CiA 301 asks masters to change it in
+PRE-OPERATIONAL).
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ from services.drive.cia402 import CiA402Drive, DriveInputs, DriveOutputs
 log = logging.getLogger(__name__)
 
 #: Called with (t, applied torque in N m) on every SYNC and whenever the applied
-#: torque changes between SYNCs (a fault, a tick of a braking stop).
+#: torque changes between SYNCs (a fault, a step of a braking stop).
 TorqueCallback = Callable[[float, float], None]
 
 _EPS = 1e-9
@@ -172,7 +174,7 @@ class DriveNode(FrameTime):
         self._deliver(events)
         return ok
 
-    def tick(self, t: float) -> None:
+    def advance_to(self, t: float) -> None:
         """Advance simulated time: heartbeat when due, the drive's monitors and stops."""
         with self._lock:
             self._now = t

@@ -223,7 +223,7 @@ class DriveService:
                 axis.node.start(t)
             axis.faulty.advance(k, t)
             axis.feedback(truth)
-            axis.node.tick(t)
+            axis.node.advance_to(t)
             axis.node.handle(sync, t)
             axis.publish_faults()
             sent = axis.faulty.sent
@@ -256,7 +256,7 @@ class DriveService:
             with s.exclusive():
                 t = time.monotonic() - self.wall0
                 for axis in self.axes:
-                    axis.node.tick(t)
+                    axis.node.advance_to(t)
                     axis.publish_if_changed(s.step, t)
 
         s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
@@ -275,7 +275,7 @@ class DriveService:
             # The monitors run on the plant's steps too: a drive whose master has
             # gone quiet (no SYNC, no RPDO) must still see its watchdog expire.
             for axis in self.axes:
-                axis.node.tick(t)
+                axis.node.advance_to(t)
         elif kind == "can":
             msg = payload
             cob_id = msg.arbitration_id
@@ -283,7 +283,7 @@ class DriveService:
                 if cob_id == drive_profile.SYNC_ID:
                     axis.on_sync_realtime(msg)
                     axis.faulty.advance(s.step, s.t)
-                    axis.node.tick(t)
+                    axis.node.advance_to(t)
                 axis.node.handle(msg, t)
                 if cob_id == axis.rpdo_id:
                     axis.on_rpdo_realtime()
