@@ -594,7 +594,7 @@ def watch_run(
             raise LaunchError(f"the run did not finish in time (--timeout {args.timeout:.0f} s)")
         if progress is not None:
             progress.update()
-            kills.poll(procs, progress.running_since)
+            kills.poll(procs, progress.simulated_now())
         if procs["plant"].poll() is not None:  # the run's time is over
             plant_done_at = plant_done_at or time.monotonic()
             if time.monotonic() - plant_done_at > CONTROLLER_GRACE_S:
@@ -740,6 +740,14 @@ class RunProgress:
                 if state == "running" and self.running_since is None:
                     self.running_since = came_at
 
+    def simulated_now(self) -> float | None:
+        """The plant's simulated time now, None before it runs: its last health's time
+        and the wall time since (real time: the plant keeps the wall clock, and when a
+        loaded machine makes it lag, this lags with it)."""
+        if self.running_since is None:
+            return None
+        return self.t + (time.time() - self.t_came_at)
+
     def in_first_seconds(self) -> bool:
         """Within the first FIRST_SECONDS_S of the plant's run."""
         if self.running_since is None:
@@ -767,7 +775,7 @@ class RunProgress:
 
 class KillSchedule:
     """Carries out a fault plan's ``kill`` faults: SIGKILL a service at a simulated time
-    (real time: simulated time follows the wall clock from the plant's start) and,
+    (the plant's, from its health: :meth:`RunProgress.simulated_now`) and,
     if asked, start it again. Logs every kill and restart in fault_events.jsonl and
     on the fault-event key (so a recording has them, as it has the faults the
     services inject)."""
@@ -791,11 +799,10 @@ class KillSchedule:
         self.session.put(keys.fault_event(), fault_event_payload("start_all", announced))
         self.launcher.say(f"fault: {event['kind']} {event['service']} at t = {event['t']:.2f} s")
 
-    def poll(self, procs: dict, plant_running_since: float | None) -> None:
-        """``plant_running_since``: the wall time the plant began its run, if it has."""
-        if not (self.pending or self.restarts) or plant_running_since is None:
+    def poll(self, procs: dict, t: float | None) -> None:
+        """``t``: the plant's simulated time now, None before it runs."""
+        if not (self.pending or self.restarts) or t is None:
             return
-        t = time.time() - plant_running_since
         for f in [f for f in self.pending if t >= f.start_s]:
             self.pending.remove(f)
             proc = procs[f.service]
