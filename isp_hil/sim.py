@@ -16,7 +16,6 @@ every frame is encoded, offered to the fault injectors and decoded as on the wir
 from __future__ import annotations
 
 import math
-import struct
 import sys
 import time
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from numba import njit
 
 from bus_schemas.drive_profile import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
+from bus_schemas.pdo import RPDO1, TPDO1, TPDO2
 from isp_hil.core import quaternion as quat
 from isp_hil.core.base_motion import (
     MOTION_A,
@@ -59,10 +59,11 @@ from services.vessel.model import VesselModel
 
 CHUNK_S = 1.0  # vessel motion is evaluated ahead in chunks of this length
 NODES = (1, 2, 3)
-# PDO layouts of bus_schemas/cia402_drive.eds, as the drives put them on the wire.
-TPDO1 = struct.Struct("<Hi")  # statusword, position actual (counts)
-TPDO2 = struct.Struct("<ih")  # velocity actual (counts/s), torque actual (per mille)
-RPDO1 = struct.Struct("<Hh")  # controlword, target torque (per mille)
+# The frame-by-frame path's PDOs: the EDS's COB-IDs and layouts (bus_schemas.pdo),
+# the same the drives and the master use.
+_TPDO1_IDS = range(TPDO1.cob_id(NODES[0]), TPDO1.cob_id(NODES[-1]) + 1)
+_TPDO2_IDS = range(TPDO2.cob_id(NODES[0]), TPDO2.cob_id(NODES[-1]) + 1)
+_RPDO1_IDS = range(RPDO1.cob_id(NODES[0]), RPDO1.cob_id(NODES[-1]) + 1)
 
 
 class VesselFeed:
@@ -146,16 +147,16 @@ class EmbeddedBuses:
     def _deliver(self, k: int, cob_id: int, data: bytes, t: float, enc: EncoderModel | None):
         node = cob_id & 0x7F
         i = node - 1
-        if 0x180 < cob_id <= 0x183:
-            _, pos = TPDO1.unpack(data)
+        if cob_id in _TPDO1_IDS:
+            _, pos = TPDO1.codec.unpack(data)
             self.joint_q[i] = pos * enc.rad_per_count
             self._tpdo1[i] = t
-        elif 0x280 < cob_id <= 0x283:
-            vel, _ = TPDO2.unpack(data)
+        elif cob_id in _TPDO2_IDS:
+            vel, _ = TPDO2.codec.unpack(data)
             self.joint_dq[i] = vel * enc.rad_per_count
             self._tpdo2[i] = t
-        elif 0x200 < cob_id <= 0x203:
-            _, permille = RPDO1.unpack(data)
+        elif cob_id in _RPDO1_IDS:
+            _, permille = RPDO1.codec.unpack(data)
             self.torque[i] = permille * self.rated / 1000.0
 
     def _offer(self, inj: FaultInjector, k: int, t: float, cob_id: int, data: bytes, enc=None):
@@ -188,8 +189,8 @@ class EmbeddedBuses:
             inj.silent = inj.drive_silent(t, n)
             enc.offset_counts[0] = inj.encoder_offset(t, n)
             pos, vel = enc.read_joint(q[n - 1], dq[n - 1])
-            self._offer(inj, k, t, 0x180 + n, TPDO1.pack(0x1637, _i32(pos)), enc)
-            self._offer(inj, k, t, 0x280 + n, TPDO2.pack(_i32(vel), 0), enc)
+            self._offer(inj, k, t, TPDO1.cob_id(n), TPDO1.codec.pack(0x1637, _i32(pos)), enc)
+            self._offer(inj, k, t, TPDO2.cob_id(n), TPDO2.codec.pack(_i32(vel), 0), enc)
 
     @property
     def joint_t(self) -> list[float | None]:
@@ -203,7 +204,7 @@ class EmbeddedBuses:
         """The RPDOs of cycle k; returns the torque each drive applies from now."""
         for n in NODES:
             permille = int(np.clip(np.rint(tau_cmd[n - 1] / self.rated * 1000.0), -32768, 32767))
-            self._offer(self.controller, k, t, 0x200 + n, RPDO1.pack(0x000F, permille))
+            self._offer(self.controller, k, t, RPDO1.cob_id(n), RPDO1.codec.pack(0x000F, permille))
         return np.clip(self.torque.copy(), -self.limit, self.limit)
 
     def counts(self) -> dict[str, int]:

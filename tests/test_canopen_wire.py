@@ -701,15 +701,6 @@ def test_pdo_codecs_follow_the_eds_mapping_and_the_dbc_agrees(dbc):
                 start += bits
 
 
-def test_the_embedded_run_lays_out_pdos_as_the_eds_says():
-    from bus_schemas import pdo
-    from isp_hil import sim
-
-    assert sim.TPDO1.format == pdo.TPDO1.codec.format
-    assert sim.TPDO2.format == pdo.TPDO2.codec.format
-    assert sim.RPDO1.format == pdo.RPDO1.codec.format
-
-
 def test_a_remapped_pdo_gets_a_codec_of_its_own_and_bad_mappings_are_refused():
     from bus_schemas import pdo
 
