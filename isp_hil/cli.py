@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -151,10 +153,17 @@ SERVICE_MAINS = {
 RECORDING_MAINS = {"recover": "recover_main", "report": "report_main", "replay": "replay_main"}
 
 
-def cmd_sweep(args) -> int:
+def cmd_sweep(args) -> NoReturn:
     from isp_hil.sweep import main as sweep_main
 
-    return sweep_main(args)
+    code = sweep_main(args)
+    # All is written and the cluster closed: end here, not in the interpreter's
+    # shutdown, where pyarrow's and dask's native threads once aborted a finished
+    # sweep (SIGABRT, "terminate called without an active exception"; apache/arrow
+    # #34314, #38352). The services end the same way.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def cmd_summary(args) -> int:
