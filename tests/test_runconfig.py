@@ -1,4 +1,7 @@
-"""The run config writes itself (RunConfig.to_toml) and loads back the same."""
+"""The run config writes itself (RunConfig.to_toml) and loads back the same.
+
+No Zenoh session opens here: the configs carry explicit loopback endpoints, and
+the sessions a run opens from them disable multicast scouting (zenoh_session)."""
 
 from __future__ import annotations
 

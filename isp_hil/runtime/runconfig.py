@@ -69,6 +69,10 @@ class RunSettings:
 
 @dataclass
 class ZenohSettings:
+    """The endpoints of a service's Zenoh session. The session itself comes from
+    ``zenoh_session.open_session``, which disables multicast scouting: a service
+    reaches only these explicit endpoints."""
+
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     #: client: every sample through the router. peer: a mesh of peers, each listening
     #: on ``listen`` and meeting the others through the router's gossip (its
