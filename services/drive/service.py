@@ -38,8 +38,9 @@ from isp_hil.core.random_streams import rng_streams
 from isp_hil.runtime.clock import StepBarrier
 from isp_hil.runtime.fault_bus import FaultyBus
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
-from isp_hil.runtime.faults import load_fault_plan
+from isp_hil.runtime.faults import FaultPlan, load_fault_plan
 from isp_hil.runtime.runconfig import drive_process_name
+from isp_hil.runtime.scenario import Scenario
 from isp_hil.runtime.service import Service, service_main
 from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
 from services.drive.cia402 import CiA402Drive
@@ -63,17 +64,18 @@ class DriveAxis:
     """One drive of the process: its CANopen node, encoder and fault injector, on
     the process's bus."""
 
-    def __init__(self, service: Service, node_id: int, bus: can.BusABC):
+    def __init__(
+        self, service: Service, node_id: int, bus: can.BusABC, scenario: Scenario, plan: FaultPlan
+    ):
         self.service = service
         self.node_id = node_id
         self.name = f"drive{node_id}"
         cfg = service.config
-        scenario = cfg.scenario()
         self.h = 1.0 / scenario.controller.rate_hz
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
         )
-        self.faults = FaultInjector(load_fault_plan(cfg.run.faults), scenario.seed, self.name)
+        self.faults = FaultInjector(plan, scenario.seed, self.name)
         self.faulty = FaultyBus(bus, self.faults)
         self.node = DriveNode(self.faulty, node_id, CiA402Drive(), notifier=False)
         # As a commissioning tool would set them: RPDO1's transmission type and watchdog.
@@ -165,7 +167,8 @@ class DriveService:
         self.lockstep = cfg.run.clock == "lockstep"
         ids = sorted({i for n in node_ids for i in consumed_ids(n)})
         self.bus = open_can_bus(service, ids)
-        self.axes = [DriveAxis(service, n, self.bus) for n in node_ids]
+        plan = load_fault_plan(cfg.run.faults)  # read once for the process's drives
+        self.axes = [DriveAxis(service, n, self.bus, scenario, plan) for n in node_ids]
         #: The drives a received frame is for: all of them for NMT, SYNC and the
         #: master's heartbeat, its own for an RPDO or SDO request.
         self.consumers: dict[int, list[DriveAxis]] = collections.defaultdict(list)
