@@ -706,7 +706,8 @@ class RunProgress:
     zenoh's thread with the wall time it came, and read on the launcher's."""
 
     def __init__(self, session, services: list[str], duration_s: float):
-        # Imported once the services have started (it imports numpy: 0.3 s).
+        # Imported once the services have started: it imports numpy, a noticeable part of
+        # the launcher's start-up (bench/README.md).
         from bus_schemas.messages import decode_health
 
         self._decode = decode_health

@@ -19,9 +19,10 @@ if [[ ! -f "$stamp" || "$ISP_HIL_ROOT/pyproject.toml" -nt "$stamp" ]]; then
 fi
 # Byte-compile the project's own modules, as pip does for installed packages: an
 # editable install leaves them as sources, and where PYTHONDONTWRITEBYTECODE is set
-# every process would compile them again (about 0.2 s of CPU each, eight processes a
-# distributed run). Only sources newer than their .pyc are compiled, and compileall
-# (0.3 s before a run can start) is skipped when no source is newer than its last pass.
+# every process would compile them again at its start (eight processes a distributed
+# run). Only sources newer than their .pyc are compiled, and compileall (which delays
+# a run's start) is skipped when no source is newer than its last pass. The costs of
+# both: bench/README.md.
 compiled="$VENV/.isp-hil-compiled"
 sources=("$ISP_HIL_ROOT/isp_hil" "$ISP_HIL_ROOT/services" "$ISP_HIL_ROOT/bus_schemas")
 if [[ ! -f "$compiled" || -n "$(find "${sources[@]}" -name '*.py' -newer "$compiled" -print -quit)" ]]; then

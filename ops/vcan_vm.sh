@@ -18,9 +18,10 @@
 # and PyPI's virtme-ng into <repo>/.venv.
 #
 # Environment:
-#   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: the
-#                    emulated guest took 910 s in all, 800 s of it the closed loop,
-#                    whose services take about 400 s to start there)
+#   VCAN_VM_TIMEOUT  overall limit in seconds, boot included (default 1800: a
+#                    margin over what a run took in the emulated guest, most of it
+#                    the closed loop, whose services start slowly there; the
+#                    times: bench/README.md)
 #   VCAN_VM_MEMORY   guest memory (default 6G: the closed loop runs eleven Python
 #                    processes, each loading numba's kernels, near what 2G holds;
 #                    the kernel's OOM-killer lines, if any, go to oom.log)

@@ -156,7 +156,8 @@ def rot_z(a: float) -> np.ndarray:
 
 @njit(cache=True)
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for 3-vectors (np.cross costs ~15 us a call from Python)."""
+    """a x b for 3-vectors (np.cross, called from Python, costs far more than the
+    arithmetic: bench/README.md)."""
     out = np.empty(3)
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]

@@ -5,8 +5,9 @@ A service's ``main()`` is config -> session -> wire the model -> loop. Every
 input enters through :meth:`Service.post`: it is queued for a loop that pulls
 ``next_event`` (as keelson's connectors do), or, once the service runs
 :meth:`Service.run_inline`, handled at once on the thread it arrived on, under
-the service's lock. The second saves a thread switch per message: on this
-machine a Zenoh echo cost 115 us of CPU through a queue and 55 us inline.
+the service's lock. The second saves a thread switch per message
+(bench/bench_controller_floor.py measures both ways; bench/README.md has the
+figures it was chosen on).
 """
 
 from __future__ import annotations

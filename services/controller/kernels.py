@@ -1,12 +1,13 @@
 """The controller's numeric core: numba kernels for one whole control step.
 
-Calling a small compiled function from Python costs 1.5-3 us (argument typing),
-more than its arithmetic, so each control law is one fused kernel per step
-(``stc_step``, ``stc_hosmo_step``, ``ppi_step``, ``ctpid_step``, ``joint_hold``):
-the law's state lives in one float64 vector owned by the controller object
-(offsets below), its configuration in another, and the kernel returns one fresh
-output vector (offsets ``OUT_*``). The small kernels they are built from are
-callable from Python too, for the tests and the embedded run.
+Calling a small compiled function from Python costs more than its arithmetic
+(numba types every argument at each call; bench/README.md), so each control law
+is one fused kernel per step (``stc_step``, ``stc_hosmo_step``, ``ppi_step``,
+``ctpid_step``, ``joint_hold``): the law's state lives in one float64 vector
+owned by the controller object (offsets below), its configuration in another,
+and the kernel returns one fresh output vector (offsets ``OUT_*``). The small
+kernels they are built from are callable from Python too, for the tests and the
+embedded run.
 
 Equation numbers are those of Reis, Costa and Leite; psi is eq. (39) as
 corrected in the shared paper notes.
@@ -743,8 +744,8 @@ def warm_up(announce: Callable[[str], None] | None = None) -> float:
     """Compile (or load from numba's cache) every kernel the controller and the truth
     errors use, with the argument types of the services and the embedded run, so the
     first control step does not pay for it. ``announce`` gets one line when a kernel
-    is not in the cache and compiles (a first run on this machine: ~1-2 CPU minutes).
-    Returns the seconds it took."""
+    is not in the cache and compiles (a machine's first run compiles them all, for
+    minutes: bench/README.md). Returns the seconds it took."""
     from isp_hil.core.ins_sample import InsSample
     from services.controller.config import ControllerConfig
     from services.controller.controllers import make_controller

@@ -93,7 +93,9 @@ class DriveParameters:
         )
 
 
-@dataclass(slots=True)  # not frozen: made twice a cycle, and a frozen one costs 2.5x
+# Not frozen: made twice a cycle, and a frozen one's __init__ sets each field through
+# object.__setattr__, which is slower (bench/README.md).
+@dataclass(slots=True)
 class DriveInputs:
     """What the drive's firmware sees in one cycle."""
 

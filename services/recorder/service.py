@@ -17,8 +17,8 @@ rejected, queued). On SIGINT/SIGTERM it stops listening, writes what is still
 queued, finishes the file and writes ``<out>.counts.json`` (MCAP messages per
 topic). After a SIGKILL, ``isp-hil recover`` rebuilds the file; about half a
 second of samples is lost, plus whatever was still queued (health: "queued").
-Writing costs about 25 us per CAN frame with the decoded channels, 12 us
-without (``--no-decoded``), on the machine this was written on.
+The decoded channels are a large part of what writing a CAN frame costs;
+``--no-decoded`` leaves them out (bench/README.md has the figures).
 """
 
 from __future__ import annotations

@@ -207,8 +207,9 @@ class ZenohCanBus(can.BusABC):
 
         self._handler = on_sample
         # On its own session nobody else listens locally: publish to remote sessions
-        # only (saves a local delivery per frame, ~20 us) and loop own frames back in
-        # send(). On a shared session, co-located subscribers must see the frames.
+        # only (saves a local delivery per frame; its cost: bench/README.md) and loop own
+        # frames back in send(). On a shared session, co-located subscribers must see
+        # the frames.
         self._destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
         self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}
         self._subscribers: list[zenoh.Subscriber] = []

@@ -14,11 +14,11 @@ environment:
   read-only identity for outside tools). See isp_hil.runtime.transport.security.
 - ``ZENOH_RUNTIME`` (zenoh's own): the thread layout of zenoh's runtime. Unless
   it is set, a client or peer session opened here sets :data:`RUNTIME`, which
-  hands the network work over to one application thread: on two cores shared by
-  eight processes, that halved the CPU time and the round-trip time of a Zenoh
-  ping-pong between two clients (85-95 against 170-195 us of CPU and 250-290
-  against 460-520 us per round trip, p50). A router keeps zenoh's default: with
-  RUNTIME it forwarded one sample per 300 us, against one per 9 us.
+  hands the network work over to one application thread: where a few cores are
+  shared by many processes, fewer thread switches per sample cut both the CPU
+  time and the round-trip time of a Zenoh ping-pong between two clients. A
+  router keeps zenoh's default: with RUNTIME, one thread for all its links, it
+  forwarded samples many times slower. bench/README.md has the figures.
 
 Behaviour of eclipse-zenoh 1.10 that shapes these defaults (seen on this
 machine):
@@ -134,10 +134,11 @@ def keep_thread_states() -> None:
 
     zenoh-python enters Python through ``PyGILState_Ensure``; on a thread Python
     did not start, that creates a thread state on every call and deletes it on
-    return. Keeping one halved the CPU time of a received sample here (67 against
-    120 us, a 29-byte sample every 200 us). Only for processes that end with
-    ``os._exit`` once their sessions are closed (the services): a kept thread
-    state must not outlive the interpreter's finalization.
+    return. Keeping one spares that per sample (bench/bench_controller_floor.py
+    measures with and without; bench/README.md has the figures it was chosen on).
+    Only for processes that end with ``os._exit`` once their sessions are closed
+    (the services): a kept thread state must not outlive the interpreter's
+    finalization.
     """
     global _keep_thread_states
     _keep_thread_states = True
