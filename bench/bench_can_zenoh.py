@@ -10,7 +10,7 @@ hand-off, no python-can), to show what the plugin adds.
 
 ``--pause`` waits that long (ms) before each round trip, one table row per
 pause: a loop that cycles at 100 Hz leaves both processes idle between frames,
-and on a VM waking an idle CPU costs more than a hop (see the closing notes).
+and on a VM waking an idle CPU costs more than a hop (README.md, "Known limits").
 
     python bench/bench_can_zenoh.py [--rounds 2000] [--runs 3] [--pause 0,1,10]
 """

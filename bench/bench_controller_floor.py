@@ -15,6 +15,9 @@ time from /proc over the cycles is the figure, for three ways of running it:
 - ``inline, new thread states``: the same without keeping a Python thread state
   for Zenoh's thread (``isp_hil.runtime.transport.zenoh_session.keep_thread_states``).
 
+The figures the runtime first chose inline handling and kept thread states on
+(an echo and a single stream of samples) are in bench/README.md.
+
 Usage: python bench/bench_controller_floor.py [--cycles 5000] [--repeat 3]
 """
 
