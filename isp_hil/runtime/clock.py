@@ -13,7 +13,7 @@
   kept (SYNC jitter).
 
 Both are plain code: the services feed them from their inline handlers
-(:meth:`isp_hil.runtime.service.Service.run_inline`).
+(:meth:`isp_hil.runtime.service.Runtime.run_inline`).
 
 A lockstep step with synchronous PDOs (RPDO1 transmission type 1), and its
 critical path in Zenoh hops (client -> router -> client each)::

@@ -1,12 +1,14 @@
 """What every ISP-HIL service shares: command line, structured logging, signals,
 the Zenoh session, health, and one event queue fed by every input.
 
-A service's ``main()`` is config -> session -> wire the model -> loop. Every
-input enters through :meth:`Service.post`: it is queued for a loop that pulls
-``next_event`` (as keelson's connectors do), or, once the service runs
-:meth:`Service.run_inline`, handled at once on the thread it arrived on, under
-the service's lock. The second saves a thread switch per message: on this
-machine a Zenoh echo cost 115 us of CPU through a queue and 55 us inline.
+A service's ``main()`` is config -> session -> wire the model -> loop; what the
+model is wired to is the process's :class:`Runtime`: its session, event queue,
+health and counters. Every input enters through :meth:`Runtime.post`: it is
+queued for a loop that pulls ``next_event`` (as keelson's connectors do), or,
+once the service runs :meth:`Runtime.run_inline`, handled at once on the thread
+it arrived on, under the runtime's lock. The second saves a thread switch per
+message: on this machine a Zenoh echo cost 115 us of CPU through a queue and 55 us
+inline.
 """
 
 from __future__ import annotations
@@ -82,8 +84,9 @@ class ServiceError(RuntimeError):
     """A service cannot go on: the message says why."""
 
 
-class Service:
-    """One process of a run: its session, its event queue, its health."""
+class Runtime:
+    """What one service (one process of a run) runs on: its session, its event queue,
+    its health, its counters."""
 
     def __init__(self, name: str, config: RunConfig, session, log: logging.Logger | None = None):
         self.name = name
@@ -366,15 +369,15 @@ class Service:
             self._ready_token.undeclare()
 
 
-def torque_key_node(service: Service, key: str) -> int | None:
+def torque_key_node(runtime: Runtime, key: str) -> int | None:
     """The drive of a torque key, or None (counted, logged) for a key of no drive."""
     try:
         node = keys.node_of_drive_key(key)
     except ValueError as exc:
-        service.reject("torque", str(exc), key=key)
+        runtime.reject("torque", str(exc), key=key)
         return None
     if node not in DRIVE_NODE_IDS:
-        service.reject("torque", f"no drive {node}", key=key)
+        runtime.reject("torque", f"no drive {node}", key=key)
         return None
     return node
 
@@ -390,26 +393,26 @@ def process_cpu_s(pid: int | str = "self") -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _save_published(service: Service) -> None:
+def _save_published(runtime: Runtime) -> None:
     """The samples published per key (published/NAME.json), the counters, rejections
     included (counters/NAME.json), and the CPU time used (cpu/NAME.json)."""
     cpu = {"cpu_s": process_cpu_s()}
     try:
         for folder, data in (
-            ("published", service.published),
-            ("counters", service.counters),
+            ("published", runtime.published),
+            ("counters", runtime.counters),
             ("cpu", cpu),
         ):
-            out = service.config.run_dir / folder
+            out = runtime.config.run_dir / folder
             out.mkdir(parents=True, exist_ok=True)
-            (out / f"{service.name}.json").write_text(json.dumps(data, indent=1))
+            (out / f"{runtime.name}.json").write_text(json.dumps(data, indent=1))
     except OSError as exc:
-        service.warn("cannot save published counts", error=str(exc))
+        runtime.warn("cannot save published counts", error=str(exc))
 
 
 def service_main(
     name: str,
-    run: Callable[[Service], int],
+    run: Callable[[Runtime], int],
     argv=None,
     extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
     description: str = "",
@@ -455,8 +458,8 @@ def service_main(
     except ZenohSessionError as exc:
         log.error(f"bus unreachable: {exc}")
         return 3
-    service = Service(full_name, config, session, log)
-    service.args = args
+    runtime = Runtime(full_name, config, session, log)
+    runtime.args = args
     # Held while the process lives: its death is seen by liveliness subscribers at once.
     alive = session.liveliness().declare_token(keys.alive(full_name))
     previous = {}
@@ -464,28 +467,28 @@ def service_main(
         previous[sig] = signal.signal(
             sig,
             lambda s, _f: (
-                service.stop.set(),
-                service.events.put(("stop", "", b"")),
-                service.wake.set(),
+                runtime.stop.set(),
+                runtime.events.put(("stop", "", b"")),
+                runtime.wake.set(),
             ),
         )
     code = 1
     startup_done()  # the imports are in (isp_hil.cli held collection off for them)
     try:
-        code = run(service)
+        code = run(runtime)
     except ServiceError as exc:
         log.error(str(exc))
-        service.health("failed", force=True)
+        runtime.health("failed", force=True)
         code = 1
     except Exception:
         log.exception("unexpected error")
         code = 1
     finally:
-        if service.stop.is_set():
-            service.info("stopped by signal")
-        service.health("stopped" if code == 0 else "failed", force=True)
-        service.close()
-        _save_published(service)
+        if runtime.stop.is_set():
+            runtime.info("stopped by signal")
+        runtime.health("stopped" if code == 0 else "failed", force=True)
+        runtime.close()
+        _save_published(runtime)
         alive.undeclare()
         session.close()
         for sig, handler in previous.items():

@@ -15,7 +15,7 @@ RPDOs, telemetry, then SYNC k+1. Real time: SYNC on the absolute 1 kHz schedule
 (``RealTimeSchedule``), or from the bus's cyclic task (``[can] sync = "cyclic"``:
 the kernel's CAN_BCM on SocketCAN); the RPDOs go out once the TPDOs are in or at
 the cycle deadline with the last data. Either way every input is
-handled on the thread it arrives on (``Service.run_inline``).
+handled on the thread it arrives on (``Runtime.run_inline``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from isp_hil.runtime.fault_bus import FaultyBus
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.series import SeriesWriter
-from isp_hil.runtime.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
 from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, ZenohLink, open_link
 from services.controller.canopen_master import CanopenMaster
@@ -76,24 +76,24 @@ DRIVE_OF_COB_ID = {
 }
 
 
-def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
-    """Post what the INS link receives to the service: a Zenoh link hands its bytes
+def start_mavlink_reader(runtime: Runtime, link) -> threading.Thread | None:
+    """Post what the INS link receives to the runtime: a Zenoh link hands its bytes
     over on Zenoh's thread, any other gets a reader thread."""
     if isinstance(link, ZenohLink):
-        link.deliver_to(lambda data: service.post(("mavlink", "", data)))
+        link.deliver_to(lambda data: runtime.post(("mavlink", "", data)))
         return None
 
     def read() -> None:
-        while not service.stop.is_set():
+        while not runtime.stop.is_set():
             try:
                 data = link.read(timeout=0.2)
             except (OSError, ValueError) as exc:
-                service.count("mavlink_errors")
-                service.warn("MAVLink read error", error=str(exc))
+                runtime.count("mavlink_errors")
+                runtime.warn("MAVLink read error", error=str(exc))
                 time.sleep(0.1)
                 continue
             if data:
-                service.post(("mavlink", "", data))
+                runtime.post(("mavlink", "", data))
 
     thread = threading.Thread(target=read, name="mavlink-reader", daemon=True)
     thread.start()
@@ -101,9 +101,9 @@ def start_mavlink_reader(service: Service, link) -> threading.Thread | None:
 
 
 class ControllerService:
-    def __init__(self, service: Service):
-        self.service = service
-        cfg = service.config
+    def __init__(self, runtime: Runtime):
+        self.runtime = runtime
+        cfg = runtime.config
         self.scenario = cfg.scenario()
         self.h = 1.0 / self.scenario.controller.rate_hz
         self.n_steps = int(round(self.scenario.duration_s / self.h))
@@ -112,7 +112,7 @@ class ControllerService:
         # What the master consumes: the drives' frames; and a cyclic SYNC, which
         # opens the cycle (the Zenoh bus's task is this bus).
         self.bus = open_can_bus(
-            service,
+            runtime,
             [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.cyclic_sync else []),
             receive_own=self.cyclic_sync,
         )
@@ -126,7 +126,7 @@ class ControllerService:
         #: The master's own state of each drive, read every cycle (not copies).
         self.node_states = tuple(self.master.live_state(n) for n in NODES)
         try:
-            self.link = open_link(cfg.mavlink.url, session=service.session)
+            self.link = open_link(cfg.mavlink.url, session=runtime.session)
         except (ValueError, LinkError) as exc:
             raise ServiceError(f"cannot open the INS link {cfg.mavlink.url}: {exc}") from exc
         self.decoder = InsDecoder()
@@ -183,14 +183,14 @@ class ControllerService:
         dq = np.array([st.velocity_rad_s for st in states])
         result = self.supervisor.step(t, ok, q, dq, self.ins, joints_ok)
         if result.event == "on":
-            self.service.info("drives enabled: control on", t=t)
+            self.runtime.info("drives enabled: control on", t=t)
         elif result.event == "resume":
-            self.service.info("data back: control law restarted", t=t)
+            self.runtime.info("data back: control law restarted", t=t)
         elif result.event == "law_fault":
-            self.service.count("law_faults")
-            self.service.warn("control law gave a non-finite torque: zero, law restarted", t=t)
+            self.runtime.count("law_faults")
+            self.runtime.warn("control law gave a non-finite torque: zero, law restarted", t=t)
         elif result.event == "hold":
-            self.service.warn(
+            self.runtime.warn(
                 "stale or missing data: holding torque at zero",
                 t=t,
                 ins_age_s=None if self.ins is None else t - self.ins.t,
@@ -199,7 +199,7 @@ class ControllerService:
         self.master.set_torques(result.tau.tolist())
         self._to_record = (k, t, ok, result.tau, result.out)
         for event in self.injector.take_events():
-            self.service.publish(keys.fault_event(), fault_event_payload(self.service.name, event))
+            self.runtime.publish(keys.fault_event(), fault_event_payload(self.runtime.name, event))
 
     def record(self, cycle_us: float = float("nan")) -> None:
         """Telemetry of the last control step: published once the RPDOs are out and
@@ -207,7 +207,7 @@ class ControllerService:
         cycle_us: real time, from the cycle's start to its RPDOs sent."""
         k, t, active, tau, out = self._to_record
         values = messages.ControllerTelemetry.output_values(tau, out, quat.to_rpy)
-        self.service.publish(
+        self.runtime.publish(
             self.telemetry_key, messages.ControllerTelemetry.pack(k, t, active, values)
         )
         self.series.append((k, t, float(active), *values[:18], cycle_us))  # SERIES_COLUMNS
@@ -222,7 +222,7 @@ class ControllerService:
             if st.state == Cia402State.FAULT and not st.fault_reset:
                 # Leave Fault only through the state machine: reset, then enable again.
                 self.faults += 1
-                self.service.warn(
+                self.runtime.warn(
                     "drive in fault: resetting",
                     node=n,
                     emcy=hex(st.last_emcy.code) if st.last_emcy else None,
@@ -232,7 +232,7 @@ class ControllerService:
 
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
-        s = self.service
+        s = self.runtime
         ins_due = ins_due_steps(self.scenario)
         drives = self.drive_parties
         with_ins = (*drives, "ins")
@@ -262,7 +262,7 @@ class ControllerService:
             self.on_frame(payload, b.k * self.h)
             b.advance()
         elif kind == "torque":
-            node = torque_key_node(self.service, key)
+            node = torque_key_node(self.runtime, key)
             if node is not None:
                 b.arrive(f"drive{node}", payload.step, payload.frames)
         elif kind == "done":
@@ -294,7 +294,7 @@ class ControllerService:
         self.control(k, t)
         self.master.send_rpdos(t)
         self.record()  # before SYNC k+1: a recording keeps a cycle's telemetry in it
-        s = self.service
+        s = self.runtime
         s.step, s.t = k + 1, t + self.h
         if k + 1 < self.n_steps:
             self.start_cycle(k + 1)
@@ -315,7 +315,7 @@ class ControllerService:
         cores, handing the GIL to a waiting thread and back cost more than the law).
         A cycle whose TPDOs did not all come runs with what it has at its deadline:
         ``run.cycle_deadline_ms`` after SYNC, by default just before the next SYNC."""
-        s = self.service
+        s = self.runtime
         self.offset = None  # plant time - wall time, from the plant's clock ticks
         self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
@@ -342,7 +342,7 @@ class ControllerService:
             s.end_inline()  # no cycle closes while the series is saved
 
     def cycle_realtime(self, schedule: RealTimeSchedule, deadline_s: float):
-        s = self.service
+        s = self.runtime
         cycle = 0
         while not s.stop.is_set():
             schedule.wait(cycle)
@@ -374,7 +374,7 @@ class ControllerService:
         """The bus's cyclic task sends SYNC (the kernel's CAN_BCM on SocketCAN): each
         SYNC that comes opens a cycle on the thread it comes on (``open_cycle_at_sync``);
         this thread only starts and stops the task."""
-        s = self.service
+        s = self.runtime
         with s.exclusive():
             self.master.start_sync(self.h)
         try:
@@ -427,12 +427,12 @@ class ControllerService:
         self.control(k, t)
         self.master.send_rpdos(t)
         self.record((time.monotonic() - cycle_start) * 1e6)
-        s = self.service
+        s = self.runtime
         s.step, s.t = k, t
         s.health()
 
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
-        s = self.service
+        s = self.runtime
         if kind == "can":
             if self.cyclic_sync and payload.arbitration_id == drive_profile.SYNC_ID:
                 if self.offset is not None:
@@ -451,7 +451,7 @@ class ControllerService:
             self.offset = payload.t - time.monotonic()  # the plant's clock, as of its latest tick
 
     def save(self) -> None:
-        run_dir = self.service.config.run_dir
+        run_dir = self.runtime.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         series = self.series.save(run_dir / "controller_series.npz")
         cyc = np.asarray(series["cycle_us"])
@@ -477,29 +477,29 @@ class ControllerService:
 
     def close(self) -> None:
         self.master.close()
-        close_can_bus(self.service, self.bus)
+        close_can_bus(self.runtime, self.bus)
         self.link.close()
 
 
-def run(service: Service) -> int:
-    ctl = ControllerService(service)
-    service.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
-    if service.config.run.clock == "lockstep":
-        service.subscribe(keys.clock_done("ins"), "done", messages.StepDone.decode)
+def run(runtime: Runtime) -> int:
+    ctl = ControllerService(runtime)
+    runtime.subscribe(keys.clock_tick(), "tick", messages.ClockTick.decode)
+    if runtime.config.run.clock == "lockstep":
+        runtime.subscribe(keys.clock_done("ins"), "done", messages.StepDone.decode)
         if ctl.scenario.drive.actuation_delay_steps:  # a drive's torque is its done
-            service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+            runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
         else:  # torque on reception: the drives say done apart from their torque
             for party in ctl.drive_parties:
-                service.subscribe(keys.clock_done(party), "done", messages.StepDone.decode)
-    start_mavlink_reader(service, ctl.link)
+                runtime.subscribe(keys.clock_done(party), "done", messages.StepDone.decode)
+    start_mavlink_reader(runtime, ctl.link)
     ctl.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     try:
-        if service.config.run.clock == "lockstep":
+        if runtime.config.run.clock == "lockstep":
             ctl.run_lockstep()
         else:
             ctl.run_realtime()
     finally:
-        service.stop.set()
+        runtime.stop.set()
         ctl.save()
         ctl.close()
     return 0

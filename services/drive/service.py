@@ -19,7 +19,7 @@ its one message of the step (its torque and the frames it sent in the cycle,
 handled. Real time: frames are handled as they come; each drive counts the
 cycles it missed (no RPDO between two SYNCs, CiA 301) and the SYNC-to-RPDO
 latency. Either way every input is handled on the thread it arrives on
-(``Service.run_inline``).
+(``Runtime.run_inline``).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import FaultPlan, load_fault_plan
 from isp_hil.runtime.runconfig import drive_process_name
 from isp_hil.runtime.scenario import Scenario
-from isp_hil.runtime.service import Service, service_main
+from isp_hil.runtime.service import Runtime, service_main
 from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
@@ -65,12 +65,12 @@ class DriveAxis:
     the process's bus."""
 
     def __init__(
-        self, service: Service, node_id: int, bus: can.BusABC, scenario: Scenario, plan: FaultPlan
+        self, runtime: Runtime, node_id: int, bus: can.BusABC, scenario: Scenario, plan: FaultPlan
     ):
-        self.service = service
+        self.runtime = runtime
         self.node_id = node_id
         self.name = f"drive{node_id}"
-        cfg = service.config
+        cfg = runtime.config
         self.h = 1.0 / scenario.controller.rate_hz
         self.encoder = EncoderModel(
             scenario.encoder, rng_streams(scenario.seed)[f"encoder{node_id}"], joints=1
@@ -102,10 +102,10 @@ class DriveAxis:
 
     def publish_faults(self) -> None:
         for event in self.faults.take_events():
-            self.service.publish(keys.fault_event(), fault_event_payload(self.name, event))
+            self.runtime.publish(keys.fault_event(), fault_event_payload(self.name, event))
 
     def publish_torque(self, step: int, t: float, frames: int = 0) -> None:
-        self.service.publish(
+        self.runtime.publish(
             keys.drive_torque(self.node_id),
             messages.DriveTorque(step, t, self.node.torque_nm, frames).encode(),
         )
@@ -158,17 +158,17 @@ class DriveAxis:
 class DriveService:
     """The drives of one process on one CAN bus, stepped by one clock."""
 
-    def __init__(self, service: Service, node_ids: list[int]):
-        self.service = service
-        cfg = service.config
+    def __init__(self, runtime: Runtime, node_ids: list[int]):
+        self.runtime = runtime
+        cfg = runtime.config
         scenario = cfg.scenario()
         self.h = 1.0 / scenario.controller.rate_hz
         self.n_steps = int(round(scenario.duration_s / self.h))
         self.lockstep = cfg.run.clock == "lockstep"
         ids = sorted({i for n in node_ids for i in consumed_ids(n)})
-        self.bus = open_can_bus(service, ids)
+        self.bus = open_can_bus(runtime, ids)
         plan = load_fault_plan(cfg.run.faults)  # read once for the process's drives
-        self.axes = [DriveAxis(service, n, self.bus, scenario, plan) for n in node_ids]
+        self.axes = [DriveAxis(runtime, n, self.bus, scenario, plan) for n in node_ids]
         #: The drives a received frame is for: all of them for NMT, SYNC and the
         #: master's heartbeat, its own for an RPDO or SDO request.
         self.consumers: dict[int, list[DriveAxis]] = collections.defaultdict(list)
@@ -185,7 +185,7 @@ class DriveService:
 
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
-        s = self.service
+        s = self.runtime
         self.held: collections.deque = collections.deque()  # frames from a waiting SYNC on
         self.syncs = 0  # SYNC frames received: the n-th opens cycle n - 1
         self.cycle_t = 0.0  # the time of the cycle the frames now received belong to
@@ -218,7 +218,7 @@ class DriveService:
     def on_step(self, k: int, inputs: dict) -> None:
         """SYNC k with the truth of step k: each drive samples, applies, answers; then
         the frames that came after SYNC k, up to the next SYNC."""
-        s, t = self.service, k * self.h
+        s, t = self.runtime, k * self.h
         self.cycle_t = t
         sync, truth = self.held.popleft(), inputs["truth"]
         for axis in self.axes:
@@ -246,7 +246,7 @@ class DriveService:
 
     # -- real time ----------------------------------------------------------------
     def run_realtime(self) -> None:
-        s = self.service
+        s = self.runtime
         self.wall0 = time.monotonic()
         for axis in self.axes:
             axis.node.start(0.0)
@@ -265,7 +265,7 @@ class DriveService:
         s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
 
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
-        s = self.service
+        s = self.runtime
         t = time.monotonic() - self.wall0
         if kind == "truth":
             for axis in self.axes:
@@ -297,23 +297,23 @@ class DriveService:
     def close(self) -> None:
         for axis in self.axes:
             axis.node.close()
-        close_can_bus(self.service, self.bus)
+        close_can_bus(self.runtime, self.bus)
 
 
-def run(service: Service) -> int:
-    drives = DriveService(service, service.args.node_id)
-    service.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
+def run(runtime: Runtime) -> int:
+    drives = DriveService(runtime, runtime.args.node_id)
+    runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
     try:
         drives.run_lockstep() if drives.lockstep else drives.run_realtime()
     finally:
-        service.stop.set()
+        runtime.stop.set()
         drives.close()
-        run_dir = service.config.run_dir
+        run_dir = runtime.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         for axis in drives.axes:
             report = axis.report()
             if axis.faults.counts:
-                service.info("faults injected", node=axis.node_id, **axis.faults.counts)
+                runtime.info("faults injected", node=axis.node_id, **axis.faults.counts)
             (run_dir / f"{axis.name}_report.json").write_text(json.dumps(report, default=str))
     return 0
 

@@ -21,7 +21,7 @@ from bus_schemas import keys, messages
 from isp_hil.runtime import runconfig
 from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runtime.series import SeriesWriter
-from isp_hil.runtime.service import Service, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
 from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.plant.model import Plant
 from services.plant.truth import TrueErrors, initial_joints
@@ -31,13 +31,13 @@ DRIVES = tuple(f"drive{n}" for n in NODES)
 READY_TIMEOUT_S = 300.0  # slow machines (an emulated VM) start seven Pythons slowly
 
 
-def wait_until_ready(service: Service, names) -> None:
-    """Block until every named service holds its ready token (``Service.ready``);
+def wait_until_ready(runtime: Runtime, names) -> None:
+    """Block until every named service holds its ready token (``Runtime.ready``);
     the tokens come in as they are declared, or at once if they already are."""
     waiting = set(names)
     deadline = time.monotonic() + READY_TIMEOUT_S
     while waiting:
-        event = service.next_event(max(0.0, deadline - time.monotonic()))
+        event = runtime.next_event(max(0.0, deadline - time.monotonic()))
         if event is None:
             raise ServiceError(
                 f"services not ready after {READY_TIMEOUT_S:.0f} s: {', '.join(sorted(waiting))}"
@@ -52,21 +52,21 @@ def wait_until_ready(service: Service, names) -> None:
             elif name in names:  # gone again: its process died before the run began
                 waiting.add(name)
         else:
-            service.events.put(event)  # keep torques for later
+            runtime.events.put(event)  # keep torques for later
 
 
 class PlantRun:
     """One run of the plant: publishes the truth of a step, then integrates it under
     the drives' torques."""
 
-    def __init__(self, service: Service):
-        self.service = service
-        cfg = service.config
+    def __init__(self, runtime: Runtime):
+        self.runtime = runtime
+        cfg = runtime.config
         scenario = cfg.scenario()
         self.h = 1.0 / scenario.controller.rate_hz
         self.n_steps = int(round(scenario.duration_s / self.h))
         self.feed = VesselFeedClient(
-            service.session, scenario.controller.rate_hz, stop=service.stop
+            runtime.session, scenario.controller.rate_hz, stop=runtime.stop
         )
         self.plant = Plant(
             initial_joints(
@@ -104,12 +104,12 @@ class PlantRun:
         """The truth of step k (and every 100 steps the clock tick)."""
         k, t, s = self.k, self.k * self.h, self.plant.state
         rpy_err, s_y = self.truth_errors.evaluate(t, s.q, s.dq, self.feed.at(k, 0))
-        self.service.step, self.service.t = k, t
-        self.service.publish(
+        self.runtime.step, self.runtime.t = k, t
+        self.runtime.publish(
             keys.plant_truth(), messages.PlantTruth(k, t, s.q, s.dq, self.tau, rpy_err).encode()
         )
         if k % messages.TICK_EVERY_STEPS == 0:
-            self.service.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
+            self.runtime.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
         self.row[: self.tau_cols.start] = (t, *s.q, *s.dq, *rpy_err, *s_y)
 
     def integrate(self, tau: np.ndarray) -> None:
@@ -120,10 +120,10 @@ class PlantRun:
         self.tau = tau
         self.plant.step(self.h, tau, feed.at(k, 0), feed.at(k, 1), feed.at(k + 1, 0))
         self.k = k + 1
-        self.service.health()
+        self.runtime.health()
         t = self.k * self.h
         if t >= self.next_progress:
-            self.service.info(
+            self.runtime.info(
                 "progress",
                 t=round(t, 3),
                 real_time_factor=round(t / (time.perf_counter() - self.wall0), 3),
@@ -132,7 +132,7 @@ class PlantRun:
 
     # -- lockstep: the last torque of a step integrates it, on the thread it came on
     def run_lockstep(self) -> None:
-        s = self.service
+        s = self.runtime
         self.barrier = StepBarrier(
             self.n_steps, lambda k: DRIVES, self.on_step, ready=self.motion_ready
         )
@@ -147,7 +147,7 @@ class PlantRun:
         s.run_lockstep(self.on_lockstep_event, self.barrier, on_wake=fetch_motion)
 
     def on_lockstep_event(self, kind: str, key: str, msg) -> None:
-        got = _take_torque(self.service, (kind, key, msg), self.scratch, self.limit_nm)
+        got = _take_torque(self.runtime, (kind, key, msg), self.scratch, self.limit_nm)
         if got is not None:
             node, step, value = got
             self.barrier.arrive(DRIVES[node - 1], step, value)
@@ -155,7 +155,7 @@ class PlantRun:
     def motion_ready(self, k: int, torques: dict) -> bool:
         if self.feed.ready(k + 1):
             return True
-        self.service.wake.set()  # the waiting thread fetches it
+        self.runtime.wake.set()  # the waiting thread fetches it
         return False
 
     def on_step(self, k: int, torques: dict) -> None:
@@ -164,7 +164,7 @@ class PlantRun:
 
     # -- real time: physics keeps the wall clock, torques are held as they come
     def run_realtime(self) -> None:
-        s = self.service
+        s = self.runtime
         latest = np.zeros(3)
         drive_processes = runconfig.drive_processes(s.config.run.drives)
 
@@ -199,33 +199,33 @@ class PlantRun:
     def save(self) -> int:
         wall = time.perf_counter() - self.wall0
         done = min(self.k, self.n_steps)
-        run_dir = self.service.config.run_dir
+        run_dir = self.runtime.config.run_dir
         run_dir.mkdir(parents=True, exist_ok=True)
         self.series.save(run_dir / "plant_series.npz", wall_s=wall, steps=done)
-        self.service.info(
+        self.runtime.info(
             "finished",
             steps=done,
             wall_s=round(wall, 3),
             real_time_factor=round(done * self.h / wall, 3) if wall > 0 else None,
-            late_steps=self.service.counters.get("late_steps", 0),
+            late_steps=self.runtime.counters.get("late_steps", 0),
         )
         return 0 if done == self.n_steps else 1
 
 
-def run(service: Service) -> int:
-    cfg = service.config
-    plant = PlantRun(service)
-    service.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
-    service.watch_liveliness(keys.ready_all(), "ready", history=True)
+def run(runtime: Runtime) -> int:
+    cfg = runtime.config
+    plant = PlantRun(runtime)
+    runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+    runtime.watch_liveliness(keys.ready_all(), "ready", history=True)
     plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
-    service.ready()
+    runtime.ready()
     wait_until_ready(
-        service,
+        runtime,
         [s for s in runconfig.service_names(cfg.run.drives) if s != "plant"]
         + (["recorder"] if cfg.run.record else []),
     )
-    service.info("running", clock=cfg.run.clock, steps=plant.n_steps, rate_hz=1.0 / plant.h)
-    service.health("running")
+    runtime.info("running", clock=cfg.run.clock, steps=plant.n_steps, rate_hz=1.0 / plant.h)
+    runtime.health("running")
     plant.wall0 = time.perf_counter()  # the loop's wall time starts once all are ready
     if cfg.run.clock == "lockstep":
         plant.run_lockstep()
@@ -235,16 +235,16 @@ def run(service: Service) -> int:
 
 
 def _take_torque(
-    service: Service, event, latest: np.ndarray, limit_nm: float
+    runtime: Runtime, event, latest: np.ndarray, limit_nm: float
 ) -> tuple[int, int, float] | None:
     kind, key, msg = event
     if kind != "torque":
         return None
-    node = torque_key_node(service, key)
+    node = torque_key_node(runtime, key)
     if node is None:
         return None
     if abs(msg.tau_nm) > limit_nm:  # more than the drive can apply: not a torque of its
-        service.reject("torque", f"{msg.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key)
+        runtime.reject("torque", f"{msg.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key)
         return None
     latest[node - 1] = msg.tau_nm
     return node, msg.step, msg.tau_nm

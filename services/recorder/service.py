@@ -31,7 +31,7 @@ from pathlib import Path
 
 from bus_schemas import keys
 from isp_hil.runtime.recording import DEFAULT_CHUNK_SECONDS, CycleOrder, McapRecorder
-from isp_hil.runtime.service import Service, ServiceError, service_main
+from isp_hil.runtime.service import Runtime, ServiceError, service_main
 from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread
 
 SAMPLE = "sample"
@@ -64,9 +64,9 @@ def extra_args(parser) -> None:
     )
 
 
-def run(service: Service) -> int:
-    args = service.args
-    out = Path(args.out) if args.out else service.config.run_dir / "recording.mcap"
+def run(runtime: Runtime) -> int:
+    args = runtime.args
+    out = Path(args.out) if args.out else runtime.config.run_dir / "recording.mcap"
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         recorder = McapRecorder(
@@ -74,11 +74,11 @@ def run(service: Service) -> int:
             chunk_seconds=args.chunk_seconds,
             compression=args.compression,
             decoded=not args.no_decoded,
-            metadata={"service": service.name, "key_expr": keys.ALL},
+            metadata={"service": runtime.name, "key_expr": keys.ALL},
         )
     except (OSError, ValueError) as exc:
         raise ServiceError(f"cannot record to {out}: {exc}") from exc
-    events = service.events
+    events = runtime.events
 
     def on_sample(sample) -> None:
         events.put(
@@ -92,10 +92,10 @@ def run(service: Service) -> int:
     import zenoh
 
     # Other sessions' samples only: the recorder's own health stays out of the file.
-    subscriber = service.session.declare_subscriber(
+    subscriber = runtime.session.declare_subscriber(
         keys.ALL, on_zenoh_thread(on_sample), allowed_origin=zenoh.Locality.REMOTE
     )
-    service.info("recording", out=str(out), key_expr=keys.ALL)
+    runtime.info("recording", out=str(out), key_expr=keys.ALL)
     last_ns = 0
     order = CycleOrder()
 
@@ -110,7 +110,7 @@ def run(service: Service) -> int:
         write_items(order.push(key, payload, t_ns))
 
     def update_counters() -> None:
-        service.counters = {
+        runtime.counters = {
             "samples": recorder.samples,
             "rejected": recorder.rejected,
             "queued": events.qsize(),
@@ -119,10 +119,10 @@ def run(service: Service) -> int:
 
     try:
         update_counters()
-        service.ready()
+        runtime.ready()
         last_sample = time.monotonic()
-        while not service.stop.is_set():
-            event = service.next_event(0.25)
+        while not runtime.stop.is_set():
+            event = runtime.next_event(0.25)
             update_counters()
             if event is None:
                 if time.monotonic() - last_sample >= QUIET_FLUSH_S:
@@ -147,7 +147,7 @@ def run(service: Service) -> int:
         counts = recorder.finish()
         counts_path(out).write_text(json.dumps(dict(sorted(counts.items())), indent=2) + "\n")
         update_counters()
-        service.info(
+        runtime.info(
             "recording finished",
             out=str(out),
             samples=recorder.samples,

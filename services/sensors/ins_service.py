@@ -10,7 +10,7 @@ dropped): the controller waits for that on those steps only
 (``isp_hil.runtime.clock.ins_due_steps``). The INS measures the vessel, not the gimbal:
 it needs no plant truth there. Real time: the plant's truth is its clock; it
 samples as the plant's steps come. Either way on the thread its clock arrives on
-(``Service.run_inline``).
+(``Runtime.run_inline``).
 """
 
 from __future__ import annotations
@@ -22,15 +22,15 @@ from bus_schemas.mavlink_ins import InsEncoder
 from isp_hil.core.random_streams import rng_streams
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import load_fault_plan
-from isp_hil.runtime.service import Service, ServiceError, service_main
+from isp_hil.runtime.service import Runtime, ServiceError, service_main
 from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, open_link
 from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.sensors.ins import InsModel
 
 
-def run(service: Service) -> int:
-    cfg = service.config
+def run(runtime: Runtime) -> int:
+    cfg = runtime.config
     scenario = cfg.scenario()
     rate = scenario.controller.rate_hz
     n_steps = int(round(scenario.duration_s * rate))
@@ -38,9 +38,9 @@ def run(service: Service) -> int:
     base_attitude_bias = model.attitude_bias.copy()
     faults = FaultInjector(load_fault_plan(cfg.run.faults), scenario.seed, "ins")
     encoder = InsEncoder()
-    feed = VesselFeedClient(service.session, rate, stop=service.stop)
+    feed = VesselFeedClient(runtime.session, rate, stop=runtime.stop)
     try:
-        link = open_link(cfg.mavlink.ins_url, session=service.session)
+        link = open_link(cfg.mavlink.ins_url, session=runtime.session)
     except (ValueError, LinkError) as exc:
         raise ServiceError(f"cannot open the INS link {cfg.mavlink.ins_url}: {exc}") from exc
     link_key = (
@@ -54,16 +54,16 @@ def run(service: Service) -> int:
     steps_done = [0]
     syncs = [0]  # lockstep: SYNC frames seen
     if lockstep:
-        bus = open_can_bus(service, [drive_profile.SYNC_ID])
+        bus = open_can_bus(runtime, [drive_profile.SYNC_ID])
     else:
         bus = None
-        service.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
+        runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
 
     biased = bool(faults.plan.of("gyro_bias", "attitude_bias"))  # else the biases stay
 
     def on_step(step: int) -> None:
         t = step * h
-        service.step, service.t = step, t
+        runtime.step, runtime.t = step, t
         if biased:
             model.extra_gyro_bias = faults.gyro_bias(t)
             model.attitude_bias = base_attitude_bias + faults.attitude_bias(t)
@@ -73,23 +73,23 @@ def run(service: Service) -> int:
         if sample is not None and not faults.mavlink_sample(sample.t):
             sample = None
         for event in faults.take_events():
-            service.publish(keys.fault_event(), fault_event_payload(service.name, event))
+            runtime.publish(keys.fault_event(), fault_event_payload(runtime.name, event))
         if sample is not None:
             data = encoder.encode(sample)
             link.write(data)
             sent = 1  # one datagram: the sample's packets in one write
-            writes = service.published.get(link_key, 0) + 1
-            service.published[link_key] = writes
-            service.count("samples")
+            writes = runtime.published.get(link_key, 0) + 1
+            runtime.published[link_key] = writes
+            runtime.count("samples")
         if lockstep and due:
-            service.publish(keys.clock_done("ins"), messages.StepDone(step, sent).encode())
+            runtime.publish(keys.clock_done("ins"), messages.StepDone(step, sent).encode())
         steps_done[0] += 1
-        service.health()
+        runtime.health()
 
     def work_through() -> None:
         while backlog and backlog[0] < n_steps:
             if model.due(backlog[0] * h) and not feed.ready(backlog[0]):
-                service.wake.set()  # the waiting thread fetches it
+                runtime.wake.set()  # the waiting thread fetches it
                 return
             on_step(backlog.pop(0))
 
@@ -104,7 +104,7 @@ def run(service: Service) -> int:
     def fetch_motion() -> None:  # off the lock: the vessel's reply needs Zenoh's thread
         if backlog:
             feed.at(backlog[0], 0)
-            with service.exclusive():
+            with runtime.exclusive():
                 work_through()
 
     def finished() -> bool:
@@ -114,19 +114,19 @@ def run(service: Service) -> int:
             return steps_done[0] >= n_steps
         return bool(backlog) and backlog[0] >= n_steps
 
-    service.ready()
+    runtime.ready()
     try:
-        service.run_inline(
+        runtime.run_inline(
             on_clock,
             finished,
             on_wake=fetch_motion,
-            stall_timeout=service.step_timeout if lockstep else None,
-            describe=lambda: f"after step {service.step}",
+            stall_timeout=runtime.step_timeout if lockstep else None,
+            describe=lambda: f"after step {runtime.step}",
         )
     finally:
         link.close()
         if bus is not None:
-            close_can_bus(service, bus)
+            close_can_bus(runtime, bus)
     return 0
 
 

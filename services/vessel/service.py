@@ -13,7 +13,7 @@ import numpy as np
 
 from bus_schemas import keys, messages
 from isp_hil.core.random_streams import rng_streams
-from isp_hil.runtime.service import Service, service_main
+from isp_hil.runtime.service import Runtime, service_main
 from isp_hil.runtime.transport.vessel_feed import chunk_half_steps
 from services.vessel.model import VesselModel
 
@@ -25,26 +25,26 @@ def build_chunk(model: VesselModel, n: int, h: float) -> messages.VesselChunk:
     return messages.VesselChunk(first, model.motion_rows(times))
 
 
-def run(service: Service) -> int:
-    scenario = service.config.scenario()
+def run(runtime: Runtime) -> int:
+    scenario = runtime.config.scenario()
     model = VesselModel(scenario.vessel, rng_streams(scenario.seed)["vessel"])
     h = 1.0 / scenario.controller.rate_hz
 
     def on_query(query) -> None:
-        service.events.put(("query", "", query))
+        runtime.events.put(("query", "", query))
 
-    queryable = service.session.declare_queryable(keys.vessel_motion(), on_query)
+    queryable = runtime.session.declare_queryable(keys.vessel_motion(), on_query)
     cache: dict[int, bytes] = {}
-    service.info(
+    runtime.info(
         "serving vessel motion",
         significant_roll_pitch_deg=list(np.rad2deg(model.significant_amplitudes()[:2])),
     )
-    service.ready()
+    runtime.ready()
     try:
-        while not service.stop.is_set():
-            event = service.next_event(HEALTH_TIMEOUT)
+        while not runtime.stop.is_set():
+            event = runtime.next_event(HEALTH_TIMEOUT)
             if event is None:
-                service.health()
+                runtime.health()
                 continue
             kind, _, query = event
             if kind != "query":
@@ -58,7 +58,7 @@ def run(service: Service) -> int:
                 if n < 0:
                     raise ValueError
             except ValueError:
-                service.count("bad_queries")
+                runtime.count("bad_queries")
                 query.reply_err(f"bad selector parameters {query.parameters!s}: need chunk=N >= 0")
                 query.drop()
                 continue
@@ -68,8 +68,8 @@ def run(service: Service) -> int:
                     del cache[old]
             query.reply(keys.vessel_motion(), cache[n])
             query.drop()
-            service.count("chunks_served")
-            service.health()
+            runtime.count("chunks_served")
+            runtime.health()
     finally:
         queryable.undeclare()
     return 0

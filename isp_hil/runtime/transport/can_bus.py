@@ -1,5 +1,5 @@
 """A service's CAN bus: the run config's python-can interface, whose frames go into
-the service's event queue; the drives, the INS and the controller open theirs here."""
+the runtime's event queue; the drives, the INS and the controller open theirs here."""
 
 from __future__ import annotations
 
@@ -8,58 +8,58 @@ import threading
 import can
 
 from bus_schemas import keys
-from isp_hil.runtime.service import Service, ServiceError
+from isp_hil.runtime.service import Runtime, ServiceError
 
 
-def open_can_bus(service: Service, ids: list[int], receive_own: bool = False) -> can.BusABC:
+def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) -> can.BusABC:
     """The CAN bus of the run config, receiving only the frames with these ids into
-    the service's event queue (and, with ``receive_own``, the ones it sends itself
-    that pass them): any python-can interface; the Zenoh one shares the service's
+    the runtime's event queue (and, with ``receive_own``, the ones it sends itself
+    that pass them): any python-can interface; the Zenoh one shares the runtime's
     session and filters in its callback, others get a reader thread."""
-    c = service.config.can
+    c = runtime.config.can
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
     kwargs = {"receive_own_messages": True} if receive_own else {}
     if c.interface == "zenoh":
         kwargs |= {
-            "session": service.session,
-            "on_receive": lambda msg: service.post(("can", "", msg)),
+            "session": runtime.session,
+            "on_receive": lambda msg: runtime.post(("can", "", msg)),
         }
     try:
         bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
     if c.interface != "zenoh":
-        start_can_reader(service, bus)
+        start_can_reader(runtime, bus)
     return bus
 
 
-def close_can_bus(service: Service, bus: can.BusABC) -> None:
+def close_can_bus(runtime: Runtime, bus: can.BusABC) -> None:
     """Shut the bus down, keeping what it counted: the frames it sent (for the
     recorder's nothing-lost check) and the payloads on its keys that were no frame."""
     sent = getattr(bus, "sent_frames", None)
     if sent is not None:
-        service.published[keys.can_frames(service.config.can.channel)] = sent
+        runtime.published[keys.can_frames(runtime.config.can.channel)] = sent
     rejected = getattr(bus, "rejected_frames", 0)
     if rejected:
-        service.count("rejected_can_payloads", rejected)
+        runtime.count("rejected_can_payloads", rejected)
     bus.shutdown()
 
 
-def start_can_reader(service: Service, bus: can.BusABC) -> threading.Thread:
-    """A thread that moves received frames into the service's event queue."""
+def start_can_reader(runtime: Runtime, bus: can.BusABC) -> threading.Thread:
+    """A thread that moves received frames into the runtime's event queue."""
 
     def read() -> None:
-        while not service.stop.is_set():
+        while not runtime.stop.is_set():
             try:
                 msg = bus.recv(timeout=0.2)
             except can.CanError as exc:
-                if service.stop.is_set():
+                if runtime.stop.is_set():
                     return
-                service.count("can_errors")
-                service.warn("CAN receive error", error=str(exc))
+                runtime.count("can_errors")
+                runtime.warn("CAN receive error", error=str(exc))
                 continue
             if msg is not None:
-                service.post(("can", "", msg))
+                runtime.post(("can", "", msg))
 
     thread = threading.Thread(target=read, name="can-reader", daemon=True)
     thread.start()

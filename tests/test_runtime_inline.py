@@ -1,4 +1,4 @@
-"""Service.run_inline: every input handled once, in order, one at a time, on the
+"""Runtime.run_inline: every input handled once, in order, one at a time, on the
 thread it arrives on; what the handler raises, or a stall, ends the wait."""
 
 from __future__ import annotations
@@ -9,19 +9,19 @@ import time
 import pytest
 
 from isp_hil.runtime.runconfig import RunConfig
-from isp_hil.runtime.service import Service, ServiceError
+from isp_hil.runtime.service import Runtime, ServiceError
 
 
-def make_service() -> Service:
-    service = Service("test", RunConfig(), session=None)
-    service.health = lambda *a, **k: None  # no session to publish on
-    return service
+def make_runtime() -> Runtime:
+    runtime = Runtime("test", RunConfig(), session=None)
+    runtime.health = lambda *a, **k: None  # no session to publish on
+    return runtime
 
 
 def test_queued_events_go_first_then_each_is_handled_once_in_order():
-    service = make_service()
-    service.post(("x", "", 0))
-    service.post(("x", "", 1))
+    runtime = make_runtime()
+    runtime.post(("x", "", 0))
+    runtime.post(("x", "", 1))
     seen: list[int] = []
 
     def handler(kind, key, n):
@@ -29,20 +29,20 @@ def test_queued_events_go_first_then_each_is_handled_once_in_order():
         if n < 5:
             # What a handler publishes and its own session delivers back at once (on
             # this thread): handled after this event and what came before, never inside it.
-            service.post(("x", "", n + 10))
+            runtime.post(("x", "", n + 10))
             assert seen[-1] == n
 
     def feed():
         for n in range(2, 5):
-            service.post(("x", "", n))
+            runtime.post(("x", "", n))
 
     threading.Timer(0.05, feed).start()
-    service.run_inline(handler, lambda: len(seen) >= 10, period_s=0.01)
+    runtime.run_inline(handler, lambda: len(seen) >= 10, period_s=0.01)
     assert seen == [0, 1, 10, 11, 2, 12, 3, 13, 4, 14]  # in the order they came
 
 
 def test_events_from_two_threads_are_handled_one_at_a_time():
-    service = make_service()
+    runtime = make_runtime()
     inside = []
     count = [0]
 
@@ -54,20 +54,20 @@ def test_events_from_two_threads_are_handled_one_at_a_time():
 
     def feed():
         for _ in range(2000):
-            service.post(("x", "", None))
+            runtime.post(("x", "", None))
 
     threads = [threading.Thread(target=feed) for _ in range(2)]
-    service.handle_inline(handler)
+    runtime.handle_inline(handler)
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    with service.exclusive():
+    with runtime.exclusive():
         assert count[0] == 4000
 
 
 def test_a_handler_error_is_raised_by_run_inline_and_later_events_are_dropped():
-    service = make_service()
+    runtime = make_runtime()
     seen = []
 
     def handler(kind, key, n):
@@ -77,21 +77,21 @@ def test_a_handler_error_is_raised_by_run_inline_and_later_events_are_dropped():
 
     def feed():
         for n in range(3):
-            service.post(("x", "", n))
+            runtime.post(("x", "", n))
 
     threading.Timer(0.05, feed).start()
     with pytest.raises(ServiceError, match="bad step"):
-        service.run_inline(handler, lambda: False, period_s=0.01)
+        runtime.run_inline(handler, lambda: False, period_s=0.01)
     assert seen == [0, 1]
-    service.post(("x", "", 9))  # after the wait: ignored, not queued, not raised
-    assert seen == [0, 1] and service.events.empty()
+    runtime.post(("x", "", 9))  # after the wait: ignored, not queued, not raised
+    assert seen == [0, 1] and runtime.events.empty()
 
 
 def test_a_stall_ends_the_wait_with_where_it_stood():
-    service = make_service()
+    runtime = make_runtime()
     start = time.monotonic()
     with pytest.raises(ServiceError, match=r"stalled in cycle 0 \(waiting for x\)"):
-        service.run_inline(
+        runtime.run_inline(
             lambda *e: None,
             lambda: False,
             period_s=0.05,
@@ -102,7 +102,7 @@ def test_a_stall_ends_the_wait_with_where_it_stood():
 
 
 def test_a_stop_signal_ends_the_wait():
-    service = make_service()
-    threading.Timer(0.1, lambda: (service.stop.set(), service.wake.set())).start()
-    service.run_inline(lambda *e: None, lambda: False, period_s=5.0)
-    assert service.stop.is_set()
+    runtime = make_runtime()
+    threading.Timer(0.1, lambda: (runtime.stop.set(), runtime.wake.set())).start()
+    runtime.run_inline(lambda *e: None, lambda: False, period_s=5.0)
+    assert runtime.stop.is_set()
