@@ -77,7 +77,7 @@ def heartbeat_id(node_id: int) -> int:
     return HEARTBEAT_BASE + _check_node(node_id)
 
 
-_NODE_SERVICES = (
+_NODE_OBJECTS = (
     (EMCY_BASE, "EMCY"),
     (TPDO_BASE[0], "TPDO1"),
     (RPDO_BASE[0], "RPDO1"),
@@ -94,9 +94,9 @@ _NODE_SERVICES = (
 
 
 def describe_cob_id(cob_id: int) -> tuple[str, int] | None:
-    """(service, node id) of an 11-bit COB-ID of the pre-defined connection set.
+    """(communication object, node id) of an 11-bit COB-ID of the pre-defined connection set.
 
-    Node id 0 for the broadcast services (NMT, SYNC, TIME, LSS); None for an id
+    Node id 0 for the broadcast objects (NMT, SYNC, TIME, LSS); None for an id
     outside the pre-defined connection set.
     """
     if cob_id == NMT_ID:
@@ -107,7 +107,7 @@ def describe_cob_id(cob_id: int) -> tuple[str, int] | None:
         return ("TIME", 0)
     if cob_id in LSS_IDS:
         return ("LSS", 0)
-    for base, name in _NODE_SERVICES:
+    for base, name in _NODE_OBJECTS:
         if base < cob_id <= base + 0x7F:
             return (name, cob_id - base)
     return None

@@ -73,14 +73,14 @@ OBJECTS = ("SYNC", "TPDO", "RPDO", "NMT", "HEARTBEAT", "EMCY", "SDO")
 def can_object(cob_id: int) -> tuple[str, int | None]:
     """(object, node) of a CANopen frame by its COB-ID (pre-defined connection set).
 
-    The object is the service ``drive_profile.describe_cob_id`` names, without its number or
-    direction (TPDO2 -> TPDO, SDO_TX -> SDO); node None for the broadcast services.
+    The object is the one ``drive_profile.describe_cob_id`` names, without its number or
+    direction (TPDO2 -> TPDO, SDO_TX -> SDO); node None for the broadcast objects.
     """
     described = drive_profile.describe_cob_id(cob_id)
     if described is None:
         return "OTHER", None
-    service, node = described
-    return service.split("_")[0].rstrip("1234"), node or None
+    name, node = described
+    return name.split("_")[0].rstrip("1234"), node or None
 
 
 @dataclass
