@@ -55,13 +55,12 @@ class FaultyBus:
         frames never pass the injector, and are not counted in ``sent``."""
         return self.bus.send_periodic(msg, period, duration)
 
-    def advance(self, cycle: int, t: float) -> int:
-        """Enter a cycle: send the delayed frames that are due; returns how many."""
+    def advance(self, cycle: int, t: float) -> None:
+        """Enter a cycle: send the delayed frames that are due."""
         self.cycle, self.t = cycle, t
         if not self._delayed:
-            return 0
+            return
         due = [m for c, m in self._delayed if c <= cycle]
         self._delayed = [(c, m) for c, m in self._delayed if c > cycle]
         for msg in due:
             self._put(msg)
-        return len(due)
