@@ -51,6 +51,7 @@ from bus_schemas import drive_profile
 from bus_schemas.drive_profile import Cia402State as S
 from bus_schemas.pdo import codec_of
 from isp_hil.runtime.transport.canopen_glue import (
+    CanSender,
     CountingNetwork,
     FrameTime,
     HandleListener,
@@ -174,7 +175,7 @@ class CanopenMaster(FrameTime):
 
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: CanSender,  # a can.BusABC for notifier=True and receiving(): a Notifier reads it
         node_ids: Iterable[int] = drive_profile.DRIVE_NODE_IDS,
         *,
         eds: str | os.PathLike[str] = drive_profile.EDS_PATH,

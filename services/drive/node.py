@@ -49,6 +49,7 @@ from bus_schemas import drive_profile
 from bus_schemas.drive_profile import Cia402State
 from bus_schemas.pdo import PdoLayoutError, codec_of
 from isp_hil.runtime.transport.canopen_glue import (
+    CanSender,
     CountingNetwork,
     FrameTime,
     HandleListener,
@@ -98,7 +99,7 @@ class DriveNode(FrameTime):
 
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: CanSender,  # a can.BusABC where notifier=True: the Notifier reads it
         node_id: int,
         drive: CiA402Drive,
         *,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import Protocol
 
 import can
 import canopen
@@ -13,10 +14,21 @@ from bus_schemas import drive_profile
 log = logging.getLogger(__name__)
 
 
+class CanSender(Protocol):
+    """What a CountingNetwork and canopen use of its bus: a python-can bus, or a
+    FaultyBus in front of one (isp_hil.runtime.fault_bus), which only sends."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None: ...
+
+    def send_periodic(
+        self, msg: can.Message, period: float, duration: float | None = None
+    ) -> can.broadcastmanager.CyclicSendTaskABC: ...
+
+
 class CountingNetwork(canopen.Network):
     """A canopen Network that never starts a Notifier of its own and counts sends."""
 
-    def __init__(self, bus: can.BusABC, counters: drive_profile.FrameCounters):
+    def __init__(self, bus: CanSender, counters: drive_profile.FrameCounters):
         super().__init__(bus)
         self._counters = counters
 
