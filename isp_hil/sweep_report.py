@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 
 from isp_hil.sweep import NONDETERMINISTIC, RESULTS, read_table
 
@@ -218,30 +219,6 @@ def _finish(fig, path: Path, plt) -> Path:
     return path
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)  # round-trips; inf and nan are TOML too
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML for {v!r}")  # pragma: no cover
-
-
-def to_toml(data: dict, prefix: str = "") -> str:
-    """A scenario dict (values and nested tables) as TOML that load_scenario reads back."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            name = f"{prefix}.{k}" if prefix else k
-            lines += ["", f"[{name}]", to_toml(v, name).rstrip("\n")]
-    return "\n".join(lines) + "\n"
-
-
 def rerun_worst(row: dict, out: Path, params: list[str]) -> str:
     """The worst run again with ``isp-hil sim --out`` into out/worst, for its plots (not
     again if it is there already); says how to repeat it and whether its metrics agree
@@ -260,7 +237,8 @@ def rerun_worst(row: dict, out: Path, params: list[str]) -> str:
     if not (marker.exists() and marker.read_text().strip() == row["run_id"]):
         folder.mkdir(parents=True, exist_ok=True)
         marker.unlink(missing_ok=True)
-        (folder / "scenario.toml").write_text(to_toml(json.loads(row["scenario_json"])))
+        # to_dict form: every value set, none None (TOML has no null)
+        (folder / "scenario.toml").write_text(tomli_w.dumps(json.loads(row["scenario_json"])))
         if row["faults_toml"] is not None:
             (folder / "faults.toml").write_text(row["faults_toml"])
         proc = subprocess.run(

@@ -17,10 +17,10 @@ from pathlib import Path
 import psutil
 import pyarrow.parquet as pq
 import pytest
+import tomli_w
 
 from isp_hil.runtime.scenario import load_scenario, to_dict
 from isp_hil.sweep import NONDETERMINISTIC, PlanError, load_plan, parse_plan, read_rows, run_sweep
-from isp_hil.sweep_report import to_toml
 
 SIM_METRICS = (
     "duration_s",
@@ -168,7 +168,7 @@ def test_scenario_toml_round_trip():
     scenario.ins.gyro_noise_dps = 1e-05
     path = Path(os.environ.get("TMPDIR", "/tmp")) / f"sweep-round-trip-{os.getpid()}.toml"
     try:
-        path.write_text(to_toml(to_dict(scenario)))
+        path.write_text(tomli_w.dumps(to_dict(scenario)))
         assert to_dict(load_scenario(path)) == to_dict(scenario)
     finally:
         path.unlink(missing_ok=True)
@@ -210,7 +210,7 @@ def test_rows_equal_isp_hil_sim_json_one_by_one(two_workers):
 
     def sim(row):
         path = folder / f"run-{row['run_id']}.toml"
-        path.write_text(to_toml(json.loads(row["scenario_json"])))
+        path.write_text(tomli_w.dumps(json.loads(row["scenario_json"])))
         proc = subprocess.run(
             [sys.executable, "-m", "isp_hil.cli", "sim", "--scenario", str(path), "--json"],
             capture_output=True,
