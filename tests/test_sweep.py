@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -49,14 +48,22 @@ settle_s = 2.0
 """
 
 
+SWEEP = [sys.executable, "-m", "isp_hil.cli", "sweep"]
+
+
 def sweep_cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "isp_hil.cli", "sweep", *args],
+        [*SWEEP, *args],
         capture_output=True,
         text=True,
         timeout=600,
         **kwargs,
     )
+
+
+def sweep_on_scheduler(plan: Path, out: Path, address: str) -> list[str]:
+    """The command of a quiet sweep of plan into out on the Dask scheduler at address."""
+    return [*SWEEP, str(plan), "--out", str(out), "--scheduler", address, "--quiet"]
 
 
 def rows_of(out: Path) -> list[dict]:
@@ -260,7 +267,7 @@ def test_one_worker_interrupted_then_resumed_equals_two_workers(two_workers, tmp
     2 workers gave."""
     folder, _, _ = two_workers
     plan, out = folder / "plan.toml", tmp_path / "out"
-    cmd = [sys.executable, "-m", "isp_hil.cli", "sweep", str(plan), "--out", str(out)]
+    cmd = [*SWEEP, str(plan), "--out", str(out)]
     # In a session of its own, so that Ctrl-C can reach the whole group, as in a terminal.
     proc = subprocess.Popen(
         [*cmd, "--workers", "1", "--quiet"],
@@ -346,18 +353,7 @@ def test_a_killed_worker_loses_only_its_run(two_workers, tmp_path):
     client = Client(cluster)
     try:
         proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "isp_hil.cli",
-                "sweep",
-                str(plan),
-                "--out",
-                str(tmp_path / "out"),
-                "--scheduler",
-                cluster.scheduler_address,
-                "--quiet",
-            ],
+            sweep_on_scheduler(plan, tmp_path / "out", cluster.scheduler_address),
             stderr=subprocess.PIPE,
             text=True,
         )
@@ -387,33 +383,6 @@ def test_a_killed_worker_loses_only_its_run(two_workers, tmp_path):
 
 
 # --------------------------------------------------------------------------- two hosts
-
-
-def ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True)
-
-
-@pytest.fixture
-def two_hosts():
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.skip("needs root and iproute2 for ip netns")
-    tag = f"{os.getpid() % 100000}"
-    ns = (f"isp-swa-{tag}", f"isp-swb-{tag}")
-    veth = (f"swa{tag}", f"swb{tag}")
-    addrs = ("10.231.9.1", "10.231.9.2")  # exist only inside the two namespaces
-    try:
-        for n in ns:
-            ip("netns", "add", n)
-        ip("link", "add", veth[0], "type", "veth", "peer", "name", veth[1])
-        for n, v, a in zip(ns, veth, addrs, strict=True):
-            ip("link", "set", v, "netns", n)
-            ip("-n", n, "addr", "add", f"{a}/24", "dev", v)
-            ip("-n", n, "link", "set", v, "up")
-            ip("-n", n, "link", "set", "lo", "up")
-        yield ns, addrs
-    finally:
-        for n in ns:  # deleting a namespace deletes its end of the veth pair too
-            subprocess.run(["ip", "netns", "del", n], capture_output=True)
 
 
 @pytest.mark.netns
@@ -476,16 +445,7 @@ def test_sweep_across_two_hosts(two_hosts, tmp_path):
                 "netns",
                 "exec",
                 ns_a,
-                sys.executable,
-                "-m",
-                "isp_hil.cli",
-                "sweep",
-                str(plan),
-                "--out",
-                str(tmp_path / "out"),
-                "--scheduler",
-                scheduler_address,
-                "--quiet",
+                *sweep_on_scheduler(plan, tmp_path / "out", scheduler_address),
                 "--json",
             ],
             capture_output=True,
