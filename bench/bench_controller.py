@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import can
+import launch
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -158,20 +159,13 @@ def main() -> None:
         mcap = args.recording
         if mcap is None:
             mcap = tmp / "lockstep.mcap"
-            p = subprocess.run(
-                [
-                    "bash",
-                    str(ROOT / "ops" / "start_all.sh"),
-                    "--json",
-                    "--duration",
-                    str(args.duration + 1),
-                    "--record",
-                    str(mcap),
-                    "--run-dir",
-                    str(tmp / "rec"),
-                ],
-                capture_output=True,
-                text=True,
+            p = launch.start_all(
+                "--duration",
+                str(args.duration + 1),
+                "--record",
+                str(mcap),
+                "--run-dir",
+                str(tmp / "rec"),
                 timeout=3600,
             )
             if p.returncode != 0:

@@ -28,24 +28,17 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import launch
 
 
 def run_start_all(*args: str) -> dict:
     # start_all's sessions come from isp_hil.runtime.transport.zenoh_session: multicast
     # scouting off, explicit loopback endpoints (peers gossip through the router).
     with tempfile.TemporaryDirectory() as tmp:
-        p = subprocess.run(
-            ["bash", str(ROOT / "ops" / "start_all.sh"), "--json", "--run-dir", tmp, *args],
-            capture_output=True,
-            text=True,
-            timeout=3600,
-        )
+        p = launch.start_all("--run-dir", tmp, *args, timeout=3600)
     if p.returncode != 0:
         sys.exit(f"start_all {' '.join(args)} failed:\n{p.stderr[-2000:]}")
     return json.loads(p.stdout)

@@ -9,23 +9,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import tempfile
 from pathlib import Path
 
+import launch
 import numpy as np
 
 from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def plan(text: str, tmp: Path):
-    path = tmp / f"plan{abs(hash(text))}.toml"
-    path.write_text(text)
-    return load_fault_plan(path)
+def run_with_faults(duration: float, plan: str, tmp: Path):
+    """The embedded run of the default scenario under the fault plan ``plan`` (TOML)."""
+    path = tmp / f"plan{abs(hash(plan))}.toml"
+    path.write_text(plan)
+    return run(Scenario(duration_s=duration), progress=False, faults=load_fault_plan(path))
 
 
 def window_max(series, t0, t1) -> list[float]:
@@ -45,12 +44,8 @@ def main() -> None:
         base = run(Scenario(duration_s=d), progress=False)
         print(f"no fault: RPY max t>=10 s {base.metrics['rpy_err_max_deg']}")
         for frac in (0.01, 0.05, 0.20):
-            r = run(
-                Scenario(duration_s=d),
-                progress=False,
-                faults=plan(
-                    f'[[fault]]\nkind = "can_drop"\nobjects = ["TPDO"]\nfraction = {frac}\n', tmp
-                ),
+            r = run_with_faults(
+                d, f'[[fault]]\nkind = "can_drop"\nobjects = ["TPDO"]\nfraction = {frac}\n', tmp
             )
             print(
                 f"{frac:.0%} of TPDOs dropped: RPY max t>=10 s {r.metrics['rpy_err_max_deg']}, "
@@ -58,22 +53,16 @@ def main() -> None:
                 f"sliding accuracy {r.metrics['sliding_accuracy']:.2e}, holds {r.metrics['holds']}"
             )
         t_step = d / 2
-        r = run(
-            Scenario(duration_s=d),
-            progress=False,
-            faults=plan(
-                f'[[fault]]\nkind = "gyro_bias"\ndps = [0.05, 0.05, 0.0]\nstart_s = {t_step}\n', tmp
-            ),
+        r = run_with_faults(
+            d, f'[[fault]]\nkind = "gyro_bias"\ndps = [0.05, 0.05, 0.0]\nstart_s = {t_step}\n', tmp
         )
         print(
             f"gyro bias step 0.05 deg/s (roll, pitch axes) at {t_step:g} s: RPY max "
             f"before {window_max(r.series, 10, t_step)}, after {window_max(r.series, t_step, d)}"
         )
         t0, t1 = d / 2, d / 2 + 2.0
-        r = run(
-            Scenario(duration_s=d),
-            progress=False,
-            faults=plan(f'[[fault]]\nkind = "ins_outage"\nstart_s = {t0}\nend_s = {t1}\n', tmp),
+        r = run_with_faults(
+            d, f'[[fault]]\nkind = "ins_outage"\nstart_s = {t0}\nend_s = {t1}\n', tmp
         )
         print(
             f"INS outage {t0:g}-{t1:g} s: holds {r.metrics['holds']}, RPY max during "
@@ -91,24 +80,17 @@ def kill_to_torque_off(tmp: Path) -> None:
     faults = tmp / "kill.toml"
     faults.write_text('[[fault]]\nkind = "kill"\nservice = "controller"\nstart_s = 4.0\n')
     run_dir = tmp / "kill"
-    p = subprocess.run(
-        [
-            "bash",
-            str(ROOT / "ops" / "start_all.sh"),
-            "--json",
-            "--duration",
-            "7",
-            "--clock",
-            "realtime",
-            "--scenario",
-            str(scen),
-            "--faults",
-            str(faults),
-            "--run-dir",
-            str(run_dir),
-        ],
-        capture_output=True,
-        text=True,
+    p = launch.start_all(
+        "--duration",
+        "7",
+        "--clock",
+        "realtime",
+        "--scenario",
+        str(scen),
+        "--faults",
+        str(faults),
+        "--run-dir",
+        str(run_dir),
         timeout=900,
     )
     if p.returncode != 0:
