@@ -14,7 +14,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from e2e import ROOT, free_port, wait_port
+from e2e import ROOT, free_port, router, wait_port
 from mcap.reader import make_reader
 
 from bus_schemas import can_frame, drive_profile, keys, mcap_channels, messages
@@ -452,6 +452,15 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 15.0) -> i
     return proc.returncode
 
 
+def _start_recorder(config: Path, out: Path, **kw) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
+        + ["--out", str(out), "--log-level", "WARNING"],
+        cwd=ROOT,
+        **kw,
+    )
+
+
 def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     from isp_hil.runtime.transport.zenoh_session import open_session
 
@@ -461,59 +470,46 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     config.write_text(f'[run]\nrun_dir = "{tmp_path}"\n[zenoh]\nconnect = ["{endpoint}"]\n')
     out = tmp_path / "f.mcap"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-        env=env,
-    )
-    recorder = None
-    session = None
-    try:
+    with router(port):
         wait_port(port)
-        recorder = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
-            + ["--out", str(out), "--log-level", "WARNING"],
-            cwd=ROOT,
-            env=env,
-        )
-        session = open_session("client", [endpoint])
-        health: list[dict] = []
-        sub = session.declare_subscriber(
-            keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
-        )
-        deadline = time.monotonic() + 30
-        while not any(h["state"] == "ready" for h in health):
-            assert time.monotonic() < deadline, "the recorder never said ready"
-            assert recorder.poll() is None, "the recorder died"
-            time.sleep(0.05)
-        samples, _ = every_kind()
-        n = 40
-        published: dict[str, int] = {}
-        pubs = {}
-        import zenoh
+        recorder = _start_recorder(config, out, env=env)
+        session = None
+        try:
+            session = open_session("client", [endpoint])
+            health: list[dict] = []
+            sub = session.declare_subscriber(
+                keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
+            )
+            deadline = time.monotonic() + 30
+            while not any(h["state"] == "ready" for h in health):
+                assert time.monotonic() < deadline, "the recorder never said ready"
+                assert recorder.poll() is None, "the recorder died"
+                time.sleep(0.05)
+            samples, _ = every_kind()
+            n = 40
+            published: dict[str, int] = {}
+            pubs = {}
+            import zenoh
 
-        for _ in range(n // 5):
-            for key, payload in samples:
-                if key not in pubs:
-                    pubs[key] = session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.BLOCK
-                    )
-                pubs[key].put(payload)
-                published[key] = published.get(key, 0) + 1
-        total = sum(published.values())
-        deadline = time.monotonic() + 30
-        while not health or health[-1]["counters"]["samples"] < total:
-            assert time.monotonic() < deadline, f"recorded {health[-1]['counters']} of {total}"
-            time.sleep(0.1)
-        sub.undeclare()
-        assert _stop(recorder) == 0
-    finally:
-        if session is not None:
-            session.close()
-        if recorder is not None:
+            for _ in range(n // 5):
+                for key, payload in samples:
+                    if key not in pubs:
+                        pubs[key] = session.declare_publisher(
+                            key, congestion_control=zenoh.CongestionControl.BLOCK
+                        )
+                    pubs[key].put(payload)
+                    published[key] = published.get(key, 0) + 1
+            total = sum(published.values())
+            deadline = time.monotonic() + 30
+            while not health or health[-1]["counters"]["samples"] < total:
+                assert time.monotonic() < deadline, f"recorded {health[-1]['counters']} of {total}"
+                time.sleep(0.1)
+            sub.undeclare()
+            assert _stop(recorder) == 0
+        finally:
+            if session is not None:
+                session.close()
             _stop(recorder, signal.SIGKILL)
-        _stop(router)
     counts = json.loads((tmp_path / "f.mcap.counts.json").read_text())
     assert counts == summary_counts(out)
     # what the same samples give offline, in the order they were published
@@ -731,12 +727,7 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
     write_all(path, samples, step_ns=NS // 1000)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-    )
-    try:
+    with router(port):
         wait_port(port)
         rx, tx = open_session("client", [endpoint]), open_session("client", [endpoint])
         try:
@@ -788,8 +779,6 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
         assert [(keys.gathered(k), p) for k, p in got] == samples
         n_can = sum(1 for k, p in samples if k == CAN_KEY and p[:1] == b"\x01")
         assert stats["can_sent"] == len(frames) == n_can
-    finally:
-        _stop(router)
 
 
 # --- end to end: a real lockstep run, recorded, replayed offline --------------------------------
@@ -802,33 +791,22 @@ def test_a_recorded_lockstep_run_replays_identically_through_the_controller(tmp_
     config = tmp_path / "rec.toml"
     config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\n')
     out = tmp_path / "run.mcap"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-    )
-    recorder = None
-    try:
+    with router(port):
         wait_port(port)
-        recorder = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
-            + ["--out", str(out), "--log-level", "WARNING"],
-            cwd=ROOT,
-        )
-        time.sleep(3.0)
-        run = subprocess.run(
-            ["bash", str(ROOT / "ops" / "start_all.sh"), "--no-router", "--zenoh", endpoint]
-            + ["--duration", "1", "--run-dir", str(tmp_path / "run"), "--json"],
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        assert run.returncode == 0, run.stderr[-3000:]
-        assert _stop(recorder) == 0
-    finally:
-        if recorder is not None:
+        recorder = _start_recorder(config, out)
+        try:
+            time.sleep(3.0)
+            run = subprocess.run(
+                ["bash", str(ROOT / "ops" / "start_all.sh"), "--no-router", "--zenoh", endpoint]
+                + ["--duration", "1", "--run-dir", str(tmp_path / "run"), "--json"],
+                capture_output=True,
+                text=True,
+                timeout=600,
+            )
+            assert run.returncode == 0, run.stderr[-3000:]
+            assert _stop(recorder) == 0
+        finally:
             _stop(recorder, signal.SIGKILL)
-        _stop(router)
     result = compare_controller(out, controller_config("stc"))
     assert result.ok and result.compared >= 990, result.as_dict()
     series, info = series_from_recording(out)
