@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -172,6 +173,17 @@ def test_a_cyclic_sync_opens_the_controllers_cycles_in_real_time(tmp_path):
     assert np.any(plant["tau"] != 0)
 
 
+def assert_replays_through_stc(mcap: Path) -> None:
+    """``isp-hil replay --controller stc``: a fresh controller gives the recorded torques."""
+    p = subprocess.run(
+        [sys.executable, "-m", "isp_hil.cli", "replay", str(mcap), "--controller", "stc"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stdout + p.stderr
+
+
 def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
     run_dir, mcap = tmp_path / "run", tmp_path / "run.mcap"
     metrics, _ = start_all("--duration", "1", "--record", str(mcap), "--run-dir", str(run_dir))
@@ -185,13 +197,7 @@ def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
             assert recorded.get(key) == n, key
     assert published["isp/v1/can/can0"] > 9000
     # The recording feeds a fresh controller: the same torque commands, cycle for cycle.
-    p = subprocess.run(
-        [sys.executable, "-m", "isp_hil.cli", "replay", str(mcap), "--controller", "stc"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert p.returncode == 0, p.stdout + p.stderr
+    assert_replays_through_stc(mcap)
     p = subprocess.run(
         [
             sys.executable,
@@ -243,10 +249,4 @@ def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
         }
 
     assert channels(sim_mcap) == channels(mcap)
-    p = subprocess.run(
-        [sys.executable, "-m", "isp_hil.cli", "replay", str(sim_mcap), "--controller", "stc"],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert p.returncode == 0, p.stdout + p.stderr
+    assert_replays_through_stc(sim_mcap)

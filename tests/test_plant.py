@@ -64,6 +64,11 @@ def potential_energy(q, g=9.81):
     return sum(MASS[i] * g * (o + R @ COM[i])[2] for i, (R, o) in enumerate(body_poses(q)))
 
 
+def central_gradient(f, q, eps=1e-6):
+    """The gradient of f at q, by central differences."""
+    return [(f(q + eps * e) - f(q - eps * e)) / (2 * eps) for e in np.eye(3)]
+
+
 def test_mass_matrix_at_zero_matches_checked_values():
     M, _ = IspDynamics().terms(np.zeros(3), np.zeros(3), level_base())
     expected = [
@@ -91,12 +96,7 @@ def test_mass_matrix_equals_hand_derived_kinetic_energy(seed):
 def test_gravity_torque_is_gradient_of_potential_energy(seed):
     q = np.random.default_rng(seed).uniform(-1.2, 1.2, 3)
     _, tau = IspDynamics().terms(q, np.zeros(3), level_base())
-    eps = 1e-6
-    grad = [
-        (potential_energy(q + eps * e) - potential_energy(q - eps * e)) / (2 * eps)
-        for e in np.eye(3)
-    ]
-    np.testing.assert_allclose(tau, grad, atol=1e-6)
+    np.testing.assert_allclose(tau, central_gradient(potential_energy, q), atol=1e-6)
 
 
 def test_free_motion_conserves_energy_with_rk4():
@@ -156,12 +156,7 @@ def test_rotating_base_torque_matches_hand_derived_lagrangian():
             e += 0.5 * MASS[i] * v @ v + 0.5 * w_body @ INERTIA[i] @ w_body
         return potential_energy(qq) - e
 
-    eps = 1e-6
-    grad = [
-        (lagrangian_potential(q + eps * e) - lagrangian_potential(q - eps * e)) / (2 * eps)
-        for e in np.eye(3)
-    ]
-    np.testing.assert_allclose(tau, grad, atol=1e-6)
+    np.testing.assert_allclose(tau, central_gradient(lagrangian_potential, q), atol=1e-6)
 
 
 def test_uniform_base_velocity_changes_nothing():
