@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -452,30 +453,38 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 15.0) -> i
     return proc.returncode
 
 
-def _start_recorder(config: Path, out: Path, **kw) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
-        + ["--out", str(out), "--log-level", "WARNING"],
-        cwd=ROOT,
-        **kw,
-    )
+@contextmanager
+def _recorder_on_a_router(tmp_path: Path, out: Path, run_section: str = "", **kw):
+    """A router on a free port and the recorder service on it, recording to out, for a
+    with-block: yields (router endpoint, recorder process). The recorder, if still
+    running, is killed at the end, then the router stopped."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = tmp_path / "recorder.toml"
+    config.write_text(f'{run_section}[zenoh]\nconnect = ["{endpoint}"]\n')
+    with router(port):
+        wait_port(port)
+        recorder = subprocess.Popen(
+            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
+            + ["--out", str(out), "--log-level", "WARNING"],
+            cwd=ROOT,
+            **kw,
+        )
+        try:
+            yield endpoint, recorder
+        finally:
+            _stop(recorder, signal.SIGKILL)
 
 
 def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     from isp_hil.runtime.transport.zenoh_session import open_session
 
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    config = tmp_path / "run.toml"
-    config.write_text(f'[run]\nrun_dir = "{tmp_path}"\n[zenoh]\nconnect = ["{endpoint}"]\n')
     out = tmp_path / "f.mcap"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    with router(port):
-        wait_port(port)
-        recorder = _start_recorder(config, out, env=env)
-        session = None
+    run_section = f'[run]\nrun_dir = "{tmp_path}"\n'
+    with _recorder_on_a_router(tmp_path, out, run_section, env=env) as (endpoint, recorder):
+        session = open_session("client", [endpoint])
         try:
-            session = open_session("client", [endpoint])
             health: list[dict] = []
             sub = session.declare_subscriber(
                 keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
@@ -507,9 +516,7 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
             sub.undeclare()
             assert _stop(recorder) == 0
         finally:
-            if session is not None:
-                session.close()
-            _stop(recorder, signal.SIGKILL)
+            session.close()
     counts = json.loads((tmp_path / "f.mcap.counts.json").read_text())
     assert counts == summary_counts(out)
     # what the same samples give offline, in the order they were published
@@ -786,27 +793,18 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
 
 @pytest.mark.slow
 def test_a_recorded_lockstep_run_replays_identically_through_the_controller(tmp_path):
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    config = tmp_path / "rec.toml"
-    config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\n')
     out = tmp_path / "run.mcap"
-    with router(port):
-        wait_port(port)
-        recorder = _start_recorder(config, out)
-        try:
-            time.sleep(3.0)
-            run = subprocess.run(
-                ["bash", str(ROOT / "ops" / "start_all.sh"), "--no-router", "--zenoh", endpoint]
-                + ["--duration", "1", "--run-dir", str(tmp_path / "run"), "--json"],
-                capture_output=True,
-                text=True,
-                timeout=600,
-            )
-            assert run.returncode == 0, run.stderr[-3000:]
-            assert _stop(recorder) == 0
-        finally:
-            _stop(recorder, signal.SIGKILL)
+    with _recorder_on_a_router(tmp_path, out) as (endpoint, recorder):
+        time.sleep(3.0)
+        run = subprocess.run(
+            ["bash", str(ROOT / "ops" / "start_all.sh"), "--no-router", "--zenoh", endpoint]
+            + ["--duration", "1", "--run-dir", str(tmp_path / "run"), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert run.returncode == 0, run.stderr[-3000:]
+        assert _stop(recorder) == 0
     result = compare_controller(out, controller_config("stc"))
     assert result.ok and result.compared >= 990, result.as_dict()
     series, info = series_from_recording(out)
