@@ -724,6 +724,24 @@ def test_replay_restarts_the_law_after_a_hold_as_the_service_does(tmp_path):
     assert result.first_difference["step"] == 60  # the first cycle after the hold
 
 
+@contextmanager
+def _gathering(session, count: int):
+    """The (key, payload) samples session receives on every key during a with-block,
+    and after it until count have arrived (10 s at most)."""
+    got: list[tuple[str, bytes]] = []
+    sub = session.declare_subscriber(
+        keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
+    )
+    time.sleep(0.5)  # for the subscription to reach the router
+    try:
+        yield got
+        deadline = time.monotonic() + 10
+        while len(got) < count and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+
+
 def test_replay_republishes_every_sample_on_its_key(tmp_path):
     """At speed max onto a real router, received by a client session in order."""
     from isp_hil.recording_cli import republish
@@ -738,27 +756,21 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
         wait_port(port)
         rx, tx = open_session("client", [endpoint]), open_session("client", [endpoint])
         try:
-            got = []
-            sub = rx.declare_subscriber(
-                keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
-            )
-            time.sleep(0.5)
-            bus = can.Bus(interface="virtual", channel="replay-test", receive_own_messages=False)
-            peer = can.Bus(interface="virtual", channel="replay-test")
-            try:
-                t0 = time.monotonic()
-                stats = republish(path, 20.0, tx, bus)  # 86 ms of log time at 20x
-                assert time.monotonic() - t0 < 2.0
-                frames = []
-                while (m := peer.recv(0.2)) is not None:
-                    frames.append(m)
-            finally:
-                bus.shutdown()
-                peer.shutdown()
-            deadline = time.monotonic() + 10
-            while len(got) < len(samples) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sub.undeclare()
+            with _gathering(rx, len(samples)) as got:
+                bus = can.Bus(
+                    interface="virtual", channel="replay-test", receive_own_messages=False
+                )
+                peer = can.Bus(interface="virtual", channel="replay-test")
+                try:
+                    t0 = time.monotonic()
+                    stats = republish(path, 20.0, tx, bus)  # 86 ms of log time at 20x
+                    assert time.monotonic() - t0 < 2.0
+                    frames = []
+                    while (m := peer.recv(0.2)) is not None:
+                        frames.append(m)
+                finally:
+                    bus.shutdown()
+                    peer.shutdown()
         finally:
             rx.close()
             tx.close()
@@ -771,16 +783,8 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
         # the command line: as fast as possible onto the router
         rx = open_session("client", [endpoint])
         try:
-            got.clear()
-            sub = rx.declare_subscriber(
-                keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
-            )
-            time.sleep(0.5)
-            assert replay_main([str(path), "--speed", "max", "--connect", endpoint]) == 0
-            deadline = time.monotonic() + 10
-            while len(got) < len(samples) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sub.undeclare()
+            with _gathering(rx, len(samples)) as got:
+                assert replay_main([str(path), "--speed", "max", "--connect", endpoint]) == 0
         finally:
             rx.close()
         assert [(keys.gathered(k), p) for k, p in got] == samples
