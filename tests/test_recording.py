@@ -9,12 +9,13 @@ import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
-from e2e import ROOT, free_port, wait_port
+from e2e import ROOT, free_port, router, wait_port
 from mcap.reader import make_reader
 
 from bus_schemas import can_frame, drive_profile, keys, mcap_channels, messages
@@ -452,68 +453,70 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 15.0) -> i
     return proc.returncode
 
 
-def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
-    from isp_hil.runtime.transport.zenoh_session import open_session
-
+@contextmanager
+def _recorder_on_a_router(tmp_path: Path, out: Path, run_section: str = "", **kw):
+    """A router on a free port and the recorder service on it, recording to out, for a
+    with-block: yields (router endpoint, recorder process). The recorder, if still
+    running, is killed at the end, then the router stopped."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    config = tmp_path / "run.toml"
-    config.write_text(f'[run]\nrun_dir = "{tmp_path}"\n[zenoh]\nconnect = ["{endpoint}"]\n')
-    out = tmp_path / "f.mcap"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-        env=env,
-    )
-    recorder = None
-    session = None
-    try:
+    config = tmp_path / "recorder.toml"
+    config.write_text(f'{run_section}[zenoh]\nconnect = ["{endpoint}"]\n')
+    with router(port):
         wait_port(port)
         recorder = subprocess.Popen(
             [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
             + ["--out", str(out), "--log-level", "WARNING"],
             cwd=ROOT,
-            env=env,
+            **kw,
         )
-        session = open_session("client", [endpoint])
-        health: list[dict] = []
-        sub = session.declare_subscriber(
-            keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
-        )
-        deadline = time.monotonic() + 30
-        while not any(h["state"] == "ready" for h in health):
-            assert time.monotonic() < deadline, "the recorder never said ready"
-            assert recorder.poll() is None, "the recorder died"
-            time.sleep(0.05)
-        samples, _ = every_kind()
-        n = 40
-        published: dict[str, int] = {}
-        pubs = {}
-        import zenoh
-
-        for _ in range(n // 5):
-            for key, payload in samples:
-                if key not in pubs:
-                    pubs[key] = session.declare_publisher(
-                        key, congestion_control=zenoh.CongestionControl.BLOCK
-                    )
-                pubs[key].put(payload)
-                published[key] = published.get(key, 0) + 1
-        total = sum(published.values())
-        deadline = time.monotonic() + 30
-        while not health or health[-1]["counters"]["samples"] < total:
-            assert time.monotonic() < deadline, f"recorded {health[-1]['counters']} of {total}"
-            time.sleep(0.1)
-        sub.undeclare()
-        assert _stop(recorder) == 0
-    finally:
-        if session is not None:
-            session.close()
-        if recorder is not None:
+        try:
+            yield endpoint, recorder
+        finally:
             _stop(recorder, signal.SIGKILL)
-        _stop(router)
+
+
+def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
+    from isp_hil.runtime.transport.zenoh_session import open_session
+
+    out = tmp_path / "f.mcap"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run_section = f'[run]\nrun_dir = "{tmp_path}"\n'
+    with _recorder_on_a_router(tmp_path, out, run_section, env=env) as (endpoint, recorder):
+        session = open_session("client", [endpoint])
+        try:
+            health: list[dict] = []
+            sub = session.declare_subscriber(
+                keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
+            )
+            deadline = time.monotonic() + 30
+            while not any(h["state"] == "ready" for h in health):
+                assert time.monotonic() < deadline, "the recorder never said ready"
+                assert recorder.poll() is None, "the recorder died"
+                time.sleep(0.05)
+            samples, _ = every_kind()
+            n = 40
+            published: dict[str, int] = {}
+            pubs = {}
+            import zenoh
+
+            for _ in range(n // 5):
+                for key, payload in samples:
+                    if key not in pubs:
+                        pubs[key] = session.declare_publisher(
+                            key, congestion_control=zenoh.CongestionControl.BLOCK
+                        )
+                    pubs[key].put(payload)
+                    published[key] = published.get(key, 0) + 1
+            total = sum(published.values())
+            deadline = time.monotonic() + 30
+            while not health or health[-1]["counters"]["samples"] < total:
+                assert time.monotonic() < deadline, f"recorded {health[-1]['counters']} of {total}"
+                time.sleep(0.1)
+            sub.undeclare()
+            assert _stop(recorder) == 0
+        finally:
+            session.close()
     counts = json.loads((tmp_path / "f.mcap.counts.json").read_text())
     assert counts == summary_counts(out)
     # what the same samples give offline, in the order they were published
@@ -721,6 +724,24 @@ def test_replay_restarts_the_law_after_a_hold_as_the_service_does(tmp_path):
     assert result.first_difference["step"] == 60  # the first cycle after the hold
 
 
+@contextmanager
+def _gathering(session, count: int):
+    """The (key, payload) samples session receives on every key during a with-block,
+    and after it until count have arrived (10 s at most)."""
+    got: list[tuple[str, bytes]] = []
+    sub = session.declare_subscriber(
+        keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
+    )
+    time.sleep(0.5)  # for the subscription to reach the router
+    try:
+        yield got
+        deadline = time.monotonic() + 10
+        while len(got) < count and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        sub.undeclare()
+
+
 def test_replay_republishes_every_sample_on_its_key(tmp_path):
     """At speed max onto a real router, received by a client session in order."""
     from isp_hil.recording_cli import republish
@@ -731,36 +752,25 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
     write_all(path, samples, step_ns=NS // 1000)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-    )
-    try:
+    with router(port):
         wait_port(port)
         rx, tx = open_session("client", [endpoint]), open_session("client", [endpoint])
         try:
-            got = []
-            sub = rx.declare_subscriber(
-                keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
-            )
-            time.sleep(0.5)
-            bus = can.Bus(interface="virtual", channel="replay-test", receive_own_messages=False)
-            peer = can.Bus(interface="virtual", channel="replay-test")
-            try:
-                t0 = time.monotonic()
-                stats = republish(path, 20.0, tx, bus)  # 86 ms of log time at 20x
-                assert time.monotonic() - t0 < 2.0
-                frames = []
-                while (m := peer.recv(0.2)) is not None:
-                    frames.append(m)
-            finally:
-                bus.shutdown()
-                peer.shutdown()
-            deadline = time.monotonic() + 10
-            while len(got) < len(samples) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sub.undeclare()
+            with _gathering(rx, len(samples)) as got:
+                bus = can.Bus(
+                    interface="virtual", channel="replay-test", receive_own_messages=False
+                )
+                peer = can.Bus(interface="virtual", channel="replay-test")
+                try:
+                    t0 = time.monotonic()
+                    stats = republish(path, 20.0, tx, bus)  # 86 ms of log time at 20x
+                    assert time.monotonic() - t0 < 2.0
+                    frames = []
+                    while (m := peer.recv(0.2)) is not None:
+                        frames.append(m)
+                finally:
+                    bus.shutdown()
+                    peer.shutdown()
         finally:
             rx.close()
             tx.close()
@@ -773,23 +783,13 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
         # the command line: as fast as possible onto the router
         rx = open_session("client", [endpoint])
         try:
-            got.clear()
-            sub = rx.declare_subscriber(
-                keys.ALL, lambda s: got.append((str(s.key_expr), s.payload.to_bytes()))
-            )
-            time.sleep(0.5)
-            assert replay_main([str(path), "--speed", "max", "--connect", endpoint]) == 0
-            deadline = time.monotonic() + 10
-            while len(got) < len(samples) and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sub.undeclare()
+            with _gathering(rx, len(samples)) as got:
+                assert replay_main([str(path), "--speed", "max", "--connect", endpoint]) == 0
         finally:
             rx.close()
         assert [(keys.gathered(k), p) for k, p in got] == samples
         n_can = sum(1 for k, p in samples if k == CAN_KEY and p[:1] == b"\x01")
         assert stats["can_sent"] == len(frames) == n_can
-    finally:
-        _stop(router)
 
 
 # --- end to end: a real lockstep run, recorded, replayed offline --------------------------------
@@ -797,24 +797,8 @@ def test_replay_republishes_every_sample_on_its_key(tmp_path):
 
 @pytest.mark.slow
 def test_a_recorded_lockstep_run_replays_identically_through_the_controller(tmp_path):
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    config = tmp_path / "rec.toml"
-    config.write_text(f'[zenoh]\nconnect = ["{endpoint}"]\n')
     out = tmp_path / "run.mcap"
-    router = subprocess.Popen(
-        [sys.executable, "-m", "isp_hil.cli", "router", "--listen", endpoint],
-        stdout=subprocess.DEVNULL,
-        cwd=ROOT,
-    )
-    recorder = None
-    try:
-        wait_port(port)
-        recorder = subprocess.Popen(
-            [sys.executable, "-m", "services.recorder.service", "--config", str(config)]
-            + ["--out", str(out), "--log-level", "WARNING"],
-            cwd=ROOT,
-        )
+    with _recorder_on_a_router(tmp_path, out) as (endpoint, recorder):
         time.sleep(3.0)
         run = subprocess.run(
             ["bash", str(ROOT / "ops" / "start_all.sh"), "--no-router", "--zenoh", endpoint]
@@ -825,10 +809,6 @@ def test_a_recorded_lockstep_run_replays_identically_through_the_controller(tmp_
         )
         assert run.returncode == 0, run.stderr[-3000:]
         assert _stop(recorder) == 0
-    finally:
-        if recorder is not None:
-            _stop(recorder, signal.SIGKILL)
-        _stop(router)
     result = compare_controller(out, controller_config("stc"))
     assert result.ok and result.compared >= 990, result.as_dict()
     series, info = series_from_recording(out)
