@@ -12,14 +12,10 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from isp_hil.launcher import free_port  # noqa: F401 - the tests import it from here
+
 ROOT = Path(__file__).resolve().parents[1]
 START_ALL = ROOT / "ops" / "start_all.sh"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def spawn_start_all(*args: str) -> subprocess.Popen:

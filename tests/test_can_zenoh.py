@@ -28,17 +28,12 @@ import can
 import pytest
 
 from bus_schemas import can_frame, keys
+from isp_hil.launcher import free_port
 from isp_hil.runtime.transport import zenoh_session as zs
 from isp_hil.runtime.transport.can_bridge import CanBridge
 from isp_hil.runtime.transport.can_zenoh import ZenohCanBus
 
 # --- helpers ---------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Child:
