@@ -1,24 +1,64 @@
 """The controller service alone at 1 kHz: CPU per cycle (target <= 250 us), the
 figure that says it can drive real hardware.
 
-A lockstep run is recorded first (or --recording FILE). Then the real
-controller service runs in real time against a router, fed by this script as its
-drives and INS would: on each SYNC the controller sends, the drive frames
-(boot-up, heartbeats, TPDOs, EMCY) and the MAVLink bytes of the next recorded
-cycle go out on the Zenoh CAN channel and link, and the plant's clock ticks
-every 10 cycles with the recorded time of the cycle fed (so the INS samples stay
-fresh and the law runs: ``active_fraction``). The controller's CPU time from
-/proc over the fed cycles, divided by the cycles, is the figure; medians of
---repeat runs.
+A lockstep run is recorded first (``--recording FILE`` reuses FILE, or records
+it there if it does not exist yet). Then the real controller service runs in
+real time against a router, fed by this script as its drives and INS would: on
+each SYNC the controller sends, the drive frames (boot-up, heartbeats, TPDOs,
+EMCY) and the MAVLink bytes of the next recorded cycle go out, and the plant's
+clock ticks on Zenoh every 10 cycles with the recorded time of the cycle fed (so
+the INS samples stay fresh and the law runs: ``active_fraction``). The
+controller's CPU time from /proc over the fed cycles from cycle 100 on, divided
+by the cycles, is the figure; medians of --repeat runs.
 
-Usage: python bench/bench_controller.py [--duration 10] [--repeat 3] [--recording FILE]
+The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
+
+- ``zenoh``: the project's Zenoh CAN carrier (python-can interface ``zenoh``, one
+  Zenoh sample per frame) and the Zenoh MAVLink link ``zenoh:ins``, through the
+  router: what an emulated run pays.
+- ``udp_multicast``: a kernel socket bus, the stand-in for SocketCAN ``can0``,
+  which this kernel lacks. The controller's run config says only
+  ``[can] interface = "udp_multicast", channel = UDP_GROUP`` and ``[mavlink] url
+  = "udpin:127.0.0.1:INS_PORT"``, as it would say ``socketcan``/``can0`` and a
+  UDP INS on real hardware: one datagram per frame, received on the
+  controller's CAN reader thread, and the recorded MAVLink bytes as UDP
+  datagrams on its MAVLink reader thread, neither through Zenoh (only the
+  plant's ticks and the controller's telemetry still are). The router, the
+  controller and the feeding part of this script run in a network namespace of
+  their own (``isphil-bc-PID-N``, its ``lo`` up with multicast on and
+  224.0.0.0/4 routed to it, removed after the run): multicast stays off the
+  host's own namespace.
+
+udp_multicast still costs more than SocketCAN would, for three reasons, and the
+script estimates the SocketCAN figure by taking them out:
+SocketCAN_est = udp - tx * (pack - build) - rx * (unpack - capture)
+- tx * own_rx, per cycle, with
+``tx``/``rx`` the frames the controller sends/receives per cycle (counted in the
+recording), ``pack``/``unpack`` python-can's msgpack encoding and decoding of
+one frame (``can.interfaces.udp_multicast.utils``), ``build``/``capture`` its
+SocketCAN ones (``build_can_frame``; ``capture_message`` on a stand-in socket
+that returns a prepared frame, so without the system call), each timed alone
+in a loop, and ``own_rx`` the CPU one frame the bus drops costs on this bus,
+timed in the namespace: IP multicast loops every frame the controller sends
+back to its own socket, where python-can filters it in Python, while SocketCAN
+neither returns a socket's own frames (no ``CAN_RAW_RECV_OWN_MSGS``) nor passes
+ones its kernel filter rejects. The UDP and CAN_RAW system calls are taken as
+equal, and the reader thread's wake-ups on its own frames are left in, so the
+estimate errs high.
+
+Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
+    [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
+import socket
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -36,46 +76,75 @@ from bus_schemas import can_frame, keys, messages  # noqa: E402
 from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
 from isp_hil.runtime.recording import read_samples  # noqa: E402
 from isp_hil.runtime.service import process_cpu_s  # noqa: E402
+from isp_hil.runtime.transport.mavlink_link import open_link  # noqa: E402
 
 # open_session disables multicast scouting and sets every endpoint explicitly.
 from isp_hil.runtime.transport.zenoh_session import open_session  # noqa: E402
 
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
+CARRIERS = ("zenoh", "udp_multicast")
+#: python-can's default IPv4 group (port 43113), in the bench's own namespace.
+UDP_GROUP = "239.74.163.2"
+INS_PORT = 14550
+SYNC_FILTER = [{"can_id": 0x080, "can_mask": 0x7FF, "extended": False}]
+FIRST_MEASURED = 100  # the measured window opens at this cycle
 
 
-def recorded_cycles(mcap: Path) -> list[tuple[list[can.Message], list[bytes]]]:
-    """Per SYNC interval of a recording: the drives' frames and the MAVLink bytes."""
-    cycles: list[tuple[list[can.Message], list[bytes]]] = [([], [])]
+def recorded_cycles(mcap: Path) -> list[tuple[list[can.Message], list[bytes], int]]:
+    """Per SYNC interval of a recording: the drives' frames, the MAVLink bytes and
+    the number of frames the controller sent (SYNC included)."""
+    cycles: list[tuple[list[can.Message], list[bytes], int]] = [([], [], 0)]
+    sent = 0
     for sample in read_samples(mcap, include_rejected=False):
         if sample.key == keys.can_frames("can0"):
             msg = can_frame.decode(sample.payload)
             if msg.arbitration_id == 0x080:
-                cycles.append(([], []))
-            elif msg.arbitration_id not in CONTROLLER_IDS:
+                cycles[-1] = (*cycles[-1][:2], sent)
+                cycles.append(([], [], 0))
+                sent = 1
+            elif msg.arbitration_id in CONTROLLER_IDS:
+                sent += 1
+            else:
                 cycles[-1][0].append(msg)
         elif sample.key == keys.mavlink_bytes("ins"):
             cycles[-1][1].append(sample.payload)
+    cycles[-1] = (*cycles[-1][:2], sent)
     return cycles[1:]
 
 
-def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
+def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh") -> dict:
     cycles = recorded_cycles(mcap)
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     isp = [sys.executable, "-m", "isp_hil.cli"]
     router = subprocess.Popen(isp + ["router", "--listen", endpoint], stdout=subprocess.DEVNULL)
     controller = None
+    closers = []
     try:
         wait_for_port(endpoint, [], 20.0)
         config = workdir / "controller.toml"
-        config.write_text(
+        text = (
             f'[run]\nclock = "realtime"\nduration_s = {duration}\nrun_dir = "{workdir}"\n'
             f'rpdo_timeout_ms = 50\n[zenoh]\nconnect = ["{endpoint}"]\nmode = "client"\n'
         )
+        if carrier == "udp_multicast":
+            text += (
+                f'[can]\ninterface = "udp_multicast"\nchannel = "{UDP_GROUP}"\n'
+                f'[mavlink]\nurl = "udpin:127.0.0.1:{INS_PORT}"\n'
+            )
+        config.write_text(text)
         session = open_session("client", [endpoint], wait=5.0)
-        bus = can.Bus(interface="zenoh", channel="can0", session=session)
-        mav = session.declare_publisher(keys.mavlink_bytes("ins"))
+        closers.append(session.close)
         tick = session.declare_publisher(keys.clock_tick())
+        if carrier == "zenoh":
+            bus = can.Bus(interface="zenoh", channel="can0", session=session)
+            mav_put = session.declare_publisher(keys.mavlink_bytes("ins")).put
+        else:
+            bus = can.Bus(interface="udp_multicast", channel=UDP_GROUP, can_filters=SYNC_FILTER)
+            link = open_link(f"udpout:127.0.0.1:{INS_PORT}")
+            closers.append(link.close)
+            mav_put = link.write
+        closers.append(bus.shutdown)
         fed = {"cycles": 0, "cpu0": None}
         lock = threading.Lock()
 
@@ -86,24 +155,38 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
                 k = fed["cycles"]
                 if k >= len(cycles):
                     return
-                if k == 100:  # past the start: the measured window opens
+                if k == FIRST_MEASURED:  # past the start: the measured window opens
                     fed["cpu0"], fed["t0"] = process_cpu_s(controller.pid), time.monotonic()
-                frames, mavlink = cycles[k]
+                frames, mavlink, _ = cycles[k]
                 if k % 10 == 0:  # the plant's clock: the recorded time of this cycle
                     tick.put(messages.ClockTick(k, k * 1e-3).encode())
                 for frame in frames:
                     bus.send(frame)
                 for data in mavlink:
-                    mav.put(data)
+                    mav_put(data)
                 fed["cycles"] = k + 1
 
-        bus_rx = can.Bus(
-            interface="zenoh",
-            channel="can0",
-            session=session,
-            can_filters=[{"can_id": 0x080, "can_mask": 0x7FF, "extended": False}],
-            on_receive=on_frame,
-        )
+        stop = threading.Event()
+        if carrier == "zenoh":
+            bus_rx = can.Bus(
+                interface="zenoh",
+                channel="can0",
+                session=session,
+                can_filters=SYNC_FILTER,
+                on_receive=on_frame,
+            )
+            closers.insert(0, bus_rx.shutdown)
+        else:  # a kernel socket: a reader thread, as the controller's own bus has
+
+            def read() -> None:
+                while not stop.is_set():
+                    msg = bus.recv(timeout=0.2)
+                    if msg is not None:
+                        on_frame(msg)
+
+            reader = threading.Thread(target=read, name="feeder", daemon=True)
+            reader.start()
+            closers.insert(0, lambda: (stop.set(), reader.join(5)))
         controller = subprocess.Popen(
             isp + ["service", "controller", "--config", str(config)],
             stdout=open(workdir / "controller.log", "wb"),  # noqa: SIM115
@@ -118,7 +201,7 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
             time.sleep(0.1)
         with lock:
             cpu = process_cpu_s(controller.pid) - fed["cpu0"]
-            n = fed["cycles"] - 100
+            n = fed["cycles"] - FIRST_MEASURED
             wall = time.monotonic() - fed["t0"]
         controller.terminate()
         try:
@@ -126,68 +209,257 @@ def run_once(mcap: Path, duration: float, workdir: Path) -> dict:
         except subprocess.TimeoutExpired:
             log = workdir / "controller.log"
             raise SystemExit(f"the controller did not stop: see {log}") from None
-        bus_rx.shutdown()
-        bus.shutdown()
-        session.close()
         series = workdir / "controller_series.npz"
         if not series.exists():
             log = (workdir / "controller.log").read_text()[-3000:]
             raise SystemExit(f"the controller saved no series; its log ends:\n{log}")
         active = np.load(series)["active"]
-        return {
+        ctl = json.loads((workdir / "controller_report.json").read_text())
+        window = cycles[FIRST_MEASURED : FIRST_MEASURED + n]
+        result = {
+            "carrier": carrier,
             "cpu_us_per_cycle": cpu / n * 1e6,
             "cycles": n,
             "cycles_per_s": n / wall,
             "active_fraction": float(active.mean()) if len(active) else 0.0,
+            "deadline_misses": ctl["deadline_misses"],
+            "skipped_cycles": ctl["skipped_cycles"],
+            "rx_frames_per_cycle": sum(len(c[0]) for c in window) / len(window),
+            "tx_frames_per_cycle": sum(c[2] for c in window) / len(window),
         }
+        if carrier == "udp_multicast":
+            result["own_rx_us_per_frame"] = dropped_frame_cost_us()
+        return result
     finally:
+        for close in closers:
+            try:
+                close()
+            except Exception as exc:  # noqa: BLE001 - close the rest, and say so
+                print(f"closing: {exc}", file=sys.stderr)
         for proc in (controller, router):
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait(10)
 
 
+# -- what udp_multicast costs beyond SocketCAN -------------------------------------------
+
+
+def dropped_frame_cost_us(n: int = 100, rounds: int = 20) -> float:
+    """CPU one frame costs a udp_multicast bus that drops it (its filter does not
+    pass it): what the controller pays for each of its own frames that IP
+    multicast loops back. Needs the bench's namespace (a multicast route)."""
+    tx = can.Bus(interface="udp_multicast", channel=UDP_GROUP)
+    rx = can.Bus(interface="udp_multicast", channel=UDP_GROUP, can_filters=SYNC_FILTER)
+    msg = can.Message(arbitration_id=0x201, data=bytes(8), is_extended_id=False)
+    try:
+        best = float("inf")
+        for _ in range(rounds):
+            for _ in range(n):
+                tx.send(msg)
+            time.sleep(0.01)  # all queued on rx's socket
+            c0 = time.thread_time()
+            for _ in range(n):  # each call reads one frame, drops it, returns None
+                rx.recv(timeout=0)
+            best = min(best, (time.thread_time() - c0) / n * 1e6)
+            if rx._multicast.recv(0) is not None:
+                raise RuntimeError("more frames came than were sent")
+        return best
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+def codec_costs_us(n: int = 20000) -> dict[str, float]:
+    """Per frame, us: python-can's udp_multicast msgpack pack and unpack of a TPDO,
+    and its SocketCAN build_can_frame and capture_message (on a stand-in socket)."""
+    from can.interfaces.socketcan import constants
+    from can.interfaces.socketcan.socketcan import build_can_frame, capture_message
+    from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+    msg = can.Message(arbitration_id=0x181, data=bytes(range(8)), is_extended_id=False)
+    blob = pack_message(msg)
+    frame = build_can_frame(msg)
+    stamp = [(socket.SOL_SOCKET, constants.SO_TIMESTAMPNS, struct.pack("@ll", 1, 2))]
+
+    class Prepared:  # a CAN_RAW socket that always has this frame waiting
+        def recvmsg(self, *_):
+            return frame, stamp, 0, ("can0",)
+
+    sock = Prepared()
+    cases = {
+        "udp_pack": lambda: pack_message(msg),
+        "udp_unpack": lambda: unpack_message(blob, replace={"timestamp": 1.0}, check=True),
+        "socketcan_build": lambda: build_can_frame(msg),
+        "socketcan_capture": lambda: capture_message(sock),
+    }
+    out = {}
+    for name, f in cases.items():
+        best = float("inf")
+        for _ in range(5):
+            c0 = time.thread_time()
+            for _ in range(n):
+                f()
+            best = min(best, (time.thread_time() - c0) / n * 1e6)
+        out[name] = best
+    return out
+
+
+def socketcan_estimate_us(run: dict, codec: dict[str, float]) -> float:
+    """A udp_multicast run's figure less what SocketCAN would not cost (docstring)."""
+    tx, rx = run["tx_frames_per_cycle"], run["rx_frames_per_cycle"]
+    return (
+        run["cpu_us_per_cycle"]
+        - tx * (codec["udp_pack"] - codec["socketcan_build"])
+        - rx * (codec["udp_unpack"] - codec["socketcan_capture"])
+        - tx * run["own_rx_us_per_frame"]
+    )
+
+
+# -- the udp_multicast carrier's network namespace ---------------------------------------
+
+
+def run_in_namespace(mcap: Path, duration: float, workdir: Path, n: int) -> dict:
+    """One udp_multicast run in a network namespace made for it and removed after:
+    this script again, ``--inside``, under ``ip netns exec``; its JSON comes back."""
+    ns = f"isphil-bc-{os.getpid()}-{n}"
+    subprocess.run(["ip", "netns", "add", ns], check=True)
+    proc = None
+    try:
+        for cmd in (
+            ["ip", "link", "set", "lo", "up"],
+            ["ip", "link", "set", "lo", "multicast", "on"],
+            ["ip", "route", "add", "224.0.0.0/4", "dev", "lo"],
+        ):
+            subprocess.run(["ip", "netns", "exec", ns, *cmd], check=True)
+        argv = [sys.executable, str(Path(__file__).resolve()), "--inside", "--recording"]
+        argv += [str(mcap), "--duration", str(duration), "--workdir", str(workdir)]
+        proc = subprocess.Popen(
+            ["ip", "netns", "exec", ns, *argv],
+            stdout=subprocess.PIPE,
+            text=True,
+            start_new_session=True,  # its router and controller in its process group
+        )
+        out, _ = proc.communicate(timeout=duration + 300)
+        if proc.returncode != 0:
+            raise SystemExit(f"the udp_multicast run failed (exit {proc.returncode})")
+        return json.loads(out.strip().splitlines()[-1])
+    finally:
+        if proc is not None and proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGINT)  # its finally blocks stop what it started
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(10)
+        subprocess.run(["ip", "netns", "del", ns], check=False)
+
+
+def record(mcap: Path, duration: float, tmp: Path) -> None:
+    p = subprocess.run(
+        [
+            "bash",
+            str(ROOT / "ops" / "start_all.sh"),
+            "--json",
+            "--duration",
+            str(duration + 1),
+            "--record",
+            str(mcap),
+            "--run-dir",
+            str(tmp / "rec"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    if p.returncode != 0:
+        sys.exit(f"recording failed:\n{p.stderr[-2000:]}")
+
+
+def carriers(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in CARRIERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"carriers are {', '.join(CARRIERS)}, got {text!r}")
+    return names
+
+
+def report(carrier: str, runs: list[dict]) -> str:
+    per_cycle = [r["cpu_us_per_cycle"] for r in runs]
+    active = [r["active_fraction"] for r in runs]
+    late = [r["deadline_misses"] / r["cycles"] for r in runs]
+    rate = [r["cycles_per_s"] for r in runs]
+    return (
+        f"controller alone, fed at 1 kHz, CAN on {carrier}: CPU per cycle median "
+        f"{statistics.median(per_cycle):.0f} us "
+        f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us); "
+        f"active_fraction {', '.join(f'{x:.3f}' for x in active)}; "
+        f"cycles per s {', '.join(f'{x:.0f}' for x in rate)}; "
+        f"deadline misses per cycle {', '.join(f'{x:.2f}' for x in late)}"
+    )
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--recording", type=Path)
+    parser.add_argument(
+        "--recording", type=Path, help="the lockstep recording; made there if missing"
+    )
+    parser.add_argument("--can-carrier", type=carriers, default=["zenoh"], metavar="C[,C]")
+    # One udp_multicast run, in the namespace run_in_namespace made: its JSON on stdout.
+    parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.inside:
+        print(json.dumps(run_once(args.recording, args.duration, args.workdir, "udp_multicast")))
+        return
+    runs: dict[str, list[dict]] = {c: [] for c in args.can_carrier}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        mcap = args.recording
-        if mcap is None:
-            mcap = tmp / "lockstep.mcap"
-            p = subprocess.run(
-                [
-                    "bash",
-                    str(ROOT / "ops" / "start_all.sh"),
-                    "--json",
-                    "--duration",
-                    str(args.duration + 1),
-                    "--record",
-                    str(mcap),
-                    "--run-dir",
-                    str(tmp / "rec"),
-                ],
-                capture_output=True,
-                text=True,
-                timeout=3600,
-            )
-            if p.returncode != 0:
-                sys.exit(f"recording failed:\n{p.stderr[-2000:]}")
-        runs = []
+        mcap = args.recording or tmp / "lockstep.mcap"
+        if not mcap.exists():
+            mcap.parent.mkdir(parents=True, exist_ok=True)
+            record(mcap, args.duration, tmp)
         for i in range(args.repeat):
-            workdir = tmp / f"ctl{i}"
-            workdir.mkdir()
-            runs.append(run_once(mcap, args.duration, workdir))
-    per_cycle = [r["cpu_us_per_cycle"] for r in runs]
-    print(json.dumps(runs))
-    print(
-        f"controller alone, fed at 1 kHz: CPU per cycle median "
-        f"{statistics.median(per_cycle):.0f} us "
-        f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us)"
-    )
+            for carrier in args.can_carrier:  # alternating, run by run
+                workdir = tmp / f"ctl{i}-{carrier}"
+                workdir.mkdir()
+                if carrier == "zenoh":
+                    run = run_once(mcap, args.duration, workdir)
+                else:
+                    run = run_in_namespace(mcap, args.duration, workdir, i)
+                print(json.dumps(run), flush=True)
+                runs[carrier].append(run)
+    for carrier, done in runs.items():
+        print(report(carrier, done))
+    if len(runs) > 1:
+        print(
+            "side by side, median us per cycle: "
+            + " | ".join(
+                f"{c} {statistics.median(r['cpu_us_per_cycle'] for r in done):.0f}"
+                for c, done in runs.items()
+            )
+        )
+    if "udp_multicast" in runs:
+        codec = codec_costs_us()
+        done = runs["udp_multicast"]
+        est = [socketcan_estimate_us(r, codec) for r in done]
+        r0 = done[0]
+        print(
+            "per frame, us: "
+            + ", ".join(f"{k} {v:.2f}" for k, v in codec.items())
+            + ", udp_multicast own frame dropped "
+            + ", ".join(f"{r['own_rx_us_per_frame']:.2f}" for r in done)
+            + f"; per cycle the controller sends {r0['tx_frames_per_cycle']:.2f} frames"
+            f" and receives {r0['rx_frames_per_cycle']:.2f}"
+        )
+        print(
+            f"SocketCAN estimate (udp_multicast less msgpack and its own frames): median "
+            f"{statistics.median(est):.0f} us (runs {', '.join(f'{x:.0f}' for x in est)})"
+        )
 
 
 if __name__ == "__main__":
