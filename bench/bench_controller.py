@@ -16,35 +16,42 @@ The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
 - ``zenoh``: the project's Zenoh CAN carrier (python-can interface ``zenoh``, one
   Zenoh sample per frame) and the Zenoh MAVLink link ``zenoh:ins``, through the
   router: what an emulated run pays.
-- ``udp_multicast``: a kernel socket bus, the stand-in for SocketCAN ``can0``,
-  which this kernel lacks. The controller's run config says only
-  ``[can] interface = "udp_multicast", channel = UDP_GROUP`` and ``[mavlink] url
-  = "udpin:127.0.0.1:INS_PORT"``, as it would say ``socketcan``/``can0`` and a
-  UDP INS on real hardware: one datagram per frame, received on the
-  controller's CAN reader thread, and the recorded MAVLink bytes as UDP
-  datagrams on its MAVLink reader thread, neither through Zenoh (only the
-  plant's ticks and the controller's telemetry still are). The router, the
-  controller and the feeding part of this script run in a network namespace of
-  their own (``isphil-bc-PID-N``, its ``lo`` up with multicast on and
-  224.0.0.0/4 routed to it, removed after the run): multicast stays off the
+- ``udp_multicast``: python-can's kernel socket bus (one UDP datagram per frame),
+  the stand-in for SocketCAN ``can0``, which this kernel lacks. The controller's
+  run config says only ``[can] interface = "udp_multicast", channel =
+  UDP_GROUP`` and ``[mavlink] url = "udpin:127.0.0.1:INS_PORT"``, as it would
+  say ``socketcan``/``can0`` and a UDP INS on real hardware, and takes the same
+  path as it would there: python-can reads each frame from a socket (select,
+  recvmsg, a ``can.Message``) on the controller's CAN reader thread
+  (``isp_hil.runtime.transport.can_bus``), and the INS's datagrams come on its
+  MAVLink reader thread; only the plant's ticks and the controller's telemetry
+  are still on Zenoh. The router, the controller and the feeding part of this
+  script run in a network namespace of their own (``isphil-bc-PID-N``: ``lo`` up
+  with multicast on and 224.0.0.0/4 routed to it; removed after the run), this
+  script again under ``ip netns exec`` (``--inside``): multicast stays off the
   host's own namespace.
 
-udp_multicast still costs more than SocketCAN would, for three reasons, and the
-script estimates the SocketCAN figure by taking them out:
-SocketCAN_est = udp - tx * (pack - build) - rx * (unpack - capture)
-- tx * own_rx, per cycle, with
-``tx``/``rx`` the frames the controller sends/receives per cycle (counted in the
-recording), ``pack``/``unpack`` python-can's msgpack encoding and decoding of
-one frame (``can.interfaces.udp_multicast.utils``), ``build``/``capture`` its
-SocketCAN ones (``build_can_frame``; ``capture_message`` on a stand-in socket
-that returns a prepared frame, so without the system call), each timed alone
-in a loop, and ``own_rx`` the CPU one frame the bus drops costs on this bus,
-timed in the namespace: IP multicast loops every frame the controller sends
-back to its own socket, where python-can filters it in Python, while SocketCAN
-neither returns a socket's own frames (no ``CAN_RAW_RECV_OWN_MSGS``) nor passes
-ones its kernel filter rejects. The UDP and CAN_RAW system calls are taken as
-equal, and the reader thread's wake-ups on its own frames are left in, so the
-estimate errs high.
+Besides the figure: its kernel part (stime), the controller's context switches
+per cycle (all its threads, /proc), the cycles fed per second (fewer than 1000
+when the controller skipped SYNCs, being late) and the cycles closed at their
+deadline rather than by their last TPDO.
+
+The SocketCAN estimate: udp_multicast costs what SocketCAN would not in two
+ways, which are taken out of its figure, per cycle:
+``est = udp - tx * (pack - build) - rx * (unpack - capture) - tx * own_rx``.
+``tx``/``rx`` are the frames the controller sends/receives per cycle (counted
+in the recording's measured window). ``pack``/``unpack`` are python-can's
+msgpack encoding and decoding of one frame (``can.interfaces.udp_multicast.
+utils``), ``build``/``capture`` its SocketCAN ones (``build_can_frame``, and
+``capture_message`` on a stand-in socket that returns a prepared frame, so with
+no system call), each timed alone in a loop (thread CPU, best of 5). ``own_rx``
+is the CPU one frame costs the bus when it drops it, timed in the namespace:
+IP multicast loops every frame the controller sends back to its own socket,
+where python-can reads it and filters it out in Python, while a SocketCAN
+socket neither gets its own frames (no ``CAN_RAW_RECV_OWN_MSGS``) nor passes
+up those its kernel filter rejects. The UDP and CAN_RAW system calls are taken
+as equal, and the reader thread's wake-ups for its own frames are left in, so
+the estimate errs high.
 
 Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
     [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
@@ -112,6 +119,27 @@ def recorded_cycles(mcap: Path) -> list[tuple[list[can.Message], list[bytes], in
     return cycles[1:]
 
 
+def system_cpu_s(pid: int) -> float:
+    """The kernel's part of a process's CPU time (s), from /proc (stime)."""
+    with open(f"/proc/{pid}/stat") as f:
+        return int(f.read().rpartition(")")[2].split()[12]) / os.sysconf("SC_CLK_TCK")
+
+
+def context_switches(pid: int) -> int:
+    """Voluntary and involuntary context switches of all of a process's threads,
+    from /proc: about how often its threads went to sleep and woke."""
+    n = 0
+    for status in Path(f"/proc/{pid}/task").glob("*/status"):
+        try:
+            text = status.read_text()
+        except OSError:  # a thread that just ended
+            continue
+        for line in text.splitlines():
+            if "ctxt_switches:" in line:
+                n += int(line.split()[1])
+    return n
+
+
 def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh") -> dict:
     cycles = recorded_cycles(mcap)
     port = free_port()
@@ -157,6 +185,8 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
                     return
                 if k == FIRST_MEASURED:  # past the start: the measured window opens
                     fed["cpu0"], fed["t0"] = process_cpu_s(controller.pid), time.monotonic()
+                    fed["switches0"] = context_switches(controller.pid)
+                    fed["sys0"] = system_cpu_s(controller.pid)
                 frames, mavlink, _ = cycles[k]
                 if k % 10 == 0:  # the plant's clock: the recorded time of this cycle
                     tick.put(messages.ClockTick(k, k * 1e-3).encode())
@@ -201,6 +231,8 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
             time.sleep(0.1)
         with lock:
             cpu = process_cpu_s(controller.pid) - fed["cpu0"]
+            switches = context_switches(controller.pid) - fed["switches0"]
+            sys_cpu = system_cpu_s(controller.pid) - fed["sys0"]
             n = fed["cycles"] - FIRST_MEASURED
             wall = time.monotonic() - fed["t0"]
         controller.terminate()
@@ -219,8 +251,10 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
         result = {
             "carrier": carrier,
             "cpu_us_per_cycle": cpu / n * 1e6,
+            "kernel_us_per_cycle": sys_cpu / n * 1e6,
             "cycles": n,
             "cycles_per_s": n / wall,
+            "context_switches_per_cycle": switches / n,
             "active_fraction": float(active.mean()) if len(active) else 0.0,
             "deadline_misses": ctl["deadline_misses"],
             "skipped_cycles": ctl["skipped_cycles"],
@@ -346,7 +380,7 @@ def run_in_namespace(mcap: Path, duration: float, workdir: Path, n: int) -> dict
         return json.loads(out.strip().splitlines()[-1])
     finally:
         if proc is not None and proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGINT)  # its finally blocks stop what it started
+            os.killpg(proc.pid, signal.SIGTERM)  # its finally blocks stop what it started
             try:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
@@ -389,13 +423,17 @@ def report(carrier: str, runs: list[dict]) -> str:
     active = [r["active_fraction"] for r in runs]
     late = [r["deadline_misses"] / r["cycles"] for r in runs]
     rate = [r["cycles_per_s"] for r in runs]
+    switches = [r["context_switches_per_cycle"] for r in runs]
+    kernel = [r["kernel_us_per_cycle"] for r in runs]
     return (
         f"controller alone, fed at 1 kHz, CAN on {carrier}: CPU per cycle median "
         f"{statistics.median(per_cycle):.0f} us "
-        f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us); "
+        f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us), "
+        f"of it in the kernel {', '.join(f'{x:.0f}' for x in kernel)} us; "
         f"active_fraction {', '.join(f'{x:.3f}' for x in active)}; "
         f"cycles per s {', '.join(f'{x:.0f}' for x in rate)}; "
-        f"deadline misses per cycle {', '.join(f'{x:.2f}' for x in late)}"
+        f"deadline misses per cycle {', '.join(f'{x:.2f}' for x in late)}; "
+        f"context switches per cycle {', '.join(f'{x:.1f}' for x in switches)}"
     )
 
 
@@ -413,6 +451,8 @@ def main() -> None:
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    # SIGTERM unwinds (finally: processes stopped, namespace removed), as Ctrl-C does.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(f"{Path(__file__).name}: terminated"))
     if args.inside:
         print(json.dumps(run_once(args.recording, args.duration, args.workdir, "udp_multicast")))
         return
@@ -423,6 +463,8 @@ def main() -> None:
         if not mcap.exists():
             mcap.parent.mkdir(parents=True, exist_ok=True)
             record(mcap, args.duration, tmp)
+        if args.repeat < 1:
+            return
         for i in range(args.repeat):
             for carrier in args.can_carrier:  # alternating, run by run
                 workdir = tmp / f"ctl{i}-{carrier}"
