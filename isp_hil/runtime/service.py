@@ -3,7 +3,8 @@ the Zenoh session, health, and one event queue fed by every input.
 
 A service's ``main()`` is config -> session -> wire the model -> loop; what the
 model is wired to is the process's :class:`Runtime`: its session, event queue,
-health and counters. Every input enters through :meth:`Runtime.post`: it is
+health and counters. Every input enters through :meth:`Runtime.post` (or
+:meth:`Runtime.post_many`, several read at once from a kernel socket): it is
 queued for a loop that pulls ``next_event`` (as keelson's connectors do), or,
 once the service runs :meth:`Runtime.run_inline`, handled at once on the thread
 it arrived on, under the runtime's lock. The second saves a thread switch per
@@ -190,6 +191,28 @@ class Runtime:
                     self._handle_pending()
                 except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
                     self.failure = exc
+                    self.wake.set()
+                finally:
+                    self._busy = False
+
+    def post_many(self, events: list[tuple[str, str, object]]) -> None:
+        """Take several inputs, in order, as :meth:`post` would one by one, under one
+        hold of the lock (what a socket reader read in one wake)."""
+        with self._lock:
+            if self._handler is None:
+                put = self.events.put
+                for event in events:
+                    put(event)
+            elif self._busy:
+                self._pending.extend(events)
+            elif self.failure is None:
+                self._busy = True
+                try:
+                    for event in events:
+                        self._handler(*event)
+                        self._handle_pending()
+                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
+                    self.failure = exc  # the rest is dropped, as post() drops it now
                     self.wake.set()
                 finally:
                     self._busy = False

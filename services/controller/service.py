@@ -39,7 +39,8 @@ from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.series import SeriesWriter
 from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
 from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
-from isp_hil.runtime.transport.mavlink_link import LinkError, ZenohLink, open_link
+from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
+from isp_hil.runtime.transport.socket_reader import read_udp_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.supervisor import ControlSupervisor
@@ -78,9 +79,13 @@ DRIVE_OF_COB_ID = {
 
 def start_mavlink_reader(runtime: Runtime, link) -> threading.Thread | None:
     """Post what the INS link receives to the runtime: a Zenoh link hands its bytes
-    over on Zenoh's thread, any other gets a reader thread."""
+    over on Zenoh's thread, a UDP link's datagrams come from the process's socket
+    reader (with the CAN bus's frames, on a kernel socket bus), any other link gets
+    a reader thread."""
     if isinstance(link, ZenohLink):
         link.deliver_to(lambda data: runtime.post(("mavlink", "", data)))
+        return None
+    if isinstance(link, UdpLink) and read_udp_link(runtime, link):
         return None
 
     def read() -> None:

@@ -9,13 +9,16 @@ import can
 
 from bus_schemas import keys
 from isp_hil.runtime.service import Runtime, ServiceError
+from isp_hil.runtime.transport.socket_reader import bus_fileno, read_can_bus, unread
 
 
 def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) -> can.BusABC:
     """The CAN bus of the run config, receiving only the frames with these ids into
     the runtime's event queue (and, with ``receive_own``, the ones it sends itself
     that pass them): any python-can interface; the Zenoh one shares the runtime's
-    session and filters in its callback, others get a reader thread."""
+    session and filters in its callback, a kernel socket one (SocketCAN,
+    udp_multicast) is read by the process's socket reader
+    (``isp_hil.runtime.transport.socket_reader``), others get a reader thread."""
     c = runtime.config.can
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
     kwargs = {"receive_own_messages": True} if receive_own else {}
@@ -29,7 +32,9 @@ def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) ->
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
     if c.interface != "zenoh":
-        start_can_reader(runtime, bus)
+        fd = bus_fileno(c.interface, bus)
+        if fd is None or not read_can_bus(runtime, bus, fd):
+            start_can_reader(runtime, bus)
     return bus
 
 
@@ -42,11 +47,15 @@ def close_can_bus(runtime: Runtime, bus: can.BusABC) -> None:
     rejected = getattr(bus, "rejected_frames", 0)
     if rejected:
         runtime.count("rejected_can_payloads", rejected)
+    fd = bus_fileno(runtime.config.can.interface, bus)
+    if fd is not None:
+        unread(runtime, fd)  # no read of it while it closes
     bus.shutdown()
 
 
 def start_can_reader(runtime: Runtime, bus: can.BusABC) -> threading.Thread:
-    """A thread that moves received frames into the runtime's event queue."""
+    """A thread that moves received frames into the runtime's event queue (for a bus
+    the socket reader cannot wait on)."""
 
     def read() -> None:
         while not runtime.stop.is_set():

@@ -15,8 +15,10 @@ URL forms:
   one key, and a link hears only other sessions (``Locality.REMOTE``), so the
   two ends must be on different sessions, as they are in two processes.
 - ``udpin:HOST:PORT`` (listen), ``udpout:HOST:PORT`` (send to): pymavlink's
-  ``mavutil.mavlink_connection``. A ``udpin`` link answers the peers it has
-  heard from; until then its writes go nowhere.
+  ``mavutil.mavlink_connection``, read one datagram per ``recvfrom``
+  (``UdpLink``, which a socket reader can also wait on with other sockets). A
+  ``udpin`` link answers the peers it has heard from; until then its writes go
+  nowhere.
 - serial: ``serial:/dev/ttyS1:57600``, ``/dev/ttyUSB0,115200``, ``/dev/ttyUSB0``
   (115200 baud), ``COM3,57600``: pymavlink's ``mavutil.mavserial`` (the class
   ``mavlink_connection`` would pick, called directly because
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import queue
 import re
+import select
 import socket
 import time
 from abc import ABC, abstractmethod
@@ -224,6 +227,44 @@ class PymavlinkLink(MavlinkLink):
         self._conn.close()
 
 
+class UdpLink(PymavlinkLink):
+    """A pymavlink ``mavudp`` (``udpin``/``udpout``) read one datagram per
+    ``recvfrom``: its socket is waited on first, so no read ends in EAGAIN, and
+    ``fileno``/``read_datagram`` let a process's socket reader
+    (``isp_hil.runtime.transport.socket_reader``) wait on it with its others.
+    pymavlink still opens, writes and keeps the peers (its ``recv``)."""
+
+    def __init__(self, url: str, conn):
+        super().__init__(url, conn)
+        self._sock = conn.port
+        self._recv = conn.recv  # one recvfrom; records the peer a udpin link answers
+
+    def fileno(self) -> int:
+        """The UDP socket, for a selector."""
+        return self._sock.fileno()
+
+    def read_datagram(self) -> bytes:
+        """One datagram, for a socket a selector found readable (else b""): one
+        ``recvfrom``, b"" too if what was ready was an ICMP error, not a datagram."""
+        return self._recv() or b""  # mavudp gives "" for no datagram
+
+    def _read(self, timeout: float | None) -> bytes:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        chunks = []
+        size = 0
+        wait = timeout
+        while size < _MAX_READ_BYTES and select.select((self._sock,), (), (), wait)[0]:
+            chunk = self._recv()
+            if chunk:
+                chunks.append(chunk)
+                size += len(chunk)
+            if chunks:  # the first came: take what else waits, without waiting
+                wait = 0.0
+            elif deadline is not None:  # an ICMP error, no datagram: wait on
+                wait = max(0.0, deadline - time.monotonic())
+        return b"".join(chunks)
+
+
 def open_link(
     url: str,
     *,
@@ -281,7 +322,7 @@ def _open_zenoh(url: str, name: str, *, session, zenoh_connect, zenoh_mode, **_)
         raise
 
 
-def _open_udp(url: str, rest: str, **_) -> PymavlinkLink:
+def _open_udp(url: str, rest: str, **_) -> UdpLink:
     m = _HOST_PORT.fullmatch(rest)
     if m is None or not 0 < int(m["port"]) < 65536:
         raise ValueError(f"bad UDP address in {url!r}: expected HOST:PORT, PORT in 1..65535")
@@ -293,7 +334,7 @@ def _open_udp(url: str, rest: str, **_) -> PymavlinkLink:
         conn = mavutil.mavlink_connection(url, autoreconnect=False)
     except OSError as exc:
         raise LinkError(f"cannot open {url!r}: {exc}") from exc
-    return PymavlinkLink(url, conn)
+    return UdpLink(url, conn)
 
 
 def _check_udp_port_free(host: str, port: int) -> None:

@@ -1,0 +1,204 @@
+"""One reader thread per process for its kernel sockets: the CAN bus (SocketCAN, or
+python-can's ``udp_multicast``) and a UDP MAVLink link.
+
+The thread waits on every socket at once (one ``selectors`` call); when woken it
+reads what is ready, without blocking, and hands it all to the runtime in one
+:meth:`Runtime.post_many`, so under one hold of its lock, in the order read:
+
+- a CAN bus: every frame waiting, read and filtered by python-can's own
+  interface class until its socket is empty (``read_can_bus``);
+- a UDP link: one datagram (``UdpLink.read_datagram``: one ``recvfrom``), as
+  it came; a second one waiting makes the next wait return at once (the
+  selector is level-triggered), so no read ends in EAGAIN.
+
+Against a thread per socket, each woken and handed the GIL per frame, that is
+one wake per burst, and one thread fewer competing for the GIL: what a
+controller pays per cycle on a kernel socket bus (bench/bench_controller.py,
+``--can-carrier udp_multicast``). Frames of one socket stay in the order they
+came; the order between two sockets is, as it was between two threads, that of
+their reads.
+
+Only buses known to read each frame straight from the socket their ``fileno()``
+is take part (``SELECTABLE_INTERFACES``): a readable socket then means a frame
+waits, and an unreadable one that none does. An interface that buffers what it
+read (slcan's serial bytes, say) could hold a frame back after its socket went
+quiet; it, and any bus or link without a socket, keeps a thread of its own.
+"""
+
+from __future__ import annotations
+
+import selectors
+import threading
+import weakref
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import can
+
+if TYPE_CHECKING:
+    from isp_hil.runtime.service import Runtime
+    from isp_hil.runtime.transport.mavlink_link import UdpLink
+
+#: python-can interfaces whose ``recv`` reads one frame from the socket ``fileno()`` is.
+SELECTABLE_INTERFACES = frozenset({"socketcan", "udp_multicast"})
+#: How often the thread looks at ``runtime.stop`` while nothing comes (as the
+#: readers of one socket did).
+POLL_S = 0.2
+
+#: A source: reads what is ready from its socket and appends the events to the list.
+Drain = Callable[[list], None]
+
+#: The runtime's reader while its thread runs (or is yet to start).
+_readers: weakref.WeakKeyDictionary[Runtime, SocketReader] = weakref.WeakKeyDictionary()
+_readers_lock = threading.Lock()
+
+
+class SocketReader:
+    """The thread that reads a runtime's sockets (module docstring). Sources come and
+    go with :meth:`add` and :meth:`remove`; the thread starts with the first and
+    ends once ``runtime.stop`` is set."""
+
+    def __init__(self, runtime: Runtime):
+        self.runtime = runtime
+        self._selector = selectors.DefaultSelector()
+        #: Held while sources are read: remove() waits for a read in progress.
+        self._lock = threading.Lock()
+        self._sources: dict[int, Drain] = {}
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def add(self, fd: int, drain: Drain) -> bool:
+        """Read socket ``fd`` with ``drain`` from now on; False once the thread has
+        ended (the runtime stopped)."""
+        with self._lock:
+            if self._closed:
+                return False
+            self._selector.register(fd, selectors.EVENT_READ)
+            self._sources[fd] = drain
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="socket-reader", daemon=True)
+                self._thread.start()
+            return True
+
+    def remove(self, fd: int) -> None:
+        """Read ``fd`` no more (before its socket closes); waits for a read of it
+        in progress."""
+        with self._lock:
+            if self._sources.pop(fd, None) is not None:
+                self._selector.unregister(fd)
+
+    def _run(self) -> None:
+        runtime = self.runtime
+        select = self._selector.select
+        events: list = []
+        try:
+            while not runtime.stop.is_set():
+                ready = select(POLL_S)
+                if not ready:
+                    continue
+                with self._lock:
+                    for key, _ in ready:
+                        drain = self._sources.get(key.fd)
+                        if drain is not None:
+                            self._read(key.fd, drain, events)
+                if events:
+                    runtime.post_many(events)
+                    events = []
+        finally:
+            with self._lock:
+                self._closed = True
+                self._sources.clear()
+                self._selector.close()
+            with _readers_lock:
+                if _readers.get(runtime) is self:
+                    del _readers[runtime]
+
+    def _read(self, fd: int, drain: Drain, events: list) -> None:
+        try:
+            drain(events)
+        except (OSError, ValueError):  # its socket closed under it, or failed
+            if not self.runtime.stop.is_set():
+                raise
+            # The run is over and its buses are closing: read it no more.
+            del self._sources[fd]
+            self._selector.unregister(fd)
+
+
+def socket_reader(runtime: Runtime) -> SocketReader:
+    """The runtime's socket reader, made on first use: one per process."""
+    with _readers_lock:
+        reader = _readers.get(runtime)
+        if reader is None:
+            reader = _readers[runtime] = SocketReader(runtime)
+        return reader
+
+
+def unread(runtime: Runtime, fd: int) -> None:
+    """Stop reading socket ``fd``, if the runtime's socket reader reads it (before
+    the socket closes)."""
+    with _readers_lock:
+        reader = _readers.get(runtime)
+    if reader is not None:
+        reader.remove(fd)
+
+
+def bus_fileno(interface: str, bus: can.BusABC) -> int | None:
+    """The socket a bus of this interface reads its frames from, if the socket reader
+    may wait on it (module docstring), else None."""
+    if interface not in SELECTABLE_INTERFACES:
+        return None
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError):
+        return None
+    return fd if fd >= 0 else None
+
+
+def read_can_bus(runtime: Runtime, bus: can.BusABC, fd: int) -> bool:
+    """Post the frames of ``bus`` (socket ``fd``) from the runtime's socket reader;
+    False if it has ended.
+
+    Each wake reads until the socket is empty: ``BusABC.recv``'s own steps, the
+    interface's ``_recv_internal`` (one frame from the socket, None once it has
+    none) and the bus's filters, without its timeout, where ``recv(timeout=0)``
+    would stop at the first frame the filters drop (on udp_multicast, each of the
+    bus's own frames, which IP multicast loops back)."""
+    recv = bus._recv_internal
+    matches = bus._matches_filters
+
+    def drain(events: list) -> None:
+        while True:
+            try:
+                msg, filtered = recv(timeout=0)
+            except can.CanError as exc:
+                if runtime.stop.is_set():
+                    raise OSError(str(exc)) from exc  # closing: the reader drops the bus
+                runtime.count("can_errors")
+                runtime.warn("CAN receive error", error=str(exc))
+                return
+            if msg is None:
+                return
+            if filtered or matches(msg):
+                events.append(("can", "", msg))
+
+    return socket_reader(runtime).add(fd, drain)
+
+
+def read_udp_link(runtime: Runtime, link: UdpLink) -> bool:
+    """Post the datagrams of a UDP MAVLink link from the runtime's socket reader, one
+    event each; False if it has ended."""
+    read = link.read_datagram
+
+    def drain(events: list) -> None:
+        try:
+            data = read()
+        except OSError as exc:
+            if runtime.stop.is_set():
+                raise
+            runtime.count("mavlink_errors")
+            runtime.warn("MAVLink read error", error=str(exc))
+            return
+        if data:
+            events.append(("mavlink", "", data))
+
+    return socket_reader(runtime).add(link.fileno(), drain)
