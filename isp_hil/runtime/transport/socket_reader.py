@@ -159,10 +159,11 @@ def read_can_bus(runtime: Runtime, bus: can.BusABC, fd: int) -> bool:
     False if it has ended.
 
     Each wake reads until the socket is empty: ``BusABC.recv``'s own steps, the
-    interface's ``_recv_internal`` (one frame from the socket, None once it has
-    none) and the bus's filters, without its timeout, where ``recv(timeout=0)``
-    would stop at the first frame the filters drop (on udp_multicast, each of the
-    bus's own frames, which IP multicast loops back)."""
+    interface's ``_recv_internal`` (one frame from the socket; None once it has
+    none, or for a frame it drops itself, after which the socket, still readable,
+    wakes the reader again at once) and the bus's filters, without its timeout,
+    where ``recv(timeout=0)`` would stop at the first frame the filters drop (on
+    udp_multicast, each of the bus's own frames, which IP multicast loops back)."""
     recv = bus._recv_internal
     matches = bus._matches_filters
 
