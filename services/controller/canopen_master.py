@@ -409,11 +409,11 @@ class CanopenMaster(FrameTime):
         self.set_torques({node_id: torque_nm})
 
     def set_torques(self, torques: Mapping[int, float] | Sequence[float]) -> None:
-        """Torques by node id, or a sequence in the order of ``node_ids`` (every cycle:
-        one lock for all)."""
+        """Torques by node id (a mapping), or a sequence in the order of ``node_ids``
+        (every cycle: one lock for all)."""
         items = (
             torques.items()
-            if isinstance(torques, Mapping)
+            if hasattr(torques, "items")  # not isinstance(Mapping): an ABC check per cycle
             else zip(self.node_ids, torques, strict=True)
         )
         with self._lock:

@@ -89,6 +89,7 @@ DEFAULT_RX_QUEUE_SIZE = 65536
 IGNORED_KWARGS = ("bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial")
 _FORBIDDEN_IN_CHANNEL = set("/*$?#") | {" ", "\t", "\n"}
 _CLOSED = object()
+_PUT = zenoh.SampleKind.PUT  # looked up once: each received frame is checked against it
 
 
 def channel_name(channel: Any) -> str:
@@ -366,7 +367,7 @@ class ZenohCanBus(can.BusABC):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: decode and enqueue, never raise."""
         try:
-            if sample.kind == zenoh.SampleKind.PUT and not self._closed:
+            if sample.kind == _PUT and not self._closed:
                 self._deliver(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
             log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
