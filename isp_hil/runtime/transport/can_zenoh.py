@@ -232,10 +232,25 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
-        publisher = self._publishers.get((msg.arbitration_id, msg.is_extended_id))
+        self._put(msg.arbitration_id, msg.is_extended_id, payload)
+
+    def send_data(self, arbitration_id: int, data: bytes) -> None:
+        """``send`` of a classic data frame with an 11-bit id, the same bytes on the
+        channel, without a ``can.Message`` made for it: the frames a CANopen endpoint
+        sends every cycle (``canopen_glue.CountingNetwork.send_frame`` uses it)."""
+        self._check_open()
+        # A new can.Message's timestamp is 0.0: what send() would keep of it.
+        timestamp = 0.0 if self._preserve_timestamps else time.time()
+        payload = can_frame.encode_data(
+            arbitration_id, data, sender=self._sender, timestamp=timestamp
+        )
+        self._put(arbitration_id, False, payload)
+
+    def _put(self, arbitration_id: int, extended: bool, payload: bytes) -> None:
+        publisher = self._publishers.get((arbitration_id, extended))
         if publisher is None:
             with self._send_lock:
-                publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
+                publisher = self._publisher_for(arbitration_id, extended)
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
