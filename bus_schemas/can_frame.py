@@ -112,22 +112,6 @@ def encode(msg: can.Message, *, sender: int = 0, timestamp: float | None = None)
     return HEADER.pack(VERSION, flags, dlc, msg.arbitration_id, ts, sender) + data
 
 
-def encode_data(
-    arbitration_id: int, data: bytes, *, sender: int = 0, timestamp: float = 0.0
-) -> bytes:
-    """``encode`` of a classic data frame with an 11-bit id, from its id and data: the
-    same bytes as for a ``can.Message`` of them, without one (raises as ``encode``)."""
-    if (
-        len(data) <= CLASSIC_MAX_DLC
-        and 0 <= arbitration_id <= MAX_STANDARD_ID
-        and timestamp - timestamp == 0.0  # finite
-        and 0 <= sender <= MAX_SENDER
-    ):
-        return HEADER.pack(VERSION, 0, len(data), arbitration_id, timestamp, sender) + bytes(data)
-    msg = _message_class()(arbitration_id=arbitration_id, data=data, is_extended_id=False)
-    return encode(msg, sender=sender, timestamp=timestamp)  # it says what is wrong
-
-
 def decode(payload: bytes | bytearray | memoryview, *, channel: Any = None) -> can.Message:
     """The ``can.Message`` of wire bytes (``is_rx`` True); see :func:`decode_with_sender`."""
     return decode_with_sender(payload, channel=channel)[0]

@@ -256,26 +256,12 @@ STATE_PATTERNS: dict[Cia402State, tuple[int, int]] = {
 }
 
 
-#: The statusword bits the state patterns look at (every mask above is within them).
-STATE_BITS = 0x6F
-
-
-def _state_of_bits(bits: int) -> Cia402State | None:
-    for state, (mask, value) in STATE_PATTERNS.items():
-        if bits & mask == value:
-            return state
-    return None
-
-
-assert all(mask & ~STATE_BITS == 0 for mask, _ in STATE_PATTERNS.values())
-#: The state of each value of the state bits: a statusword's state is one lookup
-#: (the master decodes one per drive every cycle).
-_STATE_OF_BITS = tuple(_state_of_bits(bits) for bits in range(STATE_BITS + 1))
-
-
 def state_from_statusword(statusword: int) -> Cia402State | None:
     """The CiA 402 state a statusword reports, or None for an invalid bit pattern."""
-    return _STATE_OF_BITS[statusword & STATE_BITS]
+    for state, (mask, value) in STATE_PATTERNS.items():
+        if statusword & mask == value:
+            return state
+    return None
 
 
 # --- EMCY ---------------------------------------------------------------------------------------

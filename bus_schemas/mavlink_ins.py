@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import logging
 import math
-import operator
 from collections import Counter
 
 import numpy as np
@@ -79,33 +78,6 @@ _IFLAG_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _MS_WRAP = 1 << 32
 
 _SLOT = {ATTITUDE_QUATERNION: 0, HIGHRES_IMU: 1, LOCAL_POSITION_NED: 2}
-
-#: The fields the decoder uses of each INS message, per slot: the stamp's field first,
-#: then the values checked for finiteness (and HIGHRES_IMU's fields_updated last).
-_RECORD_FIELDS = (
-    ("time_boot_ms", "q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed"),
-    ("time_usec", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "fields_updated"),
-    ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
-)
-
-
-def _fast_decoder(slot: int, cls: type[mavlink.MAVLink_message]):
-    """(slot, crc_extra, payload unpacker, the record's fields out of the unpacked
-    tuple) of one INS message, as pymavlink's ``MAVLink.decode`` lays it out."""
-    starts = [sum(cls.lengths[:i]) for i in range(len(cls.lengths))]  # wire order
-    index = [starts[cls.orders[cls.fieldnames.index(f)]] for f in _RECORD_FIELDS[slot]]
-    return slot, cls.crc_extra, cls.unpacker, operator.itemgetter(*index)
-
-
-#: The INS messages by id, decoded without pymavlink when unsigned MAVLink 2 (InsDecoder.feed).
-_FAST = {
-    cls.id: _fast_decoder(_SLOT[cls.msgname], cls)
-    for cls in (
-        mavlink.MAVLink_attitude_quaternion_message,
-        mavlink.MAVLink_highres_imu_message,
-        mavlink.MAVLink_local_position_ned_message,
-    )
-}
 
 
 def time_stamps(t: float) -> tuple[int, int]:
@@ -191,10 +163,7 @@ class InsDecoder:
     CRC, bad header, unknown message id) the decoder skips only its start byte
     and searches again, so good packets swallowed by a corrupted length byte
     are still found (pymavlink's robust parser drops the whole wrong-length
-    frame). pymavlink's ``MAVLink.decode`` checks the CRC and unpacks, but for
-    the INS's own three messages in unsigned MAVLink 2, which are checked and
-    unpacked here as it would (its CRC, its layouts; a frame whose CRC fails
-    goes to it, to be rejected as it says), without a message object each.
+    frame). pymavlink's ``MAVLink.decode`` checks the CRC and unpacks.
 
     Counters: ``rejected`` (total) and ``reasons`` (per reason) count bad
     input: ``garbage`` (a run of bytes with no start byte), ``bad_crc``,
@@ -272,19 +241,9 @@ class InsDecoder:
                     continue
                 size = _HEADER_V2 + buf[pos + 1] + 2 + (_SIGNATURE_LEN if flags else 0)
             else:
-                flags = None
                 size = _HEADER_V1 + buf[pos + 1] + 2
             if n - pos < size:
                 break  # wait for the rest of the frame
-            if stx == _STX_V2 and not flags:
-                record = self._decode_ins(buf, pos, size)
-                if record is not None:
-                    pos += size
-                    self.packets += 1
-                    sample = self._on_record(*record)
-                    if sample is not None:
-                        out.append(sample)
-                    continue
             try:
                 msg = self._mav.decode(buf[pos : pos + size])
             except mavlink.MAVError as exc:
@@ -362,48 +321,27 @@ class InsDecoder:
 
     # -- assembly ------------------------------------------------------------
 
-    def _decode_ins(self, buf: bytearray, pos: int, size: int) -> tuple | None:
-        """The record of the unsigned MAVLink 2 frame buf[pos:pos + size] if it is an INS
-        message whose CRC checks, as ``_on_record`` takes it; None for any other frame
-        (pymavlink's decode takes it)."""
-        fast = _FAST.get(buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16)
-        if fast is None:
-            return None
-        slot, crc_extra, unpacker, record_of = fast
-        end = pos + size - 2
-        crcbuf = buf[pos + 1 : end]
-        crcbuf.append(crc_extra)
-        if mavlink.x25crc(crcbuf).crc != buf[end] | buf[end + 1] << 8:
-            return None
-        payload = bytes(buf[pos + _HEADER_V2 : end])
-        csize = unpacker.size  # trailing zeros a sender cut (MAVLink 2) come back
-        payload = payload[:csize] if len(payload) >= csize else payload.ljust(csize, b"\0")
-        return slot, buf[pos + 5], buf[pos + 6], record_of(unpacker.unpack(payload))
-
     def _on_message(self, msg: mavlink.MAVLink_message) -> InsSample | None:
-        slot = _SLOT.get(msg.get_type())
+        name = msg.get_type()
+        slot = _SLOT.get(name)
         header = msg.get_header()
-        if slot is None:
-            self.ignored += 1
-            return None
-        record = tuple(getattr(msg, f) for f in _RECORD_FIELDS[slot])
-        return self._on_record(slot, header.srcSystem, header.srcComponent, record)
-
-    def _on_record(self, slot: int, system: int, component: int, record: tuple) -> InsSample | None:
-        """One INS message (its _RECORD_FIELDS) into the sample of its stamp."""
-        if (self.system_id is not None and system != self.system_id) or (
-            self.component_id is not None and component != self.component_id
+        if (
+            slot is None
+            or (self.system_id is not None and header.srcSystem != self.system_id)
+            or (self.component_id is not None and header.srcComponent != self.component_id)
         ):
             self.ignored += 1
             return None
-        name = INS_MESSAGES[slot]
         if slot == 1:
-            stamp = (record[0] // 1000) % _MS_WRAP
-            values = record[1:7]
+            stamp = (msg.time_usec // 1000) % _MS_WRAP
+            values = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
+        elif slot == 0:
+            stamp = msg.time_boot_ms
+            values = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         else:
-            stamp = record[0]
-            values = record[1:]
-        key = (system, component, stamp)
+            stamp = msg.time_boot_ms
+            values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+        key = (header.srcSystem, header.srcComponent, stamp)
         entry = self._pending.get(key)
         if entry is None:
             entry = self._pending[key] = [None, None, None, False]
@@ -418,11 +356,11 @@ class InsDecoder:
             self._reject("non_finite", f"{name} at stamp {stamp} ms: {values}")
             entry[3] = True
             return None
-        if slot == 1 and record[7] & IMU_FIELDS_UPDATED != IMU_FIELDS_UPDATED:
-            self._reject("imu_fields_missing", f"fields_updated=0x{record[7]:x}")
+        if slot == 1 and msg.fields_updated & IMU_FIELDS_UPDATED != IMU_FIELDS_UPDATED:
+            self._reject("imu_fields_missing", f"fields_updated=0x{msg.fields_updated:x}")
             entry[3] = True
             return None
-        entry[slot] = record  # a repeated message replaces the earlier one
+        entry[slot] = msg  # a repeated message replaces the earlier one
         if entry[0] is None or entry[1] is None or entry[2] is None:
             return None
         for older in list(self._pending):
@@ -437,24 +375,20 @@ class InsDecoder:
         if not entry[3]:
             self.incomplete += 1
 
-    def _sample(self, att: tuple, imu: tuple, pos: tuple) -> InsSample | None:
-        """The sample of three records (_RECORD_FIELDS), NED/FRD -> NWU/FLU."""
-        _, q1, q2, q3, q4, *_ = att
-        usec, xacc, yacc, zacc, xgyro, ygyro, zgyro, _ = imu
-        _, x, y, z, vx, vy, vz = pos
-        q = np.array([q1, q2, -q3, -q4])
+    def _sample(self, att, imu, pos) -> InsSample | None:
+        q = np.array([att.q1, att.q2, -att.q3, -att.q4])
         norm = math.sqrt(float(q @ q))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            self._reject("bad_quaternion", f"norm {norm} at stamp {att[0]} ms")
+            self._reject("bad_quaternion", f"norm {norm} at stamp {att.time_boot_ms} ms")
             return None
         self.samples += 1
         return InsSample(
-            t=usec / 1e6,
+            t=imu.time_usec / 1e6,
             q=q,
-            gyro=np.array([xgyro, -ygyro, -zgyro]),
-            accel=np.array([xacc, -yacc, -zacc]),
-            position=np.array([x, -y, -z]),
-            velocity=np.array([vx, -vy, -vz]),
+            gyro=np.array([imu.xgyro, -imu.ygyro, -imu.zgyro]),
+            accel=np.array([imu.xacc, -imu.yacc, -imu.zacc]),
+            position=np.array([pos.x, -pos.y, -pos.z]),
+            velocity=np.array([pos.vx, -pos.vy, -pos.vz]),
         )
 
 

@@ -284,21 +284,6 @@ def test_layout_rejects_garbage(payload, reason):
     assert isinstance(info.value, ValueError)
 
 
-def test_encode_data_is_encode_of_a_message_of_the_id_and_data():
-    for can_id, data in ((0x080, b""), (0x201, b"\x0f\x00\x10\x00"), (0x7FF, bytes(range(8)))):
-        m = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
-        assert can_frame.encode_data(can_id, data, sender=7, timestamp=1.5) == can_frame.encode(
-            m, sender=7, timestamp=1.5
-        )
-    for can_id, data, stamp, reason in (
-        (0x800, b"", 1.0, "11-bit"),
-        (1, bytes(9), 1.0, "dlc"),
-        (1, b"", float("nan"), "finite"),
-    ):
-        with pytest.raises(can_frame.CanFrameError, match=reason):
-            can_frame.encode_data(can_id, data, timestamp=stamp)
-
-
 def test_layout_refuses_impossible_messages():
     with pytest.raises(can_frame.CanFrameError):
         can_frame.encode(msg(0x800))

@@ -365,28 +365,6 @@ def test_highres_imu_without_accel_and_gyro_flags_is_rejected():
     assert dict(dec.reasons) == {"imu_fields_missing": 1}
 
 
-def test_ins_messages_decode_alike_as_mavlink_1_signed_and_through_pymavlink(monkeypatch):
-    """The decoder unpacks unsigned MAVLink 2 INS messages itself, others through
-    pymavlink's decode: every form of the same messages gives the same sample."""
-    sample = make_samples(1, seed=9)[0]
-    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=COMPONENT_ID)
-    signed = mavlink.MAVLink(None, srcSystem=1, srcComponent=COMPONENT_ID)
-    signed.signing.secret_key, signed.signing.sign_outgoing = bytes(32), True
-    msgs = InsEncoder().messages(sample)
-    forms = {
-        "v2": InsEncoder().encode(sample),
-        "v1": b"".join(m.pack(mav, force_mavlink1=True) for m in msgs),
-        "signed": b"".join(m.pack(signed) for m in msgs),
-    }
-    for name, data in forms.items():
-        dec = InsDecoder()
-        assert_same_samples(dec.feed(data), [sample])
-        assert (dec.packets, dec.rejected) == (3, 0), name
-    monkeypatch.setattr(InsDecoder, "_decode_ins", lambda self, buf, pos, size: None)
-    dec = InsDecoder()
-    assert_same_samples(dec.feed(forms["v2"]), [sample])
-
-
 def test_lost_message_costs_one_sample():
     sent = make_samples(6, seed=11)
     enc = InsEncoder()

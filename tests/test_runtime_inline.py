@@ -66,22 +66,6 @@ def test_events_from_two_threads_are_handled_one_at_a_time():
         assert count[0] == 4000
 
 
-def test_exclusive_holds_the_handler_off_nests_and_recovers_from_an_error():
-    runtime = make_runtime()
-    seen = []
-    runtime.handle_inline(lambda kind, key, n: seen.append(n))
-    with runtime.exclusive():
-        runtime.post(("x", "", 1))  # what this thread receives meanwhile: after it
-        with runtime.exclusive():
-            runtime.post(("x", "", 2))
-        assert seen == []
-    assert seen == [1, 2]
-    with pytest.raises(KeyError), runtime.exclusive():
-        raise KeyError("in the body")
-    runtime.post(("x", "", 3))  # the lock is free again, the handler runs at once
-    assert seen == [1, 2, 3]
-
-
 def test_a_handler_error_is_raised_by_run_inline_and_later_events_are_dropped():
     runtime = make_runtime()
     seen = []

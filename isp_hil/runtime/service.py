@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import logging
 import os
@@ -115,7 +116,6 @@ class Runtime:
         self._pending: collections.deque = collections.deque()
         self.failure: BaseException | None = None
         self.wake = threading.Event()
-        self._exclusive = _Exclusive(self)
 
     def info(self, msg: str, **fields) -> None:
         self.log.info(msg, extra={"fields": fields})
@@ -188,8 +188,7 @@ class Runtime:
                 self._busy = True
                 try:
                     self._handler(*event)
-                    if self._pending:
-                        self._handle_pending()
+                    self._handle_pending()
                 except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
                     self.failure = exc
                     self.wake.set()
@@ -222,12 +221,22 @@ class Runtime:
         while self._pending:
             self._handler(*self._pending.popleft())
 
-    def exclusive(self) -> _Exclusive:
+    @contextlib.contextmanager
+    def exclusive(self):
         """Hold off the inline handler, for work on its state from another thread.
         What this thread publishes meanwhile and receives itself (Zenoh delivers
-        local samples at once, on the publishing thread) is handled after it.
-        Reentrant: a nested use, or one in the handler itself, only holds the lock."""
-        return self._exclusive
+        local samples at once, on the publishing thread) is handled after it."""
+        with self._lock:
+            if self._busy:
+                yield
+                return
+            self._busy = True
+            try:
+                yield
+                if self._handler is not None and self.failure is None:
+                    self._handle_pending()
+            finally:
+                self._busy = False
 
     def handle_inline(self, handler: Callable[[str, str, object], None]) -> None:
         """From now on handle every event with ``handler(kind, key, payload)`` on the
@@ -381,36 +390,6 @@ class Runtime:
             pub.undeclare()
         if self._ready_token is not None:
             self._ready_token.undeclare()
-
-
-class _Exclusive:
-    """What :meth:`Runtime.exclusive` returns: a class, not a generator, as a real-time
-    service enters it every cycle. Each entry notes whether it was the one that held
-    off the handler (it nests: entries and exits happen on the lock's own thread)."""
-
-    __slots__ = ("_runtime", "_holds")
-
-    def __init__(self, runtime: Runtime):
-        self._runtime = runtime
-        self._holds: list[bool] = []
-
-    def __enter__(self) -> None:
-        rt = self._runtime
-        rt._lock.acquire()
-        self._holds.append(not rt._busy)
-        rt._busy = True
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        rt = self._runtime
-        try:
-            if self._holds.pop():
-                try:
-                    if exc_type is None and rt._handler is not None and rt.failure is None:
-                        rt._handle_pending()
-                finally:
-                    rt._busy = False
-        finally:
-            rt._lock.release()
 
 
 def torque_key_node(runtime: Runtime, key: str) -> int | None:

@@ -149,7 +149,7 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
         if fault_reset and not previous & drive_profile.CW_FAULT_RESET:
             return drive_profile.CMD_FAULT_RESET
         return drive_profile.CMD_DISABLE_VOLTAGE
-    if state is None or state in _NOT_SWITCHABLE:
+    if state is None or state in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE):
         return drive_profile.CMD_DISABLE_VOLTAGE
     if target == QUICK_STOP:
         return drive_profile.CMD_QUICK_STOP
@@ -157,11 +157,6 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
         return drive_profile.CMD_SHUTDOWN
     return _TOWARDS_ENABLED[state]
 
-
-#: States no controlword leaves but Disable voltage (besides Fault, which a reset leaves).
-_NOT_SWITCHABLE = (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE)
-#: States a fault reset is pending in (NodeState.fault_reset is cleared outside them).
-_FAULT_STATES = (S.FAULT, S.FAULT_REACTION_ACTIVE)
 
 #: The controlword that moves a drive one step towards Operation enabled.
 _TOWARDS_ENABLED = {
@@ -273,7 +268,7 @@ class CanopenMaster(FrameTime):
             if index == drive_profile.OD_STATUSWORD:
                 st.statusword = value
                 st.state = drive_profile.state_from_statusword(value)
-                if st.state not in _FAULT_STATES:
+                if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
                     st.fault_reset = False  # done (or never needed)
             elif index == drive_profile.OD_POSITION_ACTUAL:
                 st.position_counts = value
@@ -318,24 +313,21 @@ class CanopenMaster(FrameTime):
     def send_heartbeat_if_due(self, t: float) -> None:
         """Advance time: the master's heartbeat (0x700 + node id) when due."""
         with self._lock:
-            self._heartbeat_if_due(t)
-
-    def _heartbeat_if_due(self, t: float) -> None:
-        self._now = t
-        if self.heartbeat_period_s <= 0:
-            return
-        if self._next_hb_t is None or t + _EPS >= self._next_hb_t:
-            self.network.send_frame(
-                drive_profile.heartbeat_id(self.node_id),
-                bytes((drive_profile.NMT_OPERATIONAL,)),
-            )
-            nxt = (self._next_hb_t or t) + self.heartbeat_period_s
-            self._next_hb_t = nxt if nxt > t else t + self.heartbeat_period_s
+            self._now = t
+            if self.heartbeat_period_s <= 0:
+                return
+            if self._next_hb_t is None or t + _EPS >= self._next_hb_t:
+                self.network.send_frame(
+                    drive_profile.heartbeat_id(self.node_id),
+                    bytes((drive_profile.NMT_OPERATIONAL,)),
+                )
+                nxt = (self._next_hb_t or t) + self.heartbeat_period_s
+                self._next_hb_t = nxt if nxt > t else t + self.heartbeat_period_s
 
     def sync(self, t: float) -> None:
         """Send SYNC (drives sample and send TPDOs, apply the last RPDO); heartbeat when due."""
         with self._lock:
-            self._heartbeat_if_due(t)
+            self.send_heartbeat_if_due(t)
             self.network.send_frame(drive_profile.SYNC_ID, b"")
 
     def start_sync(self, period_s: float) -> can.broadcastmanager.CyclicSendTaskABC:
@@ -406,21 +398,20 @@ class CanopenMaster(FrameTime):
 
     def set_torque(self, node_id: int, torque_nm: float) -> None:
         """Torque command in N m, sent with the next RPDO (rounded, INTEGER16 saturating)."""
-        self.set_torques({node_id: torque_nm})
+        if math.isnan(torque_nm):
+            raise ValueError(f"torque command for node {node_id} is NaN")
+        with self._lock:
+            self._nodes[node_id].torque_command_nm = float(torque_nm)
 
     def set_torques(self, torques: Mapping[int, float] | Sequence[float]) -> None:
-        """Torques by node id (a mapping), or a sequence in the order of ``node_ids``
-        (every cycle: one lock for all)."""
+        """Torques by node id, or a sequence in the order of ``node_ids``."""
         items = (
             torques.items()
-            if hasattr(torques, "items")  # not isinstance(Mapping): an ABC check per cycle
+            if isinstance(torques, Mapping)
             else zip(self.node_ids, torques, strict=True)
         )
-        with self._lock:
-            for n, tau in items:
-                if math.isnan(tau):
-                    raise ValueError(f"torque command for node {n} is NaN")
-                self._nodes[n].torque_command_nm = float(tau)
+        for n, tau in items:
+            self.set_torque(n, tau)
 
     def _set_target(self, node_ids: Iterable[int] | None, target: str) -> None:
         with self._lock:

@@ -125,10 +125,7 @@ class ControllerService:
             load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"
         )
         self.faulty = FaultyBus(self.bus, self.injector)
-        # With no CAN fault in the plan the master sends on the bus itself: fault
-        # injection adds nothing to a cycle's frames then.
-        out = self.faulty if self.injector.touches_can else self.bus
-        self.master = CanopenMaster(out, NODES, notifier=False)
+        self.master = CanopenMaster(self.faulty, NODES, notifier=False)
         # The drives' encoders (0x608F), as commissioning knows them.
         self.master.counts_per_rev = self.scenario.encoder.counts_per_rev
         #: The master's own state of each drive, read every cycle (not copies).
@@ -206,10 +203,8 @@ class ControllerService:
             )
         self.master.set_torques(result.tau.tolist())
         self._to_record = (k, t, ok, result.tau, result.out)
-        if self.injector.events:
-            for event in self.injector.take_events():
-                payload = fault_event_payload(self.runtime.name, event)
-                self.runtime.publish(keys.fault_event(), payload)
+        for event in self.injector.take_events():
+            self.runtime.publish(keys.fault_event(), fault_event_payload(self.runtime.name, event))
 
     def record(self, cycle_us: float = float("nan")) -> None:
         """Telemetry of the last control step: published once the RPDOs are out and

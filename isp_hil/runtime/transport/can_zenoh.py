@@ -89,7 +89,6 @@ DEFAULT_RX_QUEUE_SIZE = 65536
 IGNORED_KWARGS = ("bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial")
 _FORBIDDEN_IN_CHANNEL = set("/*$?#") | {" ", "\t", "\n"}
 _CLOSED = object()
-_PUT = zenoh.SampleKind.PUT  # looked up once: each received frame is checked against it
 
 
 def channel_name(channel: Any) -> str:
@@ -232,25 +231,10 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
-        self._put(msg.arbitration_id, msg.is_extended_id, payload)
-
-    def send_data(self, arbitration_id: int, data: bytes) -> None:
-        """``send`` of a classic data frame with an 11-bit id, the same bytes on the
-        channel, without a ``can.Message`` made for it: the frames a CANopen endpoint
-        sends every cycle (``canopen_glue.CountingNetwork.send_frame`` uses it)."""
-        self._check_open()
-        # A new can.Message's timestamp is 0.0: what send() would keep of it.
-        timestamp = 0.0 if self._preserve_timestamps else time.time()
-        payload = can_frame.encode_data(
-            arbitration_id, data, sender=self._sender, timestamp=timestamp
-        )
-        self._put(arbitration_id, False, payload)
-
-    def _put(self, arbitration_id: int, extended: bool, payload: bytes) -> None:
-        publisher = self._publishers.get((arbitration_id, extended))
+        publisher = self._publishers.get((msg.arbitration_id, msg.is_extended_id))
         if publisher is None:
             with self._send_lock:
-                publisher = self._publisher_for(arbitration_id, extended)
+                publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
@@ -382,7 +366,7 @@ class ZenohCanBus(can.BusABC):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh callback: decode and enqueue, never raise."""
         try:
-            if sample.kind == _PUT and not self._closed:
+            if sample.kind == zenoh.SampleKind.PUT and not self._closed:
                 self._deliver(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
             log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)

@@ -31,9 +31,6 @@ class CountingNetwork(canopen.Network):
     def __init__(self, bus: CanSender, counters: drive_profile.FrameCounters):
         super().__init__(bus)
         self._counters = counters
-        #: A bus that sends a frame from its id and data without a can.Message
-        #: (the Zenoh bus's ``send_data``), else None.
-        self._send_data: Callable[[int, bytes], None] | None = getattr(bus, "send_data", None)
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
         super().send_message(can_id, data, remote)
@@ -41,14 +38,10 @@ class CountingNetwork(canopen.Network):
 
     def send_frame(self, can_id: int, data: bytes) -> None:
         """A frame of the cycle (SYNC, a PDO, a heartbeat; an 11-bit id): one
-        ``can.Message`` straight to the bus, or its id and data to the bus's
-        ``send_data`` where it has one. Without canopen's send lock, which the
+        ``can.Message`` straight to the bus. Without canopen's send lock, which the
         caller's own lock makes redundant (python-can buses take sends from several
         threads), and its check for a Notifier's error, left to the next SDO or NMT."""
-        if self._send_data is not None:
-            self._send_data(can_id, data)
-        else:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
         self._counters.sent += 1
 
 
