@@ -3,7 +3,7 @@ import pytest
 
 from isp_hil.core import quaternion as quat
 from services.vessel.kernels import motion_rows_uniform
-from services.vessel.model import VesselConfig, VesselModel, jonswap
+from services.vessel.model import VesselConfig, VesselModel, jonswap, motion_rows_from_dof
 
 
 def model(seed=0, **kw):
@@ -88,3 +88,39 @@ def test_uniform_motion_rows_stay_within_1e_12_of_the_exact_sums_over_a_chunk():
     )
     with pytest.raises(ValueError, match="evenly"):
         motion_rows_uniform(model, np.array([0.0, 0.1, 0.3]))
+
+
+@pytest.mark.parametrize(
+    "times",
+    [
+        (0 + np.arange(2001)) * 0.5e-3,  # the service's first chunk, (first + j) h / 2
+        (7 * 2000 + np.arange(2001)) * 0.5e-3,
+        (7200 * 2000 + np.arange(2001)) * 0.5e-3,  # two hours in
+        (123 + 0.5 * np.arange(2001)) * 1e-3,  # the embedded run's, (k + j / 2) h
+        1234.5 + np.arange(300) * 0.0137,  # a few hundred times
+        (3600 * 2000 + np.arange(20001)) * 0.5e-3,  # a long chunk: ten seconds
+        np.arange(17) * 0.25,
+    ],
+    ids=["chunk0", "chunk7", "chunk7200", "embedded", "300", "long", "short"],
+)
+def test_even_times_by_angle_addition_give_the_direct_sums(times, monkeypatch):
+    model = VesselModel(VesselConfig(), np.random.default_rng(5))
+    direct = model.dof_direct(times)
+    with monkeypatch.context() as m:  # the fast path, not the direct sums
+        m.setattr(model, "dof_direct", lambda t: pytest.fail("took the direct sums"))
+        fast = model.dof(times)
+        rows = model.motion_rows(times)
+    # Each DOF row to ~1e-12 of its size: the direct sums themselves are only that
+    # good far into a run, from the rounding of w t.
+    scale = np.abs(direct).max(axis=2, keepdims=True)
+    tol = 1e-13 + 8 * np.finfo(float).eps * model.w.max() * np.abs(times).max()
+    assert np.all(np.abs(fast - direct) <= tol * scale)
+    np.testing.assert_allclose(
+        rows, motion_rows_from_dof(times, direct, model.mount), rtol=0, atol=2 * tol
+    )
+
+
+def test_uneven_or_few_times_take_the_direct_sums():
+    model = VesselModel(VesselConfig(), np.random.default_rng(5))
+    for times in (np.array([0.0, 0.1, 0.3]), np.sort(np.random.default_rng(1).uniform(0, 9, 500))):
+        np.testing.assert_array_equal(model.dof(times), model.dof_direct(times))

@@ -9,6 +9,8 @@ and acceleration are exact derivatives of one another.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from isp_hil.core.base_motion import (
@@ -26,6 +28,18 @@ from isp_hil.core.base_motion import (
 from services.vessel.config import HullConfig, VesselConfig
 
 G = 9.81
+_EVEN_MIN = 16  # fewer evenly spaced times than this: the direct sums cost no more
+# OpenBLAS runs a gemm of m n k at most 2^18 on the calling thread.
+_GEMM_SINGLE_THREAD = 2**18 - 1
+
+
+def _evenly_spaced(t: np.ndarray) -> bool:
+    """Whether t_j = t_0 + j dt to within the rounding of the times themselves."""
+    dt = (t[-1] - t[0]) / (len(t) - 1)
+    if not dt > 0:
+        return False
+    drift = np.abs(t - (t[0] + np.arange(len(t)) * dt)).max()
+    return bool(drift <= 4 * np.finfo(float).eps * max(abs(t[0]), abs(t[-1])))
 
 
 def jonswap(w: np.ndarray, hs: float, tp: float, gamma: float, sa: float, sb: float) -> np.ndarray:
@@ -89,19 +103,59 @@ class VesselModel:
         # Heave in phase with the wave, pitch a quarter period behind it (head seas).
         self.complex_amplitude = np.stack([roll, -1j * pitch, heave + 0j]) * self.amplitude
         self.mount = np.asarray(config.mount_m, dtype=float)
+        # Value, rate and acceleration weights per harmonic: x = Re(sum c e),
+        # dx/dt = Re(sum i w c e), d2x/dt2 = Re(sum -w^2 c e); (9, harmonics).
+        c = self.complex_amplitude
+        self._weights = np.concatenate([c, 1j * self.w * c, -(self.w**2) * c])
 
     def significant_amplitudes(self) -> np.ndarray:
         """2 sqrt(m0) of roll (rad), pitch (rad) and heave (m) of this realisation."""
         return 2 * np.sqrt(0.5 * np.sum(np.abs(self.complex_amplitude) ** 2, axis=1))
 
     def dof(self, t: np.ndarray | float) -> np.ndarray:
-        """[value, rate, acceleration] x [roll, pitch, heave] at times t: shape (3, 3, n)."""
+        """[value, rate, acceleration] x [roll, pitch, heave] at times t: shape (3, 3, n).
+
+        Evenly spaced times (a published chunk) take ``_dof_even``, which gives the
+        same sums as ``dof_direct`` to rounding; any other times take ``dof_direct``."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if len(t) >= _EVEN_MIN and _evenly_spaced(t):
+            return self._dof_even(t)
+        return self.dof_direct(t)
+
+    def dof_direct(self, t: np.ndarray | float) -> np.ndarray:
+        """``dof`` term by term: one complex exponential per time and harmonic."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
         e = np.exp(1j * (np.outer(t, self.w) + self.phase))  # (n, harmonics)
         x = (e @ self.complex_amplitude.T).T  # (3, n)
         dx = (e @ (1j * self.w * self.complex_amplitude).T).T
         ddx = (e @ (-(self.w**2) * self.complex_amplitude).T).T
         return np.stack([x.real, dx.real, ddx.real])
+
+    def _dof_even(self, t: np.ndarray) -> np.ndarray:
+        """``dof`` at evenly spaced times t_j = t_0 + j dt, by angle addition.
+
+        Sample j = p m + q (block p, offset q) has the phasor
+        e^(i (w t_j + phase)) = e^(i (w t_pm + phase)) e^(i w q dt), so with
+        g_p = weights e^(i (w t_pm + phase)) (3 x 3 sums, weights from __init__)
+        and f_q = e^(i w q dt), each value is Re(sum_h g_ph f_qh): per block one
+        real product [Re g_p, -Im g_p] @ [cos(w q dt); sin(w q dt)]. Only
+        (blocks + m) x harmonics sines and cosines, each from its own angle
+        (no recurrence, so no drift along the chunk), instead of n x harmonics.
+        """
+        n, harmonics = len(t), len(self.w)
+        dt = (t[-1] - t[0]) / (n - 1)
+        # m near sqrt(n) balances blocks and offsets; capped so each block's product
+        # (9 x 2 harmonics x m) stays under OpenBLAS's 2^18 threading threshold: a
+        # threaded gemm leaves its workers spinning for ~0.1 s after it returns, CPU
+        # the service would pay every chunk for no gain at this size.
+        m = max(1, min(math.isqrt(n - 1) + 1, _GEMM_SINGLE_THREAD // (18 * harmonics)))
+        blocks = -(-n // m)
+        g = np.exp(1j * (np.outer(t[::m], self.w) + self.phase))[:, None, :] * self._weights
+        a = np.concatenate([g.real, -g.imag], axis=2)  # (blocks, 9, 2 harmonics)
+        angle = np.outer(self.w, np.arange(m) * dt)
+        f = np.concatenate([np.cos(angle), np.sin(angle)])  # (2 harmonics, m)
+        d = (a @ f).transpose(1, 0, 2).reshape(9, blocks * m)[:, :n]
+        return d.reshape(3, 3, n)
 
     def evaluate(self, t: float) -> BaseMotion:
         return motion_from_dof(t, self.dof(t)[:, :, 0], self.mount)
