@@ -13,9 +13,11 @@ by the cycles, is the figure; medians of --repeat runs.
 
 The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
 
-- ``zenoh``: the project's Zenoh CAN carrier (python-can interface ``zenoh``, one
-  Zenoh sample per frame) and the Zenoh MAVLink link ``zenoh:ins``, through the
-  router: what an emulated run pays.
+- ``zenoh``: the project's Zenoh CAN carrier (python-can interface ``zenoh``) and
+  the Zenoh MAVLink link ``zenoh:ins``, through the router: what an emulated run
+  pays. The feeder sends the frames each drive sent in a cycle as one burst (one
+  Zenoh sample: ``ZenohCanBus.burst``), as the drive rack will; ``--no-bursts``
+  sends one sample per frame, to compare.
 - ``udp_multicast``: python-can's kernel socket bus (one UDP datagram per frame),
   the stand-in for SocketCAN ``can0``, which this kernel lacks. The controller's
   run config says only ``[can] interface = "udp_multicast", channel =
@@ -55,6 +57,7 @@ the estimate errs high.
 
 Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
     [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
+    [--no-bursts]
 """
 
 from __future__ import annotations
@@ -84,6 +87,7 @@ from bus_schemas import can_frame, keys, messages  # noqa: E402
 from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
 from isp_hil.runtime.recording import read_samples  # noqa: E402
 from isp_hil.runtime.service import process_cpu_s  # noqa: E402
+from isp_hil.runtime.transport.can_bus import can_burst  # noqa: E402
 from isp_hil.runtime.transport.mavlink_link import open_link  # noqa: E402
 
 # open_session disables multicast scouting and sets every endpoint explicitly.
@@ -120,6 +124,15 @@ def recorded_cycles(mcap: Path) -> list[tuple[list[can.Message], list[bytes], in
     return cycles[1:]
 
 
+def by_node(frames: list[can.Message]) -> list[list[can.Message]]:
+    """A cycle's drive frames grouped by the node that sent them (the low 7 bits of
+    the COB-ID), in send order: what each drive sends in one go."""
+    groups: dict[int, list[can.Message]] = {}
+    for msg in frames:
+        groups.setdefault(msg.arbitration_id & 0x7F, []).append(msg)
+    return list(groups.values())
+
+
 def system_cpu_s(pid: int) -> float:
     """The kernel's part of a process's CPU time (s), from /proc (stime)."""
     with open(f"/proc/{pid}/stat") as f:
@@ -141,8 +154,12 @@ def context_switches(pid: int) -> int:
     return n
 
 
-def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh") -> dict:
+def run_once(
+    mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh", bursts: bool = True
+) -> dict:
     cycles = recorded_cycles(mcap)
+    bursts = bursts and carrier == "zenoh"
+    groups = [by_node(frames) for frames, _, _ in cycles]  # one burst each
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     isp = [sys.executable, "-m", "isp_hil.cli"]
@@ -166,7 +183,7 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
         closers.append(session.close)
         tick = session.declare_publisher(keys.clock_tick())
         if carrier == "zenoh":
-            bus = can.Bus(interface="zenoh", channel="can0", session=session)
+            bus = can.Bus(interface="zenoh", channel="can0", session=session, bursts=bursts)
             mav_put = session.declare_publisher(keys.mavlink_bytes("ins")).put
         else:
             bus = can.Bus(interface="udp_multicast", channel=UDP_GROUP, can_filters=SYNC_FILTER)
@@ -188,11 +205,13 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
                     fed["cpu0"], fed["t0"] = process_cpu_s(controller.pid), time.monotonic()
                     fed["switches0"] = context_switches(controller.pid)
                     fed["sys0"] = system_cpu_s(controller.pid)
-                frames, mavlink, _ = cycles[k]
+                _, mavlink, _ = cycles[k]
                 if k % 10 == 0:  # the plant's clock: the recorded time of this cycle
                     tick.put(messages.ClockTick(k, k * 1e-3).encode())
-                for frame in frames:
-                    bus.send(frame)
+                for group in groups[k]:  # with bursts=False, one sample per frame
+                    with can_burst(bus):
+                        for frame in group:
+                            bus.send(frame)
                 for data in mavlink:
                     mav_put(data)
                 fed["cycles"] = k + 1
@@ -251,6 +270,7 @@ def run_once(mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh")
         window = cycles[FIRST_MEASURED : FIRST_MEASURED + n]
         result = {
             "carrier": carrier,
+            "bursts": bursts,
             "cpu_us_per_cycle": cpu / n * 1e6,
             "kernel_us_per_cycle": sys_cpu / n * 1e6,
             "cycles": n,
@@ -412,6 +432,10 @@ def carriers(text: str) -> list[str]:
     return names
 
 
+def feeding(bursts: bool) -> str:
+    return "one burst per drive per cycle" if bursts else "one sample per frame"
+
+
 def report(carrier: str, runs: list[dict]) -> str:
     per_cycle = [r["cpu_us_per_cycle"] for r in runs]
     active = [r["active_fraction"] for r in runs]
@@ -420,7 +444,8 @@ def report(carrier: str, runs: list[dict]) -> str:
     switches = [r["context_switches_per_cycle"] for r in runs]
     kernel = [r["kernel_us_per_cycle"] for r in runs]
     return (
-        f"controller alone, fed at 1 kHz, CAN on {carrier}: CPU per cycle median "
+        f"controller alone, fed at 1 kHz, CAN on {carrier} "
+        f"(drive frames fed {feeding(runs[0]['bursts'])}): CPU per cycle median "
         f"{statistics.median(per_cycle):.0f} us "
         f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us), "
         f"of it in the kernel {', '.join(f'{x:.0f}' for x in kernel)} us; "
@@ -441,6 +466,12 @@ def main() -> None:
         "--recording", type=Path, help="the lockstep recording; made there if missing"
     )
     parser.add_argument("--can-carrier", type=carriers, default=["zenoh"], metavar="C[,C]")
+    parser.add_argument(
+        "--no-bursts",
+        action="store_true",
+        help="zenoh carrier: feed one Zenoh sample per drive frame (default: each drive's "
+        "frames of a cycle as one burst)",
+    )
     # One udp_multicast run, in the namespace run_in_namespace made: its JSON on stdout.
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
@@ -451,6 +482,8 @@ def main() -> None:
         print(json.dumps(run_once(args.recording, args.duration, args.workdir, "udp_multicast")))
         return
     runs: dict[str, list[dict]] = {c: [] for c in args.can_carrier}
+    if "zenoh" in runs:
+        print(f"zenoh carrier: drive frames fed {feeding(not args.no_bursts)}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         mcap = args.recording or tmp / "lockstep.mcap"
@@ -464,7 +497,7 @@ def main() -> None:
                 workdir = tmp / f"ctl{i}-{carrier}"
                 workdir.mkdir()
                 if carrier == "zenoh":
-                    run = run_once(mcap, args.duration, workdir)
+                    run = run_once(mcap, args.duration, workdir, bursts=not args.no_bursts)
                 else:
                     run = run_in_namespace(mcap, args.duration, workdir, i)
                 print(json.dumps(run), flush=True)

@@ -27,6 +27,24 @@ even when several buses share one Zenoh session, and it survives recording and
 replay. A layout change that old readers cannot decode bumps ``VERSION`` (and
 the ``v1`` segment of the keys if needed).
 
+A **burst** (key ``bus_schemas.keys.can_burst(channel)``, one per channel for
+every sender) is several frames one sender sent in one go, in one Zenoh sample,
+as CAN-over-Ethernet gateways pack several frames per datagram; burst layout
+version 1::
+
+    offset size type  field
+    0      1    u8    burst version  1
+    1      1    u8    count          frames in the burst, 1..255
+    2      ...        records        count frame records, in send order, each
+                                     exactly the bytes of one version-1 frame
+                                     above (``encode``): a record's length
+                                     follows from its header, 23 + dlc, or 23
+                                     for a remote frame
+
+Nothing else: no padding, no trailing bytes. A receiver takes a burst as its
+frames, one by one, in order (``split_burst``), exactly as if each had come on
+its own identifier's key; a recording holds the frames, never the burst.
+
 ``encode`` needs no python-can import (it reads a ``can.Message``'s attributes);
 ``decode`` imports ``can.Message`` on first use.
 """
@@ -62,6 +80,10 @@ CLASSIC_MAX_DLC = 8
 FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
 MAX_SIZE = HEADER_SIZE + 64
 MAX_SENDER = 2**64 - 1
+
+BURST_VERSION = 1
+BURST_HEADER_SIZE = 2
+MAX_BURST = 255
 
 
 class CanFrameError(ValueError):
@@ -182,6 +204,82 @@ def unpack(payload: bytes | bytearray | memoryview) -> tuple[int, int, int, floa
             f"CAN frame payload is {len(raw)} bytes, its dlc {dlc} needs {expected}"
         )
     return flags, dlc, arbitration_id, timestamp, sender, raw[HEADER_SIZE:]
+
+
+def encode_burst(frames: list[bytes]) -> bytes:
+    """The burst of 1..255 frame payloads (each as ``encode`` made it), in their order.
+
+    Raises :class:`CanFrameError` for no frame, more than ``MAX_BURST``, or a
+    payload whose length does not follow from its header (it could not be split).
+    """
+    count = len(frames)
+    if not 1 <= count <= MAX_BURST:
+        raise CanFrameError(f"a CAN burst holds 1..{MAX_BURST} frames, not {count}")
+    for frame in frames:
+        if (
+            len(frame) < HEADER_SIZE
+            or frame[0] != VERSION
+            or len(frame) != HEADER_SIZE + (0 if frame[1] & FLAG_REMOTE else frame[2])
+        ):
+            raise CanFrameError(
+                f"not a version-{VERSION} CAN frame payload: {bytes(frame[:8])!r}..."
+            )
+    return bytes((BURST_VERSION, count)) + b"".join(frames)
+
+
+def split_burst(payload: bytes | bytearray | memoryview) -> list[bytes]:
+    """The frame payloads of a burst, in order (each one ``unpack`` and
+    ``decode_with_sender`` accept); raises :class:`CanFrameError` for anything but
+    a whole version-1 burst of valid frames."""
+    raw = bytes(payload)
+    size = len(raw)
+    if size < BURST_HEADER_SIZE:
+        what = "empty" if not size else f"{size} byte(s), the header alone is {BURST_HEADER_SIZE}"
+        raise CanFrameError(f"CAN burst too short: {what}")
+    if raw[0] != BURST_VERSION:
+        raise CanFrameError(
+            f"unsupported CAN burst layout version {raw[0]} (expected {BURST_VERSION})"
+        )
+    count = raw[1]
+    if not count:
+        raise CanFrameError("CAN burst of 0 frames")
+    frames: list[bytes] = []
+    pos = BURST_HEADER_SIZE
+    header = HEADER.unpack_from
+    for i in range(count):
+        if pos == size:
+            raise CanFrameError(f"CAN burst says {count} frames but holds {i}")
+        if pos + HEADER_SIZE > size:
+            raise CanFrameError(
+                f"CAN burst frame {i + 1} of {count} cut short: {size - pos} byte(s) left "
+                f"at offset {pos}, its header alone is {HEADER_SIZE}"
+            )
+        version, flags, dlc, arbitration_id, timestamp, _ = header(raw, pos)
+        end = pos + HEADER_SIZE + (0 if flags & FLAG_REMOTE else dlc)
+        if end > size:
+            raise CanFrameError(
+                f"CAN burst frame {i + 1} of {count} cut short: {size - pos} byte(s) left "
+                f"at offset {pos}, its dlc {dlc} needs {end - pos}"
+            )
+        frame = raw[pos:end]
+        if not (
+            version == VERSION
+            and not flags
+            and dlc <= CLASSIC_MAX_DLC
+            and arbitration_id <= MAX_STANDARD_ID
+            and timestamp - timestamp == 0.0  # finite
+        ):  # the checks in short passed a classic data frame with an 11-bit id; else all
+            try:
+                unpack(frame)
+            except CanFrameError as exc:
+                raise CanFrameError(f"CAN burst frame {i + 1} of {count}: {exc}") from exc
+        frames.append(frame)
+        pos = end
+    if pos != size:
+        raise CanFrameError(
+            f"CAN burst of {count} frames has {size - pos} trailing byte(s) at offset {pos}"
+        )
+    return frames
 
 
 def _check(flags: int, dlc: int, arbitration_id: int, timestamp: float, sender: int) -> None:

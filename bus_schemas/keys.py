@@ -30,15 +30,48 @@ def can_frame(channel: str, can_id: int, extended: bool = False) -> str:
 
 
 def can_frames_all(channel: str) -> str:
-    """Every frame of one CAN channel."""
+    """Every frame of one CAN channel: its identifiers' keys and its burst key
+    (:func:`can_burst`), so a subscriber to it must tell the two apart by key."""
     return f"{ROOT}/can/{channel}/*"
+
+
+#: The last chunk of a channel's burst key (no identifier's key spells it: those are hex).
+BURST = "burst"
+_CAN_HEAD = f"{ROOT}/can/"
+_BURST_TAIL = f"/{BURST}"
+_CAN_SLASHES = ROOT.count("/") + 3  # isp/v1/can/<channel>/<id or burst>
+
+
+def can_burst(channel: str) -> str:
+    """The key of one channel's bursts, every sender's: ``isp/v1/can/can0/burst``.
+    A burst is several frames a sender sent in one go, in one sample (payload:
+    ``bus_schemas.can_frame.encode_burst``); receivers take it as those frames."""
+    return f"{ROOT}/can/{channel}/{BURST}"
+
+
+def is_can_burst(key: str) -> bool:
+    """Whether ``key`` is a channel's burst key (:func:`can_burst`)."""
+    return (
+        key.endswith(_BURST_TAIL) and key.startswith(_CAN_HEAD) and key.count("/") == _CAN_SLASHES
+    )
+
+
+def can_channel_key(key: str) -> str:
+    """The channel's key (:func:`can_frames`) of a frame's or a burst's key:
+    ``isp/v1/can/can0/181`` and ``isp/v1/can/can0/burst`` -> ``isp/v1/can/can0``."""
+    return key.rpartition("/")[0]
 
 
 def gathered(key: str) -> str:
     """The key a sample is counted and recorded under: a CAN frame's key gathers
-    into its channel's (``isp/v1/can/can0/181`` -> ``isp/v1/can/can0``)."""
-    head = f"{ROOT}/can/"
-    if key.startswith(head) and key.count("/") == ROOT.count("/") + 3:
+    into its channel's (``isp/v1/can/can0/181`` -> ``isp/v1/can/can0``). A burst key
+    stays as it is: a burst is several frames, which the recorder
+    (``isp_hil.runtime.recording``) records one by one under the channel's key."""
+    if (
+        key.startswith(_CAN_HEAD)
+        and key.count("/") == _CAN_SLASHES
+        and not key.endswith(_BURST_TAIL)
+    ):
         return key.rpartition("/")[0]
     return key
 

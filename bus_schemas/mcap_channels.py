@@ -18,6 +18,11 @@ Every sample gives, on topics named after its key:
   (base64 of the payload, the error text, and ``raw_recorded``: whether the payload
   is also on the raw channel, as MAVLink bytes and DBC-undecodable CAN frames are).
 
+A CAN channel's bursts (``keys.can_burst``: several frames in one sample) have no
+channel here: the recorder (``isp_hil.runtime.recording``) splits each into its
+frames, recorded as samples of the channel's key, and records a malformed one as
+a rejected sample of the channel's key (``{channel key}/rejected``).
+
 Nothing here raises on bad input: a rejected record is written and counted.
 Schema names carry the key version: ``isp_hil.v1.PlantTruth``. The table is
 ``SUBJECTS``; ``payload_of`` is its inverse for replay.
@@ -312,7 +317,7 @@ class SampleDecoder:
         try:
             raw = codec.to_record(payload)
         except Exception as exc:  # any decode error: the sample is rejected, never lost
-            return [self._reject(key, payload, f"{codec.schema_name}: {exc}", False)]
+            return [self.reject(key, payload, f"{codec.schema_name}: {exc}", False)]
         out = [Record(key, codec.schema_name, codec.schema, raw)]
         if self.decoded:
             try:
@@ -321,10 +326,11 @@ class SampleDecoder:
                 elif codec is MAVLINK:
                     out += self._mavlink(key, payload)
             except Exception as exc:  # a decoder bug must not lose the raw record
-                out.append(self._reject(key, payload, f"decoding: {exc!r}", True))
+                out.append(self.reject(key, payload, f"decoding: {exc!r}", True))
         return out
 
-    def _reject(self, key: str, payload: bytes, error: str, raw_recorded: bool) -> Record:
+    def reject(self, key: str, payload: bytes, error: str, raw_recorded: bool) -> Record:
+        """The rejected record of a sample on ``key`` (counted in ``rejected``)."""
         self.rejected[key] += 1
         message = {"key": key, "data": b64(payload), "error": error, "raw_recorded": raw_recorded}
         return Record(rejected_topic(key), REJECTED_NAME, REJECTED_SCHEMA, message)
@@ -344,7 +350,7 @@ class SampleDecoder:
                 arbitration_id, data, decode_choices=False, allow_truncated=False
             )
         except Exception as exc:  # cantools.DecodeError: wrong length for this message
-            return [self._reject(key, payload, f"DBC {name}: {exc}", True)]
+            return [self.reject(key, payload, f"DBC {name}: {exc}", True)]
         return [Record(decoded_topic(key, name), _name(f"can.{name}"), schema, dict(values))]
 
     def _dbc_message(self, arbitration_id: int, extended: bool) -> tuple[str, dict] | None:
@@ -387,7 +393,7 @@ class SampleDecoder:
             out.append(Record(decoded_topic(key, name), schema_name, schema, _mav_json(msg)))
         if errors:
             reasons = "; ".join(dict.fromkeys(errors))
-            out.append(self._reject(key, payload, f"MAVLink: {reasons}", True))
+            out.append(self.reject(key, payload, f"MAVLink: {reasons}", True))
         return out
 
     def _mavlink_schema(self, msg) -> tuple[str, dict]:

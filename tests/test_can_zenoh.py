@@ -298,6 +298,89 @@ def test_layout_refuses_impossible_messages():
         can_frame.encode(msg(1), sender=-1)
 
 
+def burst_frames() -> list[bytes]:
+    """Frame payloads of every kind: classic of each length, extended, remote, FD."""
+    frames = [msg(0x100 + n, bytes(range(n)), timestamp=1.7e9 + n) for n in range(9)]
+    frames += [
+        can.Message(arbitration_id=0x1ABCDEF0, is_extended_id=True, data=b"\xff" * 8),
+        can.Message(arbitration_id=0x601, is_extended_id=False, is_remote_frame=True, dlc=4),
+        can.Message(arbitration_id=0x123, is_extended_id=False, is_fd=True, data=bytes(64)),
+    ]
+    return [can_frame.encode(m, sender=i + 1) for i, m in enumerate(frames)]
+
+
+def test_burst_layout_round_trip_is_exact():
+    frames = burst_frames()
+    payload = can_frame.encode_burst(frames)
+    assert payload[:2] == bytes((can_frame.BURST_VERSION, len(frames)))
+    assert payload[2:] == b"".join(frames)  # the frames' own bytes, in order
+    assert can_frame.split_burst(payload) == frames
+    assert can_frame.split_burst(memoryview(payload)) == frames
+    for frame in can_frame.split_burst(payload):
+        can_frame.decode_with_sender(frame)
+    one = can_frame.encode_burst(frames[:1])
+    assert can_frame.split_burst(one) == frames[:1]
+    most = [frames[i % len(frames)] for i in range(can_frame.MAX_BURST)]
+    assert can_frame.split_burst(can_frame.encode_burst(most)) == most
+    for bad in ([], most + most[:1]):
+        with pytest.raises(can_frame.CanFrameError, match="1..255"):
+            can_frame.encode_burst(bad)
+    with pytest.raises(can_frame.CanFrameError, match="not a version-1 CAN frame"):
+        can_frame.encode_burst([frames[3][:-1]])
+
+
+def _burst(*frames: bytes, count: int | None = None, version: int = 1) -> bytes:
+    return bytes((version, len(frames) if count is None else count)) + b"".join(frames)
+
+
+_GOOD = can_frame.encode(msg(0x181, b"\x01\x02\x03\x04\x05\x06"))
+_RTR = can_frame.encode(
+    can.Message(arbitration_id=0x701, is_extended_id=False, is_remote_frame=True, dlc=1)
+)
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"", "too short: empty"),
+        (b"\x01", "too short"),
+        (_burst(_GOOD, _GOOD, version=2), "burst layout version 2"),
+        (_burst(count=0), "0 frames"),
+        (_burst(_GOOD, count=0), "0 frames"),
+        (_burst(_GOOD, _GOOD, count=3), "says 3 frames but holds 2"),
+        (_burst(_GOOD, _GOOD, count=1), "trailing byte"),
+        (_burst(_GOOD, _RTR) + b"\x00", "trailing byte"),
+        (_burst(_GOOD, _GOOD[:10]), "frame 2 of 2 cut short"),  # in the header
+        (_burst(_GOOD, _GOOD[:-1]), "frame 2 of 2 cut short"),  # in the data
+        (_burst(b"\x02" + _GOOD[1:]), "frame 1 of 1: unsupported CAN frame layout version 2"),
+        (_burst(can_frame.HEADER.pack(1, 0, 9, 1, 0.0, 0) + bytes(9)), "frame 1 of 1: .*dlc"),
+        (_burst(_GOOD, can_frame.HEADER.pack(1, 0x80, 0, 1, 0.0, 0)), "frame 2 of 2: .*flags"),
+        (_GOOD, "0 frames"),  # a frame is not a burst (its flags 0 read as the count)
+    ],
+)
+def test_burst_layout_rejects_garbage(payload, reason):
+    with pytest.raises(can_frame.CanFrameError, match=reason) as info:
+        can_frame.split_burst(payload)
+    assert isinstance(info.value, ValueError)
+
+
+def test_burst_keys():
+    assert keys.can_burst("can0") == "isp/v1/can/can0/burst"
+    assert keys.is_can_burst(keys.can_burst("can0"))
+    for key in (
+        keys.can_frame("can0", 0x181),
+        keys.can_frame("can0", 0x18FF0001, True),
+        keys.can_frames("can0"),
+        "isp/v1/can/burst",
+        "isp/v1/health/burst",
+        "isp/v1/can/can0/burst/x",
+    ):
+        assert not keys.is_can_burst(key), key
+    assert keys.gathered(keys.can_frame("can0", 0x181)) == keys.can_frames("can0")
+    assert keys.gathered(keys.can_burst("can0")) == keys.can_burst("can0")  # split, not gathered
+    assert keys.can_channel_key(keys.can_burst("can0")) == keys.can_frames("can0")
+
+
 # --- session helper -------------------------------------------------------------------
 
 
@@ -436,7 +519,11 @@ def test_exact_filters_subscribe_to_their_identifiers_only(zenv, buses):
     drive = buses(channel="flt", can_filters=exact)
     masked = buses(channel="flt", can_filters=[{"can_id": 0x180, "can_mask": 0x780}])
     master = buses(channel="flt")
-    assert drive.subscribed_keys == [keys.can_frame("flt", 0x080), keys.can_frame("flt", 0x201)]
+    assert drive.subscribed_keys == [
+        keys.can_frame("flt", 0x080),
+        keys.can_frame("flt", 0x201),
+        keys.can_burst("flt"),  # a burst carries any identifier: checked per frame
+    ]
     assert masked.subscribed_keys == [keys.can_frames_all("flt")]
     for bus in (drive, masked):  # until their subscriptions have reached the router
         assert until_heard(master, bus, 0x201 if bus is drive else 0x181)
@@ -497,6 +584,259 @@ def test_garbage_payloads_are_counted_not_raised(zenv, buses):
     assert bus.rejected_frames == 5
     assert bus.recv(0.1) is None
     bus.send(msg(0x43))  # still usable
+
+
+# --- bursts: several frames in one sample --------------------------------------------
+
+
+class Tap:
+    """Every sample a raw session receives on a channel, as (key, payload)."""
+
+    def __init__(self, session, channel: str) -> None:
+        self.samples: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._sub = session.declare_subscriber(
+            keys.can_frames_all(channel),
+            lambda s: self.samples.put((str(s.key_expr), s.payload.to_bytes())),
+        )
+
+    def drain(self, quiet: float = 0.3) -> list[tuple[str, bytes]]:
+        out = []
+        with contextlib.suppress(queue.Empty):
+            while True:
+                out.append(self.samples.get(timeout=quiet))
+        return out
+
+
+def settle_bursts(sender, *receivers, taps=(), timeout: float = 5.0) -> None:
+    """Until every receiver hears a burst of ``sender`` (and every tap sees one): their
+    burst subscriptions have reached the router. Queues empty after."""
+    tag = b"settle"
+    deaf, blind = list(receivers), list(taps)
+    deadline = time.monotonic() + timeout
+    while deaf or blind:
+        assert time.monotonic() < deadline, "the burst key's subscriptions never arrived"
+        with sender.burst():
+            sender.send(msg(0x7F0, tag))
+            sender.send(msg(0x7F0, tag))
+        time.sleep(0.05)
+        deaf = [b for b in deaf if not any(bytes(m.data) == tag for m in drain(b, 0.02))]
+        blind = [t for t in blind if not any(keys.is_can_burst(k) for k, _ in t.drain(0.02))]
+    time.sleep(0.05)
+    for bus in receivers:
+        drain(bus, 0.02)
+    for tap in taps:
+        tap.drain(0.02)
+
+
+def exact(*ids: int) -> list[dict]:
+    return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+
+
+def test_a_burst_arrives_as_its_frames_in_order_filtered(zenv, buses):
+    ch = "bst"
+    sender = buses(channel=ch)
+    drive = buses(channel=ch, can_filters=exact(0x080, 0x201, 0x202, 0x7F0))
+    masked = buses(channel=ch, can_filters=[{"can_id": 0x200, "can_mask": 0x780}, *exact(0x7F0)])
+    everything = buses(channel=ch)
+    assert keys.can_burst(ch) in drive.subscribed_keys
+    assert masked.subscribed_keys == everything.subscribed_keys == [keys.can_frames_all(ch)]
+    with zs.open_session() as raw:
+        tap = Tap(raw, ch)
+        settle_bursts(sender, drive, masked, everything, taps=[tap])
+        sent = sender.sent_frames
+        frames = [
+            msg(0x080),
+            msg(0x181, b"\x01"),  # no filter of drive's passes it
+            msg(0x201, b"\x0f\x00\x10\x00"),
+            msg(0x202, b"\x0f\x00\x20\x00"),
+            msg(0x201, b"\x0f\x00\x30\x00"),
+            can.Message(arbitration_id=0x201, is_extended_id=True, data=b"x"),  # extended
+            msg(0x281, bytes(6)),
+        ]
+        with sender.burst():
+            for f in frames:
+                sender.send(f)
+            assert sender.sent_frames == sent  # held until the end of the burst
+        assert sender.sent_frames == sent + len(frames)
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_burst(ch)]  # one sample for all seven
+    assert len(can_frame.split_burst(got[0][1])) == len(frames)
+    ids = [(f.arbitration_id, f.is_extended_id, bytes(f.data)) for f in frames]
+    for bus, wanted in (
+        (drive, [ids[0], ids[2], ids[3], ids[4]]),  # its exact ids, 11-bit only
+        (masked, [ids[2], ids[3], ids[4], ids[5]]),  # no "extended" given: both kinds
+        (everything, ids),
+    ):
+        rx = drain(bus, 0.1)
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in rx] == wanted
+        assert all(m.is_rx and m.channel == ch for m in rx)
+        assert bus.rejected_frames == 0
+
+
+def test_a_burst_of_one_frame_goes_on_its_identifiers_key(zenv, buses):
+    ch = "bst1"
+    sender, drive = buses(channel=ch), buses(channel=ch, can_filters=exact(0x201, 0x7F0))
+    with zs.open_session() as raw:
+        tap = Tap(raw, ch)
+        settle_bursts(sender, drive, taps=[tap])
+        with sender.burst():
+            sender.send(msg(0x201, b"one"))
+        with sender.burst():
+            pass  # nothing held: nothing sent
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_frame(ch, 0x201)]
+    assert [bytes(m.data) for m in drain(drive, 0.1)] == [b"one"]
+
+
+def test_nested_bursts_join_the_outer_one_and_other_threads_are_not_held(zenv, buses):
+    ch = "bstn"
+    sender, rx = buses(channel=ch), buses(channel=ch)
+    with zs.open_session() as raw:
+        tap = Tap(raw, ch)
+        settle_bursts(sender, rx, taps=[tap])
+        with sender.burst():
+            sender.send(msg(0x101, b"a"))
+            with sender.burst():
+                sender.send(msg(0x102, b"b"))
+            sender.send(msg(0x103, b"c"))
+            other = threading.Thread(target=sender.send, args=(msg(0x200, b"other"),))
+            other.start()
+            other.join()
+            assert [k for k, _ in tap.drain(0.5)] == [keys.can_frame(ch, 0x200)]
+            with sender.burst():
+                sender.send(msg(0x104, b"d"))
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_burst(ch)]
+    assert [bytes(m.data) for m in drain(rx, 0.1)] == [b"other", b"a", b"b", b"c", b"d"]
+
+
+def test_what_a_burst_held_is_sent_when_it_raises(zenv, buses):
+    ch = "bste"
+    sender, rx = buses(channel=ch), buses(channel=ch)
+    settle_bursts(sender, rx)
+    with pytest.raises(RuntimeError, match="boom"), sender.burst():
+        sender.send(msg(0x101, b"a"))
+        sender.send(msg(0x102, b"b"))
+        raise RuntimeError("boom")
+    assert [bytes(m.data) for m in drain(rx, 0.2)] == [b"a", b"b"]
+    with sender.burst():  # the next burst starts afresh
+        sender.send(msg(0x103, b"c"))
+        sender.send(msg(0x104, b"d"))
+    assert [bytes(m.data) for m in drain(rx, 0.2)] == [b"c", b"d"]
+    with pytest.raises(can_frame.CanFrameError), sender.burst():  # checked at send()
+        sender.send(msg(0x105, b"e"))
+        sender.send(msg(0x800))
+    assert [bytes(m.data) for m in drain(rx, 0.2)] == [b"e"]
+
+
+def test_own_frames_of_a_burst_come_back_in_order(zenv, buses):
+    ch = "bsto"
+    loud, other = buses(channel=ch, receive_own_messages=True), buses(channel=ch)
+    settle_bursts(loud, other)
+    drain(loud, 0.1)
+    with loud.burst():
+        for i in range(4):
+            loud.send(msg(0x300 + i, bytes([i])))
+    own = drain(loud, 0.1)
+    assert [(m.arbitration_id, m.is_rx) for m in own] == [(0x300 + i, False) for i in range(4)]
+    assert [m.arbitration_id for m in drain(other, 0.1)] == [0x300 + i for i in range(4)]
+
+
+def test_bursts_false_sends_one_sample_per_frame(zenv, buses):
+    ch = "bstf"
+    sender = buses(channel=ch, bursts=False)
+    drive = buses(channel=ch, can_filters=exact(0x201, 0x202, 0x7F0), bursts=False)
+    assert not sender.bursts and drive.subscribed_keys == [
+        keys.can_frame(ch, 0x201),
+        keys.can_frame(ch, 0x202),
+        keys.can_frame(ch, 0x7F0),
+    ]
+    with zs.open_session() as raw:
+        tap = Tap(raw, ch)
+        settle(sender, drive)
+        deadline = time.monotonic() + 5
+        while not tap.drain(0.05):
+            assert time.monotonic() < deadline
+            sender.send(msg(0x7F0))
+        drain(drive)
+        with sender.burst():
+            sender.send(msg(0x201, b"a"))
+            assert [k for k, _ in tap.drain(0.5)] == [keys.can_frame(ch, 0x201)]  # at once
+            sender.send(msg(0x202, b"b"))
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_frame(ch, 0x202)]
+    assert [bytes(m.data) for m in drain(drive, 0.1)] == [b"a", b"b"]
+    assert sender.sent_frames >= 3
+
+
+def test_malformed_bursts_are_counted_not_raised(zenv, buses):
+    ch = "bstj"
+    drive = buses(channel=ch, can_filters=exact(0x181, 0x7F0))
+    whole = buses(channel=ch)
+    sender = buses(channel=ch)
+    settle_bursts(sender, drive, whole)
+    good = [can_frame.encode(msg(0x181, b"ok"), sender=0), can_frame.encode(msg(0x182, b"x"))]
+    garbage = [
+        b"",
+        b"\x01",
+        _burst(_GOOD, version=9),
+        _burst(count=0),
+        _burst(_GOOD, _GOOD, count=3),
+        _burst(_GOOD) + b"\x00",
+        _burst(_GOOD, _GOOD[:-2]),
+        _burst(can_frame.HEADER.pack(1, 0, 9, 1, 0.0, 0) + bytes(9)),
+    ]
+    with zs.open_session() as raw:
+        for payload in [*garbage, can_frame.encode_burst(good)]:
+            raw.put(keys.can_burst(ch), payload)
+        got = drive.recv(3.0)
+        assert got is not None and bytes(got.data) == b"ok"
+        assert [bytes(m.data) for m in drain(whole, 0.5)] == [b"ok", b"x"]
+    assert drive.rejected_frames == whole.rejected_frames == len(garbage)
+    assert drive.recv(0.1) is None
+    with sender.burst():  # still receiving
+        sender.send(msg(0x181, b"again"))
+        sender.send(msg(0x7F0))
+    assert [bytes(m.data) for m in drain(drive, 0.2)] == [b"again", b""]
+
+
+def test_services_burst_through_can_burst_a_faulty_bus_and_open_can_bus(zenv, buses):
+    from isp_hil.runtime.fault_bus import FaultyBus
+    from isp_hil.runtime.runconfig import RunConfig
+    from isp_hil.runtime.service import Runtime
+    from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
+
+    virtual = can.Bus(interface="virtual", channel=f"cb-{os.getpid()}")
+    try:  # buses without bursts, and wrappers of them: a context that does nothing
+        for bus in (virtual, FaultyBus(virtual, None)):
+            with can_burst(bus):
+                bus.send(msg(0x101))
+    finally:
+        virtual.shutdown()
+    ch = "bstw"
+    rx = buses(channel=ch)
+    with zs.open_session() as session:
+        config = RunConfig()
+        config.can.interface, config.can.channel = "zenoh", ch
+        runtime = Runtime("test", config, session)
+        opened = open_can_bus(runtime, [0x7F0])
+        assert opened.bursts and keys.can_burst(ch) in opened.subscribed_keys
+        close_can_bus(runtime, opened)
+        config.zenoh.certs = "/a/secured/run"  # its routers check each identifier's key
+        secured = open_can_bus(runtime, [0x7F0])
+        assert not secured.bursts and keys.can_burst(ch) not in secured.subscribed_keys
+        close_can_bus(runtime, secured)
+        tap = Tap(session, ch)
+        sender = buses(channel=ch)
+        settle_bursts(sender, rx, taps=[tap])
+        sent: list[int] = []
+        faulty = FaultyBus(sender, None, on_sent=lambda m: sent.append(m.arbitration_id))
+        with can_burst(faulty):
+            for cob in (0x181, 0x281):
+                faulty.send(msg(cob, b"t"))
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_burst(ch)] and sent == [0x181, 0x281]
+    assert [m.arbitration_id for m in drain(rx, 0.1)] == [0x181, 0x281]
 
 
 def test_tool_arguments_are_accepted(zenv, buses):

@@ -3,6 +3,7 @@ short, the recorder service on a real Zenoh router, report and offline replay.""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -29,6 +30,7 @@ from isp_hil.recording_cli import (
     series_from_recording,
 )
 from isp_hil.runtime.recording import (
+    CycleOrder,
     McapRecorder,
     RecordingError,
     read_messages,
@@ -259,6 +261,114 @@ def test_the_decoder_never_raises(tmp_path):
             for r in records:
                 mcap_channels.to_json_bytes(r.message)
     assert decoder.channel_for("not/an/isp/key", b"x")[0].schema_name == "isp_hil.v1.RawBytes"
+
+
+# --- CAN bursts: recorded as their frames ------------------------------------------------------
+
+BURST_KEY = keys.can_burst("can0")
+
+
+def drive_cycles(n: int) -> list[tuple[bytes, list[list[bytes]]]]:
+    """n cycles: the SYNC, then per drive its TPDO1 and TPDO2, stamped after the SYNC."""
+    out = []
+    for k in range(n):
+        t = 1.7e9 + k * 1e-3
+        sync = can_frame.encode(
+            can.Message(arbitration_id=drive_profile.SYNC_ID, is_extended_id=False, timestamp=t)
+        )
+        drives = [
+            [
+                can_frame.encode(
+                    can.Message(
+                        arbitration_id=cob,
+                        is_extended_id=False,
+                        data=bytes([k, node] * 3),
+                        timestamp=t + 1e-4,
+                    ),
+                    sender=node,
+                )
+                for cob in (drive_profile.tpdo_id(node), 0x280 + node)
+            ]
+            for node in drive_profile.DRIVE_NODE_IDS
+        ]
+        out.append((sync, drives))
+    return out
+
+
+def test_a_burst_is_recorded_as_its_frames_one_by_one(tmp_path):
+    """The same cycles, sent frame by frame or a burst per drive, arriving in another
+    order: through the recorder's CycleOrder, the same file but for its name."""
+    t0 = 1_700_000_000 * NS
+    files = {}
+    for way in ("frames", "bursts"):
+        path = files[way] = tmp_path / f"{way}.mcap"
+        rec, order = McapRecorder(path, watchdog=False), CycleOrder()
+        for k, (sync, drives) in enumerate(drive_cycles(6)):
+            t = t0 + k * NS // 1000
+            pushed = [(CAN_KEY, sync)]
+            if way == "frames":
+                pushed += [(CAN_KEY, f) for frames in drives for f in frames]
+            else:  # drive 3 first: arrival order is not bus order
+                pushed += [(BURST_KEY, can_frame.encode_burst(f)) for f in drives[::-1]]
+            pushed.append((keys.plant_truth(), truth(k).encode()))
+            for key, payload in pushed:
+                for item in order.push(key, payload, t):
+                    rec.write(*item)
+        for item in order.flush():
+            rec.write(*item)
+        rec.finish()
+    got = {way: list(read_messages(path)) for way, path in files.items()}
+    assert got["bursts"] == got["frames"]
+    assert summary_counts(files["bursts"]) == summary_counts(files["frames"])
+    assert summary_counts(files["bursts"])[CAN_KEY] == 6 * 7
+    assert not any("burst" in topic for topic in summary_counts(files["bursts"]))
+    ids = [
+        can_frame.decode(s.payload).arbitration_id
+        for s in read_samples(files["bursts"])
+        if s.key == CAN_KEY
+    ]
+    assert ids == [0x080, 0x181, 0x182, 0x183, 0x281, 0x282, 0x283] * 6  # the bus's order
+
+
+def test_a_burst_written_directly_is_its_frames_and_a_malformed_one_is_rejected(tmp_path, caplog):
+    sync, drives = drive_cycles(1)[0]
+    frames = [sync, *drives[0]]
+    direct, one_by_one = tmp_path / "direct.mcap", tmp_path / "frames.mcap"
+    bad = can_frame.encode_burst(frames)[:-1]  # its last frame cut short
+    rec = McapRecorder(direct, watchdog=False)
+    assert rec.write(BURST_KEY, can_frame.encode_burst(frames), NS) == 3 + 3  # raw + decoded
+    with caplog.at_level("WARNING", logger="isp_hil.runtime.recording"):
+        assert rec.write(BURST_KEY, bad, 2 * NS) == 1
+        assert rec.write(BURST_KEY, b"", 2 * NS) == 1
+    assert rec.write(CAN_KEY, frames[0], 3 * NS) == 2  # still recording
+    assert rec.samples == 3 + 2 + 1 and rec.rejected == 2
+    rec.finish()
+    assert "malformed CAN burst" in caplog.text and "cut short" in caplog.text
+    ref = McapRecorder(one_by_one, watchdog=False)
+    for f in frames:
+        ref.write(CAN_KEY, f, NS)
+    ref.write(CAN_KEY, frames[0], 3 * NS)
+    ref.finish()
+    counts = summary_counts(direct)
+    assert counts == {**summary_counts(one_by_one), f"{CAN_KEY}/rejected": 2}
+    assert [m for m in read_messages(direct) if not m.topic.endswith("rejected")] == list(
+        read_messages(one_by_one)
+    )
+    rejected = [m.message for m in read_messages(direct, [f"{CAN_KEY}/rejected"])]
+    assert [mcap_channels.unb64(r["data"]) for r in rejected] == [bad, b""]
+    assert all(r["key"] == CAN_KEY and "CAN burst" in r["error"] for r in rejected)
+    assert not any("burst" in topic for topic in counts)
+    with open(direct, "rb") as f:
+        channels = make_reader(f).get_summary().channels.values()
+    kinds = {c.topic: c.metadata for c in channels}
+    assert kinds[f"{CAN_KEY}/rejected"] == {"key": CAN_KEY, "kind": "rejected"}
+    # replay sends the frames on their identifiers' keys and the bad burst on the channel's
+    samples = [(s.key, s.payload) for s in read_samples(direct)]
+    assert samples == [(CAN_KEY, f) for f in frames] + [
+        (CAN_KEY, bad),
+        (CAN_KEY, b""),
+        (CAN_KEY, frames[0]),
+    ]
 
 
 def test_write_is_thread_safe(tmp_path):
@@ -530,6 +640,67 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     clean = {k for k, _ in samples} - {k for k, _ in every_kind_garbage()}
     for key in clean:
         assert counts[key] == published[key] == n, key
+
+
+def test_the_recorder_service_records_bursts_as_their_frames(tmp_path):
+    """Drives that send a cycle's frames one by one, then as a burst per drive: the
+    recording is the same frames in the bus's order, counted as the buses sent them."""
+    from isp_hil.runtime.transport.can_zenoh import ZenohCanBus
+    from isp_hil.runtime.transport.zenoh_session import open_session
+
+    out = tmp_path / "b.mcap"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run_section = f'[run]\nrun_dir = "{tmp_path}"\n'
+    cycles = 10
+    with _recorder_on_a_router(tmp_path, out, run_section, env=env) as (endpoint, recorder):
+        session = open_session("client", [endpoint])
+        open_bus = lambda: ZenohCanBus(  # noqa: E731
+            "can0", connect=[endpoint], mode="client", preserve_timestamps=True
+        )
+        master, rack = open_bus(), open_bus()
+        try:
+            health: list[dict] = []
+            sub = session.declare_subscriber(
+                keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
+            )
+            deadline = time.monotonic() + 30
+            while not any(h["state"] == "ready" for h in health):
+                assert time.monotonic() < deadline, "the recorder never said ready"
+                assert recorder.poll() is None, "the recorder died"
+                time.sleep(0.05)
+            assert master.wait_for_receivers(10) and rack.wait_for_receivers(10)
+            for k, (sync, drives) in enumerate(drive_cycles(cycles)):
+                master.send(can_frame.decode(sync))
+                for frames in drives:
+                    with rack.burst() if k >= cycles // 2 else contextlib.nullcontext():
+                        for f in frames:
+                            rack.send(can_frame.decode(f))
+                time.sleep(0.002)
+            session.put(BURST_KEY, b"\x01\x02not a burst")  # rejected, and recording goes on
+            master.send(can_frame.decode(drive_cycles(cycles + 1)[-1][0]))  # the next SYNC
+            sent = master.sent_frames + rack.sent_frames
+            assert sent == cycles * 7 + 1
+            deadline = time.monotonic() + 30
+            while not health or health[-1]["counters"]["samples"] < sent + 1:
+                assert time.monotonic() < deadline, f"recorded {health[-1]['counters']} of {sent}"
+                time.sleep(0.1)
+            assert health[-1]["counters"]["rejected"] == 1
+            sub.undeclare()
+            assert _stop(recorder) == 0
+        finally:
+            master.shutdown()
+            rack.shutdown()
+            session.close()
+    counts = json.loads((tmp_path / "b.mcap.counts.json").read_text())
+    assert counts[CAN_KEY] == sent  # the nothing-lost check: frames recorded = frames sent
+    assert counts[f"{CAN_KEY}/rejected"] == 1
+    assert not any("burst" in topic for topic in counts)
+    ids = [
+        can_frame.decode(s.payload).arbitration_id
+        for s in read_samples(out, include_rejected=False)
+        if s.key == CAN_KEY
+    ]
+    assert ids == [0x080, 0x181, 0x182, 0x183, 0x281, 0x282, 0x283] * cycles + [0x080]
 
 
 # --- report ------------------------------------------------------------------------------------

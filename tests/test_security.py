@@ -122,6 +122,7 @@ def test_drive1_may_put_only_its_own_identifiers(certs, router):
         ):
             drive1.put(can_key(cob_id), b"refused")
         drive1.put(keys.plant_truth(), b"refused")
+        drive1.put(keys.can_burst("can0"), b"refused")  # no rule: a secured run has no bursts
         # As the services publish: a declared publisher, which sends only where it
         # knows of a subscriber (here, the observer's isp/v1/**).
         tpdo1 = drive1.declare_publisher(can_key(drive_profile.tpdo_id(1)))

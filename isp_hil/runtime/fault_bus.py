@@ -3,6 +3,7 @@ service sends (drop, duplicate, corrupt, delay by whole cycles)."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 
 import can
@@ -49,6 +50,14 @@ class FaultyBus:
                 self._delayed.append((self.cycle + delay, out))
             else:
                 self._put(out)
+
+    def burst(self) -> contextlib.AbstractContextManager:
+        """The wrapped bus's ``burst()`` (``isp_hil.runtime.transport.can_bus.can_burst``):
+        the frames the injector lets through inside it, delayed ones that
+        :meth:`advance` sends inside it too, go out as one burst; a context that does
+        nothing for a bus without bursts."""
+        burst = getattr(self.bus, "burst", None)
+        return burst() if burst is not None else contextlib.nullcontext()
 
     def send_periodic(self, msg: can.Message, period: float, duration: float | None = None):
         """The bus's own cyclic task (on SocketCAN the kernel's broadcast manager): its

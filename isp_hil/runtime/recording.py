@@ -3,7 +3,10 @@
 ``McapRecorder(path).write(key, payload, log_time_ns)`` turns each Zenoh sample
 into MCAP messages through ``bus_schemas.mcap_channels.SampleDecoder`` (raw,
 decoded and rejected channels; JSON messages with JSON schemas) and writes them
-in compressed chunks.
+in compressed chunks. A CAN burst (``keys.can_burst``: several frames in one
+sample) is recorded as its frames, each as if it had come alone (under the
+channel's key, with the burst's log time), here and in ``CycleOrder``: a
+recording of a run with bursts is the one without, and has no burst channel.
 
 What a crash costs: the open chunk lives in memory only. A chunk is closed, and
 the file object flushed to the operating system, before a message whose log
@@ -38,8 +41,10 @@ from mcap.writer import CompressionType, Writer
 
 from bus_schemas import can_frame, keys, mcap_channels
 from bus_schemas.drive_profile import SYNC_ID
+from isp_hil.runtime.ratelimit import RateLimit
 
 log = logging.getLogger(__name__)
+_bad_burst_log = RateLimit(5.0)
 
 DEFAULT_CHUNK_SECONDS = 0.5
 #: mcap's own size limit of a chunk, bytes (uncompressed); the time limit usually comes first.
@@ -82,7 +87,12 @@ class CycleOrder:
     SYNC k+1 the same way. So a cycle is held until the SYNC after next, and
     arrival order decides only between equal stamps. The stamps are the hosts'
     clocks: across hosts they must agree to within a cycle. ``push`` returns what
-    is complete; ``flush`` returns the rest."""
+    is complete; ``flush`` returns the rest.
+
+    A CAN burst (``keys.can_burst``) is pushed as its frames, in order, each as a
+    frame on the channel's key with the burst's log time, so the order is the one
+    the frames would have had one by one. A malformed burst stays one sample (an
+    other sample of the cycle), which ``McapRecorder.write`` rejects."""
 
     def __init__(self, sync_id: int = SYNC_ID):
         self._sync_id = sync_id
@@ -90,6 +100,20 @@ class CycleOrder:
         self._arrivals = 0
 
     def push(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple]:
+        if keys.is_can_burst(key):
+            try:
+                frames = can_frame.split_burst(payload)
+            except can_frame.CanFrameError:
+                self._cycles[-1].others.append((key, payload, log_time_ns))
+                return []
+            channel = keys.can_channel_key(key)
+            out: list[tuple] = []
+            for frame in frames:
+                out += self._push(channel, frame, log_time_ns)
+            return out
+        return self._push(key, payload, log_time_ns)
+
+    def _push(self, key: str, payload: bytes, log_time_ns: int) -> list[tuple]:
         item = (key, payload, log_time_ns)
         frame = self._frame(key, payload)
         cycles = self._cycles
@@ -212,29 +236,55 @@ class McapRecorder:
     # --- writing ------------------------------------------------------------------------------
 
     def write(self, key: str, payload: bytes, log_time_ns: int) -> int:
-        """Record one sample; returns how many MCAP messages it gave."""
+        """Record one sample; returns how many MCAP messages it gave.
+
+        A CAN burst (``keys.can_burst``) is recorded as its frames, each one sample
+        on the channel's key (``keys.can_frames``) with this log time; a malformed
+        burst as one rejected sample of the channel (logged, rate-limited)."""
+        if keys.is_can_burst(key):
+            return self._write_burst(key, payload, log_time_ns)
         with self._lock:  # the decoder too: a MAVLink stream must be parsed in write order
             if self._finished:
                 raise ValueError(f"recording {self.path} is finished")
             records = self.decoder.channel_for(key, payload)
-            first = self._chunk_first_log
-            if first is not None and log_time_ns - first >= self._chunk_ns:
-                self._close_chunk()
-            if self._chunk_first_log is None:
-                self._chunk_first_log = log_time_ns
-                self._chunk_opened_at = time.monotonic()
-            for rec in records:
-                channel_id = self._channel(key, rec)
-                self._writer.add_message(
-                    channel_id,
-                    log_time=log_time_ns,
-                    data=mcap_channels.to_json_bytes(rec.message),
-                    publish_time=log_time_ns,
-                    sequence=self._counts[rec.topic] & 0xFFFFFFFF,
-                )
-                self._counts[rec.topic] += 1
-            self.samples += 1
+            self._add(key, records, log_time_ns)
         return len(records)
+
+    def _write_burst(self, key: str, payload: bytes, log_time_ns: int) -> int:
+        channel = keys.can_channel_key(key)
+        try:
+            frames = can_frame.split_burst(payload)
+        except can_frame.CanFrameError as exc:
+            _bad_burst_log.warning(
+                log, "%s: malformed CAN burst on %s, recorded as rejected: %s", self.path, key, exc
+            )
+            with self._lock:
+                if self._finished:
+                    raise ValueError(f"recording {self.path} is finished") from None
+                record = self.decoder.reject(channel, bytes(payload), f"CAN burst: {exc}", False)
+                self._add(channel, [record], log_time_ns)
+            return 1
+        return sum(self.write(channel, frame, log_time_ns) for frame in frames)
+
+    def _add(self, key: str, records: list[mcap_channels.Record], log_time_ns: int) -> None:
+        """Write one sample's records (lock held)."""
+        first = self._chunk_first_log
+        if first is not None and log_time_ns - first >= self._chunk_ns:
+            self._close_chunk()
+        if self._chunk_first_log is None:
+            self._chunk_first_log = log_time_ns
+            self._chunk_opened_at = time.monotonic()
+        for rec in records:
+            channel_id = self._channel(key, rec)
+            self._writer.add_message(
+                channel_id,
+                log_time=log_time_ns,
+                data=mcap_channels.to_json_bytes(rec.message),
+                publish_time=log_time_ns,
+                sequence=self._counts[rec.topic] & 0xFFFFFFFF,
+            )
+            self._counts[rec.topic] += 1
+        self.samples += 1
 
     def _channel(self, key: str, rec: mcap_channels.Record) -> int:
         channel_id = self._channels.get(rec.topic)

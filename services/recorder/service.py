@@ -9,8 +9,13 @@ cycle's frames by CAN identifier, then its other samples) and writes it
 slow disk never stalls the Zenoh session, whose routers block their publishers
 when a subscriber falls behind. Log times are made non-decreasing, so file order
 and log-time order agree. A CAN frame, on the key of its identifier, is recorded
-under its channel's (``keys.gathered``). Its own health samples are not recorded
-(the subscription takes other sessions' samples only).
+under its channel's (``keys.gathered``); a burst of frames (``keys.can_burst``) as
+its frames, each as if it had come on its own key, with the burst's arrival time
+(``CycleOrder``, ``McapRecorder.write``): the recording, its per-cycle order and
+its counts are those of the same frames sent one by one. A malformed burst is
+recorded as a rejected sample of the channel (counted in "rejected", logged). Its
+own health samples are not recorded (the subscription takes other sessions'
+samples only).
 
 Health "ready" once subscribed, then every second with counters (samples,
 rejected, queued). On SIGINT/SIGTERM it stops listening, writes what is still

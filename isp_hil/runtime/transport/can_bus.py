@@ -3,6 +3,7 @@ the runtime's event queue; the drives, the INS and the controller open theirs he
 
 from __future__ import annotations
 
+import contextlib
 import threading
 
 import can
@@ -26,6 +27,11 @@ def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) ->
         kwargs |= {
             "session": runtime.session,
             "on_receive": lambda msg: runtime.post(("can", "", msg)),
+            # A secured run's routers allow each service the keys of its own CAN
+            # identifiers (isp_hil.runtime.transport.security) and cannot see inside a
+            # burst, which carries any: one frame per sample there (the burst key has
+            # no rule, so default deny keeps it off the bus anyway).
+            "bursts": not runtime.config.zenoh.certs,  # "" unless secured
         }
     try:
         bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
@@ -36,6 +42,15 @@ def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) ->
         if fd is None or not read_can_bus(runtime, bus, fd):
             start_can_reader(runtime, bus)
     return bus
+
+
+def can_burst(bus) -> contextlib.AbstractContextManager:
+    """``with can_burst(bus):`` the frames sent inside go out as one burst when the
+    bus packs them (``ZenohCanBus.burst``, ``FaultyBus.burst``), else one by one: for
+    buses of other interfaces and wrappers without ``burst``, a context that does
+    nothing."""
+    burst = getattr(bus, "burst", None)
+    return burst() if burst is not None else contextlib.nullcontext()
 
 
 def close_can_bus(runtime: Runtime, bus: can.BusABC) -> None:

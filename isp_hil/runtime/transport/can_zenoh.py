@@ -13,7 +13,14 @@
 Every bus on a channel publishes each frame on the key of its identifier,
 ``bus_schemas.keys.can_frame(channel, id)`` (``isp/v1/can/can0/181``; layout:
 ``bus_schemas.can_frame``), and receives the frames of every other bus on that
-channel that its filters pass, in the order each sender sent them. Like python-can's ``virtual``
+channel that its filters pass, in the order each sender sent them. The frames a
+thread sends inside ``with bus.burst():`` go out at its end as one sample, a
+burst, on the channel's burst key ``bus_schemas.keys.can_burst(channel)``
+(``isp/v1/can/can0/burst``, every sender's; layout: ``can_frame.encode_burst``),
+as CAN-over-Ethernet gateways pack several frames per datagram: Zenoh's and the
+receivers' cost is per sample, not per frame. A receiver takes a burst as its
+frames, in order, each as if it had come on its own key (filters included), so
+nothing above the python-can interface sees a burst. Like python-can's ``virtual``
 bus and SocketCAN, a bus does not receive its own frames unless
 ``receive_own_messages=True``: each bus stamps its frames with a random
 non-zero sender id, so this works even for buses that share one Zenoh session.
@@ -40,16 +47,26 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
 - ``on_receive``: a callable given each received frame instead of queueing it
   for ``recv`` (as a python-can Listener would be, minus the Notifier thread),
   for services that merge CAN frames into an event loop of their own.
+- ``bursts`` (default True): ``burst()`` packs the frames sent inside it into one
+  sample, and a bus with exact filters also subscribes to the burst key. False:
+  ``burst()`` does nothing (each frame goes out at once) and a bus with exact
+  filters does not subscribe to the burst key (a secured run's routers check
+  each identifier's key, and cannot see inside a burst:
+  ``isp_hil.runtime.transport.can_bus``); one on the whole channel still takes
+  the bursts that come.
 
 ``can_filters`` are applied natively: a bus whose filters each name one
 identifier (full mask, ``extended`` given) subscribes to those identifiers'
-keys only, so Zenoh never delivers the other frames; with any other filter it
-subscribes to the whole channel and checks the filters in its callback.
+keys only, so Zenoh never delivers the other frames (and to the burst key,
+whose frames it checks against the filters itself); with any other filter it
+subscribes to the whole channel, bursts included, and checks the filters in its
+callback.
 
 Other arguments python-can's tools pass (``bitrate``, ``data_bitrate``,
 ``timing``, ``single_handle``...) mean nothing here and are ignored.
-Payloads on the key that are not valid frames are counted in
-``rejected_frames`` and logged (rate-limited), never raised to the user.
+Payloads on the key that are not valid frames, and bursts that are not valid
+bursts (a malformed burst is dropped whole), are counted in ``rejected_frames``
+and logged (rate-limited), never raised to the user.
 """
 
 from __future__ import annotations
@@ -58,6 +75,7 @@ import contextlib
 import logging
 import queue
 import secrets
+import struct
 import threading
 import time
 import weakref
@@ -89,6 +107,14 @@ DEFAULT_RX_QUEUE_SIZE = 65536
 IGNORED_KWARGS = ("bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial")
 _FORBIDDEN_IN_CHANNEL = set("/*$?#") | {" ", "\t", "\n"}
 _CLOSED = object()
+#: (flags, arbitration_id) of a frame payload's header, to filter a burst's frames.
+_FLAGS_ID = struct.Struct("<xBxI")
+#: An identifier's bit in ``_exact_ids`` for "extended" (above every 29-bit id): the
+#: frame's FLAG_EXTENDED shifted there.
+_EXTENDED_SHIFT = 31
+_EXTENDED_BIT = can_frame.FLAG_EXTENDED << _EXTENDED_SHIFT
+assert _EXTENDED_BIT > can_frame.MAX_EXTENDED_ID
+_NO_BURST = contextlib.nullcontext()
 
 
 def channel_name(channel: Any) -> str:
@@ -122,6 +148,41 @@ def _filter_keys(channel: str, filters: can.typechecking.CanFilters | None) -> l
     return out
 
 
+def _exact_ids(filters: can.typechecking.CanFilters) -> frozenset[int]:
+    """The identifiers exact filters pass, as ``id | _EXTENDED_BIT if extended``: the
+    keys ``_filter_keys`` subscribes to, for the frames of a burst."""
+    out = set()
+    for f in filters:
+        full = can_frame.MAX_EXTENDED_ID if f["extended"] else can_frame.MAX_STANDARD_ID
+        out.add(f["can_id"] & full | (_EXTENDED_BIT if f["extended"] else 0))
+    return frozenset(out)
+
+
+class _Burst:
+    """``ZenohCanBus.burst()``: its state is the bus's, per thread (``bus._local``)."""
+
+    __slots__ = ("_bus",)
+
+    def __init__(self, bus: ZenohCanBus) -> None:
+        self._bus = bus
+
+    def __enter__(self) -> None:
+        local = self._bus._local
+        depth = getattr(local, "depth", 0)
+        if not depth:
+            local.held = []
+        local.depth = depth + 1
+
+    def __exit__(self, *exc: object) -> None:
+        local = self._bus._local
+        local.depth -= 1
+        if local.depth:
+            return  # nested: the outer burst sends
+        held, local.held = local.held, None
+        if held:
+            self._bus._send_held(held)
+
+
 class ZenohCanBus(can.BusABC):
     """python-can bus on a CAN channel carried over Zenoh (interface name ``zenoh``)."""
 
@@ -139,11 +200,18 @@ class ZenohCanBus(can.BusABC):
         fd: bool = False,
         rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
         on_receive: Callable[[can.Message], None] | None = None,
+        bursts: bool = True,
         **kwargs: Any,
     ) -> None:
         self._on_receive = on_receive
         self._channel = channel_name(channel)
         self._key = keys.can_frames(self._channel)
+        self._all_key = keys.can_frames_all(self._channel)
+        self._burst_key = keys.can_burst(self._channel)
+        self._bursts = bool(bursts)
+        #: Per thread: ``held``, the (id, extended, payload) a burst holds (None outside
+        #: one), and ``depth``, how many bursts are open.
+        self._local = threading.local()
         self.receive_own_messages = bool(receive_own_messages)
         self._preserve_timestamps = bool(preserve_timestamps)
         #: send() may be called from several threads (python-can's cyclic tasks, canopen's
@@ -162,6 +230,7 @@ class ZenohCanBus(can.BusABC):
         self._closed = False
         self._probe: zenoh.Publisher | None = None
         self._exact_keys = False
+        self._exact_ids: frozenset[int] = frozenset()
         self.sent_frames = 0
         self.received_frames = 0
         self.rejected_frames = 0
@@ -200,18 +269,31 @@ class ZenohCanBus(can.BusABC):
 
         ref = weakref.ref(self)
 
-        def on_sample(sample: zenoh.Sample) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:  # an identifier's key
             bus = ref()
             if bus is not None:
                 bus._on_sample(sample)
 
+        def on_channel_sample(sample: zenoh.Sample) -> None:  # the whole channel
+            bus = ref()
+            if bus is not None:
+                bus._on_channel_sample(sample)
+
+        def on_burst_sample(sample: zenoh.Sample) -> None:  # the burst key
+            bus = ref()
+            if bus is not None:
+                bus._on_burst_sample(sample)
+
         self._handler = on_sample
+        self._channel_handler = on_channel_sample
+        self._burst_handler = on_burst_sample
         # On its own session nobody else listens locally: publish to remote sessions
         # only (saves a local delivery per frame; its cost: bench/README.md) and loop own
         # frames back in send(). On a shared session, co-located subscribers must see
         # the frames.
         self._destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
         self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}
+        self._burst_publisher: zenoh.Publisher | None = None
         self._subscribers: list[zenoh.Subscriber] = []
         try:
             super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
@@ -231,6 +313,10 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
+        held = getattr(self._local, "held", None)
+        if held is not None:  # in a burst: it goes out at the burst's end
+            held.append((msg.arbitration_id, msg.is_extended_id, payload))
+            return
         publisher = self._publishers.get((msg.arbitration_id, msg.is_extended_id))
         if publisher is None:
             with self._send_lock:
@@ -243,6 +329,20 @@ class ZenohCanBus(can.BusABC):
             self.sent_frames += 1
         if self._own_session and self.receive_own_messages:
             self._deliver(payload)
+
+    def burst(self) -> contextlib.AbstractContextManager[None]:
+        """A context in which the frames this thread sends are held, and sent at its
+        end as one sample on the burst key, in send order (a single frame goes on its
+        identifier's key, as without a burst; more than 255 make several bursts).
+
+        ``send`` still checks each frame at once; ``sent_frames`` counts frames when
+        they go out. A burst inside a burst joins the outer one; other threads'
+        frames are not held. When the block raises, what it held is still sent (as
+        a CAN controller's transmit queue would), then the exception goes on. With
+        ``bursts=False`` this is a context that does nothing: each frame goes out at
+        once.
+        """
+        return _Burst(self) if self._bursts else _NO_BURST
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
@@ -263,7 +363,8 @@ class ZenohCanBus(can.BusABC):
         if self._closed:
             return
         self._closed = True
-        for entity in (*self._subscribers, *self._publishers.values(), self._probe):
+        entities = (*self._subscribers, *self._publishers.values(), self._burst_publisher)
+        for entity in (*entities, self._probe):
             if entity is not None:
                 # the shared session may be closed already
                 with contextlib.suppress(zenoh.ZError):
@@ -301,6 +402,11 @@ class ZenohCanBus(can.BusABC):
         return [str(sub.key_expr) for sub in self._subscribers]
 
     @property
+    def bursts(self) -> bool:
+        """Whether ``burst()`` packs frames (the ``bursts`` argument)."""
+        return self._bursts
+
+    @property
     def sender_id(self) -> int:
         """The sender id this bus stamps on its frames."""
         return self._sender
@@ -327,11 +433,17 @@ class ZenohCanBus(can.BusABC):
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
         """Subscribe to the keys of the identifiers the filters pass: one key per exact
-        filter, so Zenoh delivers nothing else; any other filter takes the whole
-        channel, and every filter is still checked on each frame received."""
+        filter, so Zenoh delivers nothing else, and the burst key, whose frames are
+        checked against ``_exact_ids``; any other filter takes the whole channel, and
+        every filter is still checked on each frame received."""
         wanted = _filter_keys(self._channel, filters)
-        # Keys of single identifiers are the filters: nothing else to check per frame.
-        self._exact_keys = keys.can_frames_all(self._channel) not in wanted
+        # Keys of single identifiers are the filters: nothing else to check per frame
+        # (but the frames of a burst, which carries every identifier).
+        exact = self._all_key not in wanted
+        self._exact_ids = _exact_ids(filters) if exact else frozenset()
+        self._exact_keys = exact
+        if exact and self._bursts:
+            wanted.append(self._burst_key)
         if wanted == self.subscribed_keys:
             return
         for sub in self._subscribers:
@@ -340,8 +452,14 @@ class ZenohCanBus(can.BusABC):
         self._subscribers = []
         try:
             for key in wanted:
+                if key == self._all_key:
+                    handler = self._channel_handler
+                elif key == self._burst_key:
+                    handler = self._burst_handler
+                else:
+                    handler = self._handler
                 self._subscribers.append(
-                    self._session.declare_subscriber(key, on_zenoh_thread(self._handler))
+                    self._session.declare_subscriber(key, on_zenoh_thread(handler))
                 )
         except zenoh.ZError as exc:
             raise can.CanInitializationError(
@@ -359,20 +477,99 @@ class ZenohCanBus(can.BusABC):
             )
         return pub
 
+    def _burst_publisher_for(self) -> zenoh.Publisher:
+        pub = self._burst_publisher
+        if pub is None:
+            pub = self._burst_publisher = self._session.declare_publisher(
+                self._burst_key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                allowed_destination=self._destination,
+            )
+        return pub
+
+    def _send_held(self, held: list[tuple[int, bool, bytes]]) -> None:
+        """Send what a burst held: one sample per up to 255 frames (a lone frame on its
+        identifier's key), then count them and loop them back as ``send`` does."""
+        self._check_open()
+        try:
+            for start in range(0, len(held), can_frame.MAX_BURST):
+                part = held[start : start + can_frame.MAX_BURST]
+                if len(part) == 1:
+                    can_id, extended, payload = part[0]
+                    publisher = self._publishers.get((can_id, extended))
+                    if publisher is None:
+                        with self._send_lock:
+                            publisher = self._publisher_for(can_id, extended)
+                    publisher.put(payload)
+                    continue
+                publisher = self._burst_publisher
+                if publisher is None:
+                    with self._send_lock:
+                        publisher = self._burst_publisher_for()
+                publisher.put(can_frame.encode_burst([p for _, _, p in part]))
+        except zenoh.ZError as exc:
+            raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
+        with self._send_lock:
+            self.sent_frames += len(held)
+        if self._own_session and self.receive_own_messages:
+            for _, _, payload in held:
+                self._deliver(payload)
+
     def _check_open(self) -> None:
         if self._closed:
             raise can.CanOperationError("Cannot operate on a closed bus")
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh callback: decode and enqueue, never raise."""
+        """Zenoh callback of an identifier's key: decode and enqueue, never raise."""
         try:
             if sample.kind == zenoh.SampleKind.PUT and not self._closed:
                 self._deliver(sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
             log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
 
+    def _on_channel_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback of the whole channel: a frame, or a burst (told by its key)."""
+        try:
+            if sample.kind == zenoh.SampleKind.PUT and not self._closed:
+                if str(sample.key_expr) == self._burst_key:
+                    self._deliver_burst(sample.payload.to_bytes())
+                else:
+                    self._deliver(sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
+            log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
+
+    def _on_burst_sample(self, sample: zenoh.Sample) -> None:
+        """Zenoh callback of the burst key."""
+        try:
+            if sample.kind == zenoh.SampleKind.PUT and not self._closed:
+                self._deliver_burst(sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - a callback must not raise into Zenoh
+            log.exception("zenoh CAN channel %s: error in the subscriber callback", self._channel)
+
+    def _deliver_burst(self, payload: bytes) -> None:
+        """Each frame of a burst through ``_deliver``, in order; a malformed burst is
+        rejected whole. With exact filters the subscription did not filter the burst's
+        frames: they are checked here, on their headers, before any is decoded."""
+        try:
+            frames = can_frame.split_burst(payload)
+        except can_frame.CanFrameError as exc:
+            self._reject(str(exc), payload)
+            return
+        if self._exact_keys:
+            ids = self._exact_ids
+            unpack_id = _FLAGS_ID.unpack_from
+            extended = can_frame.FLAG_EXTENDED
+            for frame in frames:
+                flags, can_id = unpack_id(frame)
+                if can_id | (flags & extended) << _EXTENDED_SHIFT in ids:
+                    self._deliver(frame)
+        else:  # the whole channel: _deliver checks the filters
+            for frame in frames:
+                self._deliver(frame)
+
     def _deliver(self, payload: bytes) -> None:
-        """Decode a payload and put it in the receive queue (or count why not)."""
+        """Decode a frame's payload and put it in the receive queue (or count why not)."""
         try:
             msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
         except can_frame.CanFrameError as exc:
