@@ -38,7 +38,7 @@ from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.series import SeriesWriter
 from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
-from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
+from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
 from isp_hil.runtime.transport.socket_reader import read_udp_link
 from services.controller.canopen_master import CanopenMaster
@@ -292,6 +292,10 @@ class ControllerService:
         )
 
     def on_step(self, k: int, got: dict) -> None:
+        with can_burst(self.bus):  # RPDOs k and SYNC k+1: one Zenoh sample
+            self.run_cycle(k, got)
+
+    def run_cycle(self, k: int, got: dict) -> None:
         for n in NODES:
             self.frames[n] -= got[f"drive{n}"]
         self.mav_datagrams -= got.get("ins", 0)
@@ -430,7 +434,8 @@ class ControllerService:
         self.open_cycle = None
         self.awaited = set()
         self.control(k, t)
-        self.master.send_rpdos(t)
+        with can_burst(self.bus):  # the cycle's RPDOs: one Zenoh sample
+            self.master.send_rpdos(t)
         self.record((time.monotonic() - cycle_start) * 1e6)
         s = self.runtime
         s.step, s.t = k, t

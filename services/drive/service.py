@@ -42,7 +42,7 @@ from isp_hil.runtime.faults import FaultPlan, load_fault_plan
 from isp_hil.runtime.runconfig import drive_process_name
 from isp_hil.runtime.scenario import Scenario
 from isp_hil.runtime.service import Runtime, service_main
-from isp_hil.runtime.transport.can_bus import close_can_bus, open_can_bus
+from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
 from services.sensors.encoder import EncoderModel
@@ -221,23 +221,24 @@ class DriveService:
         s, t = self.runtime, k * self.h
         self.cycle_t = t
         sync, truth = self.held.popleft(), inputs["truth"]
-        for axis in self.axes:
-            if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
-                axis.node.start(t)
-            axis.faulty.advance(k, t)
-            axis.feedback(truth)
-            axis.node.advance_to(t)
-            axis.node.handle(sync, t)
-            axis.publish_faults()
-            sent = axis.faulty.sent
-            if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
-                s.publish(
-                    keys.clock_done(axis.name),
-                    messages.StepDone(k, sent - axis.sent_before).encode(),
-                )
-            else:
-                axis.publish_torque(k, t, sent - axis.sent_before)
-            axis.sent_before = sent
+        with can_burst(self.bus):  # the rack's frames of the cycle: one Zenoh sample
+            for axis in self.axes:
+                if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
+                    axis.node.start(t)
+                axis.faulty.advance(k, t)
+                axis.feedback(truth)
+                axis.node.advance_to(t)
+                axis.node.handle(sync, t)
+                axis.publish_faults()
+                sent = axis.faulty.sent
+                if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
+                    s.publish(
+                        keys.clock_done(axis.name),
+                        messages.StepDone(k, sent - axis.sent_before).encode(),
+                    )
+                else:
+                    axis.publish_torque(k, t, sent - axis.sent_before)
+                axis.sent_before = sent
         held = self.held
         while held and held[0].arbitration_id != drive_profile.SYNC_ID:
             self.handle(held.popleft(), t)
@@ -282,14 +283,15 @@ class DriveService:
         elif kind == "can":
             msg = payload
             cob_id = msg.arbitration_id
-            for axis in self.consumers.get(cob_id, ()):
-                if cob_id == drive_profile.SYNC_ID:
-                    axis.on_sync_realtime(msg)
-                    axis.faulty.advance(s.step, s.t)
-                    axis.node.advance_to(t)
-                axis.node.handle(msg, t)
-                if cob_id == axis.rpdo_id:
-                    axis.on_rpdo_realtime()
+            with can_burst(self.bus):  # the TPDOs a SYNC brings: one Zenoh sample
+                for axis in self.consumers.get(cob_id, ()):
+                    if cob_id == drive_profile.SYNC_ID:
+                        axis.on_sync_realtime(msg)
+                        axis.faulty.advance(s.step, s.t)
+                        axis.node.advance_to(t)
+                    axis.node.handle(msg, t)
+                    if cob_id == axis.rpdo_id:
+                        axis.on_rpdo_realtime()
         for axis in self.axes:
             axis.publish_if_changed(s.step, t)
         s.health()
