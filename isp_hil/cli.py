@@ -246,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     service = sub.add_parser("service", help="run one service: isp-hil service NAME --help")
     service.add_argument("name", choices=sorted(SERVICE_MAINS))
+    sub.add_parser("group", help="several services in one process: isp-hil group --help")
     sub.add_parser("router", help="a Zenoh router (no zenohd needed): isp-hil router --help")
     sub.add_parser("certs", help="certificates for a secured run: isp-hil certs --help")
     sub.add_parser("recover", help="rewrite an MCAP file cut short: isp-hil recover --help")
@@ -292,6 +293,11 @@ def main(argv: list[str] | None = None) -> int:
         from isp_hil import recording_cli
 
         return getattr(recording_cli, RECORDING_MAINS[argv[0]])(argv[1:])
+    if argv[:1] == ["group"]:
+        from isp_hil import group
+
+        hold_collection()  # group_main ends it
+        return group.main(argv[1:])
     if argv[:1] == ["service"] and len(argv) > 1 and argv[1] in SERVICE_MAINS:
         import importlib
 

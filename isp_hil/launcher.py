@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus_schemas import keys
+from isp_hil.group import check_members, group_name
 from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.runconfig import (
     CLOCKS,
@@ -310,6 +311,12 @@ def argument_parser() -> argparse.ArgumentParser:
         help="separate (default): a process per drive, drive1..3; rack: one process, "
         "drives, carrying the three CANopen nodes as a multi-axis drive does",
     )
+    p.add_argument(
+        "--group",
+        metavar="SERVICES",
+        help="run these services in one process (isp-hil group), sharing one Zenoh "
+        "session: e.g. plant,drives,ins; its log is RUN_DIR/plant+drives+ins.log",
+    )
     p.add_argument("--run-dir", metavar="DIR", help="default runs/<date-time>")
     p.add_argument("--json", action="store_true", help="the metrics as JSON, alone on stdout")
     p.add_argument(
@@ -402,6 +409,24 @@ def main(argv=None) -> int:
             f"kill faults name {', '.join(absent)}, not a service of this run "
             f"(--drives {args.drives}: {', '.join(service_names(args.drives))})"
         )
+    args.group = args.group.split(",") if args.group else []
+    if args.group:
+        try:
+            check_members(args.group)
+        except ValueError as exc:
+            p.error(f"--group: {exc}")
+        stray = [n for n in args.group if n not in service_names(args.drives)]
+        if stray:
+            p.error(
+                f"--group: {', '.join(stray)}: not a service of this run (--drives {args.drives})"
+            )
+        if args.secure:
+            p.error("--group cannot run --secure: each service presents its own certificate")
+        grouped_kills = sorted({f.service for _, f in plan.of("kill")} & set(args.group))
+        if grouped_kills:
+            p.error(
+                f"kill faults name {', '.join(grouped_kills)}, which --group runs in one process"
+            )
     if plan.of("kill") and args.clock != "realtime":
         p.error(
             "kill faults need --clock realtime: in lockstep every step waits for every "
@@ -462,6 +487,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
     say(f"run folder {run_dir}")
+    if args.group and not any(set(args.group) <= set(h.services) for h in hosts):
+        raise LaunchError(f"--group {','.join(args.group)}: its services are on different hosts")
     certs = make_run_certs(hosts, run_dir) if args.secure else None
     configs = {host.name: run_dir / f"run-{host.name}.toml" for host in hosts}
     for host in hosts:  # all written before anything starts: a bad one stops the launch
@@ -495,7 +522,11 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
                 host.prefix,
             )
         for name in host.services:
-            launcher.start(name, service_command(isp, name, config), host.prefix)
+            if name not in args.group:
+                launcher.start(name, service_command(isp, name, config), host.prefix)
+        if args.group and args.group[0] in host.services:
+            cmd = isp + ["group", "--config", str(config), *args.group]
+            launcher.start(group_name(args.group), cmd, host.prefix)
     for host in hosts:
         wait_for_port(host.endpoint, host.prefix, 20.0)
     say(
@@ -506,6 +537,8 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     )
     say(f"outside tools join with: source {write_join_file(run_dir, hosts[0].endpoint, certs)}")
     procs = dict(launcher.procs)
+    for name in {"plant", "controller"} & set(args.group):  # watched by name
+        procs[name] = procs[group_name(args.group)]
     commands = {
         name: (cmd, host.prefix)
         for host in hosts

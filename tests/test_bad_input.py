@@ -215,3 +215,28 @@ def test_a_cyclic_sync_is_refused_where_it_cannot_be_the_bus_clock(tmp_path, cap
             launcher.main(["--sync", "cyclic", *extra])
         assert exc.value.code == 2
         assert reason in " ".join(capsys.readouterr().err.split())
+
+
+def test_a_group_must_be_services_of_the_run_that_can_share_a_process(tmp_path, capsys):
+    """start_all --group: refused before anything starts for a name that is no service
+    of the run, a drive given twice, one service alone, a secured run (one certificate
+    per service) and a kill fault on a grouped service."""
+    from isp_hil import launcher
+
+    plan = tmp_path / "kill.toml"
+    plan.write_text('[[fault]]\nkind = "kill"\nservice = "ins"\nstart_s = 1.0\n')
+    for extra, reason in (
+        (["--group", "plant,recorder"], "--group: no such service for a group: recorder"),
+        (["--group", "plant,drives"], "--group: drives: not a service of this run"),
+        (["--drives", "rack", "--group", "drives,drive2"], "a service or drive given twice"),
+        (["--group", "plant"], "a group holds two services or more"),
+        (["--group", "plant,ins", "--secure"], "--group cannot run --secure"),
+        (
+            ["--group", "plant,ins", "--clock", "realtime", "--faults", str(plan)],
+            "kill faults name ins, which --group runs in one process",
+        ),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            launcher.main(extra)
+        assert exc.value.code == 2
+        assert reason in " ".join(capsys.readouterr().err.split())

@@ -116,6 +116,36 @@ def test_a_rack_of_drives_puts_the_same_bytes_on_the_buses_as_a_process_per_driv
     assert all(json.loads(line)["service"] == "drives" for line in log if line.startswith("{"))
 
 
+def test_a_group_in_one_process_puts_the_same_bytes_on_the_buses(tmp_path):
+    """--group plant,drives,ins: three services in one process, one Zenoh session,
+    their messages to each other delivered in the process. The bus cannot tell: the
+    same frames in every cycle and the same MAVLink bytes as a process each; each
+    service keeps its reports and its name in the group's log; the process's CPU
+    time is counted once, under the group's name."""
+    captures = []
+    for layout in ("apart", "grouped"):
+        mcap, run_dir = tmp_path / f"{layout}.mcap", tmp_path / layout
+        group = ["--group", "plant,drives,ins"] if layout == "grouped" else []
+        metrics, _ = start_all(
+            "--duration", "0.3", "--drives", "rack", *group, "--record", str(mcap),
+            "--run-dir", str(run_dir),
+        )  # fmt: skip
+        captures.append(bus_traffic(mcap))
+    (frames_a, mav_a), (frames_b, mav_b) = captures
+    assert len(frames_a) > 2500 and frames_a == frames_b
+    assert len(mav_a) > 1000 and mav_a == mav_b
+    grouped = tmp_path / "grouped"
+    assert sorted(p.stem for p in (grouped / "cpu").glob("*.json")) == [
+        "controller", "plant+drives+ins", "recorder", "router-local", "vessel",
+    ]  # fmt: skip
+    for n in (1, 2, 3):
+        assert json.loads((grouped / f"drive{n}_report.json").read_text())["node"] == n
+    lines = [json.loads(x) for x in (grouped / "plant+drives+ins.log").read_text().splitlines()]
+    said = {line["service"] for line in lines}
+    assert {"plant", "drives"} <= said and not (grouped / "plant.log").exists()
+    assert any(e["service"] == "plant" and e["msg"] == "finished" for e in lines)
+
+
 def test_realtime_loop_closes_and_reports_latency(tmp_path):
     # At 1 kHz the eight processes need 3-5 times the CPU two cores have (see
     # bench/bench_distributed.py): the drives' RPDO watchdogs fire and control never

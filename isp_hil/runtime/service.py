@@ -55,14 +55,18 @@ ROUTER_WAIT_S = 30.0
 
 
 class JsonLogFormatter(logging.Formatter):
-    def __init__(self, service: str):
+    """One JSON object a line. ``members``: the services of a group (``group_main``),
+    whose own loggers' lines name them; every other line names ``service``."""
+
+    def __init__(self, service: str, members: tuple[str, ...] = ()):
         super().__init__()
         self.service = service
+        self.members = frozenset(members)
 
     def format(self, record: logging.LogRecord) -> str:
         entry = {
             "ts": round(record.created, 6),
-            "service": self.service,
+            "service": record.name if record.name in self.members else self.service,
             "level": record.levelname,
             "msg": record.getMessage(),
         }
@@ -72,9 +76,11 @@ class JsonLogFormatter(logging.Formatter):
         return json.dumps(entry, default=str)
 
 
-def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
+def setup_logging(
+    service: str, level: str = "INFO", members: tuple[str, ...] = ()
+) -> logging.Logger:
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonLogFormatter(service))
+    handler.setFormatter(JsonLogFormatter(service, members))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level)
@@ -89,7 +95,14 @@ class Runtime:
     """What one service (one process of a run) runs on: its session, its event queue,
     its health, its counters."""
 
-    def __init__(self, name: str, config: RunConfig, session, log: logging.Logger | None = None):
+    def __init__(
+        self,
+        name: str,
+        config: RunConfig,
+        session,
+        log: logging.Logger | None = None,
+        lock: threading.RLock | None = None,
+    ):
         self.name = name
         self.config = config
         self.session = session
@@ -110,7 +123,10 @@ class Runtime:
         self._ready_token = None
         #: Inline handling (run_inline): the handler, its lock, the events that came
         #: while it ran, what it raised, and the event that wakes the waiting thread.
-        self._lock = threading.RLock()
+        #: The services of a group share one lock (``group_main``): a handler's publish
+        #: runs the others' handlers at once on its thread (a local delivery), so one
+        #: lock per service could be taken in two orders by two threads.
+        self._lock = lock if lock is not None else threading.RLock()
         self._handler: Callable[[str, str, object], None] | None = None
         self._busy = False
         self._pending: collections.deque = collections.deque()
@@ -416,19 +432,22 @@ def process_cpu_s(pid: int | str = "self") -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _save_published(runtime: Runtime) -> None:
+def _save_published(runtime: Runtime, cpu_name: str | None = None) -> None:
     """The samples published per key (published/NAME.json), the counters, rejections
-    included (counters/NAME.json), and the CPU time used (cpu/NAME.json)."""
-    cpu = {"cpu_s": process_cpu_s()}
+    included (counters/NAME.json), and the process's CPU time (cpu/NAME.json; a
+    group's under its own name, once, ``cpu_name=""`` for its members)."""
+    cpu_name = runtime.name if cpu_name is None else cpu_name
+    saved = [
+        ("published", runtime.name, runtime.published),
+        ("counters", runtime.name, runtime.counters),
+    ]
+    if cpu_name:
+        saved.append(("cpu", cpu_name, {"cpu_s": process_cpu_s()}))
     try:
-        for folder, data in (
-            ("published", runtime.published),
-            ("counters", runtime.counters),
-            ("cpu", cpu),
-        ):
+        for folder, name, data in saved:
             out = runtime.config.run_dir / folder
             out.mkdir(parents=True, exist_ok=True)
-            (out / f"{runtime.name}.json").write_text(json.dumps(data, indent=1))
+            (out / f"{name}.json").write_text(json.dumps(data, indent=1))
     except OSError as exc:
         runtime.warn("cannot save published counts", error=str(exc))
 
@@ -453,19 +472,112 @@ def service_main(
     if extra_args:
         extra_args(parser)
     args = parser.parse_args(argv)
+    full_name = name_of(args) if name_of else name
+    log = _setup_process(full_name, args.log_level)
+    opened = _open_run(args.config, full_name, log)
+    if isinstance(opened, int):
+        return opened
+    config, session = opened
+    runtime = Runtime(full_name, config, session, log)
+    runtime.args = args
+    # Held while the process lives: its death is seen by liveliness subscribers at once.
+    alive = session.liveliness().declare_token(keys.alive(full_name))
+    previous = _stop_on_signals([runtime])
+    startup_done()  # the imports are in (isp_hil.cli held collection off for them)
+    try:
+        code = _run_service(runtime, run)
+    finally:
+        alive.undeclare()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    _leave(code)
+
+
+def group_main(
+    group: str,
+    members: list[tuple[str, Callable[[Runtime], int], argparse.Namespace]],
+    config_path: str,
+    log_level: str = "INFO",
+) -> int:
+    """Several services in one process: each ``(name, run, args)`` runs as
+    :func:`service_main` would run it, on a thread of its own, with a runtime of its
+    own (its name, health, tokens, counters, published/NAME.json), and all share one
+    Zenoh session and one lock. What one publishes reaches the others as a local
+    delivery, at once, on the publishing thread: no socket, no other process to
+    wake. A member that fails stops the others. The process's CPU time is saved
+    once, as cpu/GROUP.json. Secured runs cannot group: each service presents its
+    own certificate to the routers' access control. Exit codes as service_main's
+    (the highest of the members')."""
+    names = tuple(name for name, _, _ in members)
+    log = _setup_process(group, log_level, names)
+    opened = _open_run(config_path, group, log, secured_ok=False)
+    if isinstance(opened, int):
+        return opened
+    config, session = opened
+    lock = threading.RLock()
+    runtimes = []
+    for name, _, args in members:
+        runtime = Runtime(name, config, session, logging.getLogger(name), lock=lock)
+        runtime.args = args
+        runtimes.append(runtime)
+    alive = [session.liveliness().declare_token(keys.alive(name)) for name in names]
+    previous = _stop_on_signals(runtimes)
+    codes: dict[str, int] = {}
+
+    def run_member(runtime: Runtime, run: Callable[[Runtime], int]) -> None:
+        codes[runtime.name] = code = _run_service(runtime, run, cpu_name="")
+        if code:  # the others would wait for it until their step timeout
+            for other in runtimes:
+                other.stop.set()
+                other.events.put(("stop", "", b""))
+                other.wake.set()
+
+    threads = [
+        threading.Thread(target=run_member, args=(runtime, run), name=runtime.name)
+        for runtime, (_, run, _) in zip(runtimes, members, strict=True)
+    ]
+    startup_done()
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        try:
+            out = config.run_dir / "cpu"
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{group}.json").write_text(json.dumps({"cpu_s": process_cpu_s()}))
+        except OSError as exc:
+            log.warning(f"cannot save the CPU time: {exc}")
+    finally:
+        for token in alive:
+            token.undeclare()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    _leave(max(codes.values(), default=1))
+
+
+def _setup_process(name: str, log_level: str, members: tuple[str, ...] = ()) -> logging.Logger:
     # Zenoh delivers on its own threads: hand the GIL over quickly, so a frame never
     # waits the default 5 ms for a busy main thread.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     keep_thread_states()  # this process ends with os._exit, after its session closed
-    full_name = name_of(args) if name_of else name
-    log = setup_logging(full_name, args.log_level)
+    return setup_logging(name, log_level, members)
+
+
+def _open_run(config_path: str, name: str, log: logging.Logger, secured_ok: bool = True):
+    """(config, session), or the exit code: 2 for a bad config, 3 for no bus."""
     try:
-        config = load_run_config(args.config)
+        config = load_run_config(config_path)
     except ConfigError as exc:
         log.error(f"bad config: {exc}")
         return 2
+    if config.zenoh.certs and not secured_ok:
+        log.error("bad config: a group of services cannot run secured (one certificate each)")
+        return 2
     try:
-        identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
+        identity = Identity.load(config.zenoh.certs, name) if config.zenoh.certs else None
         # open_session disables multicast scouting; the endpoints are the run config's.
         session = open_session(
             config.zenoh.mode,
@@ -481,41 +593,45 @@ def service_main(
     except ZenohSessionError as exc:
         log.error(f"bus unreachable: {exc}")
         return 3
-    runtime = Runtime(full_name, config, session, log)
-    runtime.args = args
-    # Held while the process lives: its death is seen by liveliness subscribers at once.
-    alive = session.liveliness().declare_token(keys.alive(full_name))
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(
-            sig,
-            lambda s, _f: (
-                runtime.stop.set(),
-                runtime.events.put(("stop", "", b"")),
-                runtime.wake.set(),
-            ),
-        )
+    return config, session
+
+
+def _stop_on_signals(runtimes: list[Runtime]) -> dict:
+    """SIGINT and SIGTERM stop every runtime; returns the handlers they replaced."""
+
+    def stop(_sig, _frame) -> None:
+        for runtime in runtimes:
+            runtime.stop.set()
+            runtime.events.put(("stop", "", b""))
+            runtime.wake.set()
+
+    return {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _run_service(
+    runtime: Runtime, run: Callable[[Runtime], int], cpu_name: str | None = None
+) -> int:
+    """run(runtime), its failure logged; then its last health, and what it saves."""
     code = 1
-    startup_done()  # the imports are in (isp_hil.cli held collection off for them)
     try:
         code = run(runtime)
     except ServiceError as exc:
-        log.error(str(exc))
+        runtime.log.error(str(exc))
         runtime.health("failed", force=True)
         code = 1
     except Exception:
-        log.exception("unexpected error")
+        runtime.log.exception("unexpected error")
         code = 1
     finally:
         if runtime.stop.is_set():
             runtime.info("stopped by signal")
         runtime.health("stopped" if code == 0 else "failed", force=True)
         runtime.close()
-        _save_published(runtime)
-        alive.undeclare()
-        session.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        _save_published(runtime, cpu_name)
+    return code
+
+
+def _leave(code: int):
     # Everything is saved and the session closed. Leave without the interpreter's
     # finalization: a Zenoh thread still about to call into Python would be unwound
     # through Rust frames there, and the process abort ("exception not rethrown").
