@@ -16,11 +16,12 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 peer to peer is start_all's default, client goes through the router); --drives
 separate,rack a process per drive against one for the three; --sync
 controller,cyclic the two SYNC producers (the controller's schedule, the bus's
-cyclic task); --rates the real-time rates.
+cyclic task); --rates the real-time rates; --group none,plant+drives+ins a
+process each against those three in one (start_all --group).
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
        [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]] [--drives separate[,rack]]
-       [--sync controller[,cyclic]] [--rates 1000,500]
+       [--sync controller[,cyclic]] [--rates 1000,500] [--group none[,plant+drives+ins]]
 """
 
 from __future__ import annotations
@@ -73,8 +74,19 @@ def main() -> None:
         help="real time: who times SYNC, controller, cyclic or controller,cyclic",
     )
     parser.add_argument("--rates", default="1000,500", help="real-time rates, Hz")
+    parser.add_argument(
+        "--group",
+        default="none",
+        help="services in one process (start_all --group), + between them, none for "
+        "a process each: none, plant+drives+ins or none,plant+drives+ins",
+    )
     args = parser.parse_args()
-    layouts = [(m, d) for m in args.zenoh_mode.split(",") for d in args.drives.split(",")]
+    layouts = [
+        (m, d, g)
+        for m in args.zenoh_mode.split(",")
+        for d in args.drives.split(",")
+        for g in args.group.split(",")
+    ]
     lines = ["| figure | median | runs |", "| --- | --- | --- |"]
     lines += lockstep_rows(args, layouts)
     if not args.skip_realtime:
@@ -82,16 +94,18 @@ def main() -> None:
     print("\n".join(lines))
 
 
-def start_all(layout: tuple[str, str], *more: str) -> dict:
-    mode, drives = layout
-    return run_start_all("--zenoh-mode", mode, "--drives", drives, *more)
+def start_all(layout: tuple[str, str, str], *more: str) -> dict:
+    mode, drives, group = layout
+    grouped = [] if group == "none" else ["--group", group.replace("+", ",")]
+    return run_start_all("--zenoh-mode", mode, "--drives", drives, *grouped, *more)
 
 
-def name(layout: tuple[str, str]) -> str:
-    return f"{layout[0]}, drives {layout[1]}"
+def name(layout: tuple[str, str, str]) -> str:
+    mode, drives, group = layout
+    return f"{mode}, drives {drives}" + ("" if group == "none" else f", group {group}")
 
 
-def lockstep_rows(args, layouts: list[tuple[str, str]]) -> list[str]:
+def lockstep_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
     """Lockstep real-time factor, start-up and CPU per process, the layouts' runs
     alternating so that the machine's swings fall on all of them alike."""
     long_runs = {layout: [] for layout in layouts}
@@ -137,7 +151,7 @@ def lockstep_rows(args, layouts: list[tuple[str, str]]) -> list[str]:
     return lines
 
 
-def realtime_rows(args, layouts: list[tuple[str, str]]) -> list[str]:
+def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
     """The real-time metrics at each SYNC producer and rate, layouts alternating."""
     lines = []
     for sync, rate in [(s, int(r)) for s in args.sync.split(",") for r in args.rates.split(",")]:
