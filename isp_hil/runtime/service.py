@@ -91,6 +91,27 @@ class ServiceError(RuntimeError):
     """A service cannot go on: the message says why."""
 
 
+class Dispatch:
+    """Inline handling's one-at-a-time: the lock, whether a handler runs, and the
+    events that came meanwhile, for one runtime or for the runtimes of a group
+    (``group_main``), which share one. A handler's publish reaches a group's other
+    services at once, on its own thread (a local delivery): their events wait here
+    until it has finished, so a handler never runs inside another's publish (the
+    rack's frames go out before the plant's step runs), and one lock means no two
+    threads take locks in two orders."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.busy = False
+        self.pending: collections.deque[tuple[Runtime, tuple]] = collections.deque()
+
+    def drain(self) -> None:
+        pending = self.pending
+        while pending:
+            runtime, event = pending.popleft()
+            runtime._handle(event)
+
+
 class Runtime:
     """What one service (one process of a run) runs on: its session, its event queue,
     its health, its counters."""
@@ -101,7 +122,7 @@ class Runtime:
         config: RunConfig,
         session,
         log: logging.Logger | None = None,
-        lock: threading.RLock | None = None,
+        dispatch: Dispatch | None = None,
     ):
         self.name = name
         self.config = config
@@ -121,15 +142,11 @@ class Runtime:
         self.published: dict[str, int] = {}
         self._last_health = 0.0
         self._ready_token = None
-        #: Inline handling (run_inline): the handler, its lock, the events that came
-        #: while it ran, what it raised, and the event that wakes the waiting thread.
-        #: The services of a group share one lock (``group_main``): a handler's publish
-        #: runs the others' handlers at once on its thread (a local delivery), so one
-        #: lock per service could be taken in two orders by two threads.
-        self._lock = lock if lock is not None else threading.RLock()
+        #: Inline handling (run_inline): the handler, its dispatch (lock and events that
+        #: came while a handler ran; a group's services share one), what it raised, and
+        #: the event that wakes the waiting thread.
+        self._dispatch = dispatch if dispatch is not None else Dispatch()
         self._handler: Callable[[str, str, object], None] | None = None
-        self._busy = False
-        self._pending: collections.deque = collections.deque()
         self.failure: BaseException | None = None
         self.wake = threading.Event()
 
@@ -195,64 +212,67 @@ class Runtime:
         """Take one input (kind, key, payload): queue it, or hand it to the inline
         handler. A handler's exception stops the inline handling and is raised in
         the thread that runs :meth:`run_inline`."""
-        with self._lock:
+        d = self._dispatch
+        with d.lock:
             if self._handler is None:
                 self.events.put(event)
-            elif self._busy:  # a local delivery of what the handler publishes: after it
-                self._pending.append(event)
-            elif self.failure is None:
-                self._busy = True
+            elif d.busy:  # a local delivery of what a handler publishes: after it
+                d.pending.append((self, event))
+            else:
+                d.busy = True
                 try:
-                    self._handler(*event)
-                    self._handle_pending()
-                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
-                    self.failure = exc
-                    self.wake.set()
+                    self._handle(event)
+                    d.drain()
                 finally:
-                    self._busy = False
+                    d.busy = False
 
     def post_many(self, events: list[tuple[str, str, object]]) -> None:
         """Take several inputs, in order, as :meth:`post` would one by one, under one
         hold of the lock (what a socket reader read in one wake)."""
-        with self._lock:
+        d = self._dispatch
+        with d.lock:
             if self._handler is None:
                 put = self.events.put
                 for event in events:
                     put(event)
-            elif self._busy:
-                self._pending.extend(events)
-            elif self.failure is None:
-                self._busy = True
+            elif d.busy:
+                d.pending.extend((self, event) for event in events)
+            else:
+                d.busy = True
                 try:
                     for event in events:
-                        self._handler(*event)
-                        self._handle_pending()
-                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
-                    self.failure = exc  # the rest is dropped, as post() drops it now
-                    self.wake.set()
+                        self._handle(event)
+                        d.drain()
                 finally:
-                    self._busy = False
+                    d.busy = False
 
-    def _handle_pending(self) -> None:
-        while self._pending:
-            self._handler(*self._pending.popleft())
+    def _handle(self, event: tuple[str, str, object]) -> None:
+        """One event through the handler; what it raises stops the inline handling
+        (what comes after is dropped) and is raised by run_inline."""
+        if self.failure is not None:
+            return
+        try:
+            self._handler(*event)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
+            self.failure = exc
+            self.wake.set()
 
     @contextlib.contextmanager
     def exclusive(self):
         """Hold off the inline handler, for work on its state from another thread.
         What this thread publishes meanwhile and receives itself (Zenoh delivers
         local samples at once, on the publishing thread) is handled after it."""
-        with self._lock:
-            if self._busy:
+        d = self._dispatch
+        with d.lock:
+            if d.busy:
                 yield
                 return
-            self._busy = True
+            d.busy = True
             try:
                 yield
-                if self._handler is not None and self.failure is None:
-                    self._handle_pending()
+                d.drain()
             finally:
-                self._busy = False
+                d.busy = False
 
     def handle_inline(self, handler: Callable[[str, str, object], None]) -> None:
         """From now on handle every event with ``handler(kind, key, payload)`` on the
@@ -266,7 +286,7 @@ class Runtime:
                 except queue.Empty:
                     break
                 if event[0] != "stop":
-                    self._pending.append(event)
+                    self._dispatch.pending.append((self, event))
 
     def run_inline(
         self,
@@ -313,8 +333,11 @@ class Runtime:
     def end_inline(self) -> None:
         """Stop handling events inline: what comes from now on is dropped (the run is
         over; what it saves must not change meanwhile)."""
-        with self._lock:
-            self._pending.clear()
+        d = self._dispatch
+        with d.lock:
+            others = [entry for entry in d.pending if entry[0] is not self]
+            d.pending.clear()
+            d.pending.extend(others)
             self._handler = _ignore
 
     def run_lockstep(
@@ -503,9 +526,9 @@ def group_main(
     """Several services in one process: each ``(name, run, args)`` runs as
     :func:`service_main` would run it, on a thread of its own, with a runtime of its
     own (its name, health, tokens, counters, published/NAME.json), and all share one
-    Zenoh session and one lock. What one publishes reaches the others as a local
-    delivery, at once, on the publishing thread: no socket, no other process to
-    wake. A member that fails stops the others. The process's CPU time is saved
+    Zenoh session and one :class:`Dispatch`. What one publishes reaches the others as
+    a local delivery, on the publishing thread: no socket, no other process to wake;
+    it is handled once the handler that published it has finished. A member that fails stops the others. The process's CPU time is saved
     once, as cpu/GROUP.json. Secured runs cannot group: each service presents its
     own certificate to the routers' access control. Exit codes as service_main's
     (the highest of the members')."""
@@ -515,10 +538,10 @@ def group_main(
     if isinstance(opened, int):
         return opened
     config, session = opened
-    lock = threading.RLock()
+    dispatch = Dispatch()
     runtimes = []
     for name, _, args in members:
-        runtime = Runtime(name, config, session, logging.getLogger(name), lock=lock)
+        runtime = Runtime(name, config, session, logging.getLogger(name), dispatch=dispatch)
         runtime.args = args
         runtimes.append(runtime)
     alive = [session.liveliness().declare_token(keys.alive(name)) for name in names]
