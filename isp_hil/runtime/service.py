@@ -55,14 +55,18 @@ ROUTER_WAIT_S = 30.0
 
 
 class JsonLogFormatter(logging.Formatter):
-    def __init__(self, service: str):
+    """One JSON object a line. ``members``: the services of a group (``group_main``),
+    whose own loggers' lines name them; every other line names ``service``."""
+
+    def __init__(self, service: str, members: tuple[str, ...] = ()):
         super().__init__()
         self.service = service
+        self.members = frozenset(members)
 
     def format(self, record: logging.LogRecord) -> str:
         entry = {
             "ts": round(record.created, 6),
-            "service": self.service,
+            "service": record.name if record.name in self.members else self.service,
             "level": record.levelname,
             "msg": record.getMessage(),
         }
@@ -72,9 +76,11 @@ class JsonLogFormatter(logging.Formatter):
         return json.dumps(entry, default=str)
 
 
-def setup_logging(service: str, level: str = "INFO") -> logging.Logger:
+def setup_logging(
+    service: str, level: str = "INFO", members: tuple[str, ...] = ()
+) -> logging.Logger:
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonLogFormatter(service))
+    handler.setFormatter(JsonLogFormatter(service, members))
     root = logging.getLogger()
     root.handlers[:] = [handler]
     root.setLevel(level)
@@ -85,11 +91,39 @@ class ServiceError(RuntimeError):
     """A service cannot go on: the message says why."""
 
 
+class Dispatch:
+    """Inline handling's one-at-a-time: the lock, whether a handler runs, and the
+    events that came meanwhile, for one runtime or for the runtimes of a group
+    (``group_main``), which share one. A handler's publish reaches a group's other
+    services at once, on its own thread (a local delivery): their events wait here
+    until it has finished, so a handler never runs inside another's publish (the
+    rack's frames go out before the plant's step runs), and one lock means no two
+    threads take locks in two orders."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.busy = False
+        self.pending: collections.deque[tuple[Runtime, tuple]] = collections.deque()
+
+    def drain(self) -> None:
+        pending = self.pending
+        while pending:
+            runtime, event = pending.popleft()
+            runtime._handle(event)
+
+
 class Runtime:
     """What one service (one process of a run) runs on: its session, its event queue,
     its health, its counters."""
 
-    def __init__(self, name: str, config: RunConfig, session, log: logging.Logger | None = None):
+    def __init__(
+        self,
+        name: str,
+        config: RunConfig,
+        session,
+        log: logging.Logger | None = None,
+        dispatch: Dispatch | None = None,
+    ):
         self.name = name
         self.config = config
         self.session = session
@@ -108,12 +142,11 @@ class Runtime:
         self.published: dict[str, int] = {}
         self._last_health = 0.0
         self._ready_token = None
-        #: Inline handling (run_inline): the handler, its lock, the events that came
-        #: while it ran, what it raised, and the event that wakes the waiting thread.
-        self._lock = threading.RLock()
+        #: Inline handling (run_inline): the handler, its dispatch (lock and events that
+        #: came while a handler ran; a group's services share one), what it raised, and
+        #: the event that wakes the waiting thread.
+        self._dispatch = dispatch if dispatch is not None else Dispatch()
         self._handler: Callable[[str, str, object], None] | None = None
-        self._busy = False
-        self._pending: collections.deque = collections.deque()
         self.failure: BaseException | None = None
         self.wake = threading.Event()
 
@@ -179,64 +212,67 @@ class Runtime:
         """Take one input (kind, key, payload): queue it, or hand it to the inline
         handler. A handler's exception stops the inline handling and is raised in
         the thread that runs :meth:`run_inline`."""
-        with self._lock:
+        d = self._dispatch
+        with d.lock:
             if self._handler is None:
                 self.events.put(event)
-            elif self._busy:  # a local delivery of what the handler publishes: after it
-                self._pending.append(event)
-            elif self.failure is None:
-                self._busy = True
+            elif d.busy:  # a local delivery of what a handler publishes: after it
+                d.pending.append((self, event))
+            else:
+                d.busy = True
                 try:
-                    self._handler(*event)
-                    self._handle_pending()
-                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
-                    self.failure = exc
-                    self.wake.set()
+                    self._handle(event)
+                    d.drain()
                 finally:
-                    self._busy = False
+                    d.busy = False
 
     def post_many(self, events: list[tuple[str, str, object]]) -> None:
         """Take several inputs, in order, as :meth:`post` would one by one, under one
         hold of the lock (what a socket reader read in one wake)."""
-        with self._lock:
+        d = self._dispatch
+        with d.lock:
             if self._handler is None:
                 put = self.events.put
                 for event in events:
                     put(event)
-            elif self._busy:
-                self._pending.extend(events)
-            elif self.failure is None:
-                self._busy = True
+            elif d.busy:
+                d.pending.extend((self, event) for event in events)
+            else:
+                d.busy = True
                 try:
                     for event in events:
-                        self._handler(*event)
-                        self._handle_pending()
-                except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
-                    self.failure = exc  # the rest is dropped, as post() drops it now
-                    self.wake.set()
+                        self._handle(event)
+                        d.drain()
                 finally:
-                    self._busy = False
+                    d.busy = False
 
-    def _handle_pending(self) -> None:
-        while self._pending:
-            self._handler(*self._pending.popleft())
+    def _handle(self, event: tuple[str, str, object]) -> None:
+        """One event through the handler; what it raises stops the inline handling
+        (what comes after is dropped) and is raised by run_inline."""
+        if self.failure is not None:
+            return
+        try:
+            self._handler(*event)
+        except BaseException as exc:  # noqa: BLE001 - re-raised by run_inline
+            self.failure = exc
+            self.wake.set()
 
     @contextlib.contextmanager
     def exclusive(self):
         """Hold off the inline handler, for work on its state from another thread.
         What this thread publishes meanwhile and receives itself (Zenoh delivers
         local samples at once, on the publishing thread) is handled after it."""
-        with self._lock:
-            if self._busy:
+        d = self._dispatch
+        with d.lock:
+            if d.busy:
                 yield
                 return
-            self._busy = True
+            d.busy = True
             try:
                 yield
-                if self._handler is not None and self.failure is None:
-                    self._handle_pending()
+                d.drain()
             finally:
-                self._busy = False
+                d.busy = False
 
     def handle_inline(self, handler: Callable[[str, str, object], None]) -> None:
         """From now on handle every event with ``handler(kind, key, payload)`` on the
@@ -250,7 +286,7 @@ class Runtime:
                 except queue.Empty:
                     break
                 if event[0] != "stop":
-                    self._pending.append(event)
+                    self._dispatch.pending.append((self, event))
 
     def run_inline(
         self,
@@ -297,8 +333,11 @@ class Runtime:
     def end_inline(self) -> None:
         """Stop handling events inline: what comes from now on is dropped (the run is
         over; what it saves must not change meanwhile)."""
-        with self._lock:
-            self._pending.clear()
+        d = self._dispatch
+        with d.lock:
+            others = [entry for entry in d.pending if entry[0] is not self]
+            d.pending.clear()
+            d.pending.extend(others)
             self._handler = _ignore
 
     def run_lockstep(
@@ -416,19 +455,22 @@ def process_cpu_s(pid: int | str = "self") -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _save_published(runtime: Runtime) -> None:
+def _save_published(runtime: Runtime, cpu_name: str | None = None) -> None:
     """The samples published per key (published/NAME.json), the counters, rejections
-    included (counters/NAME.json), and the CPU time used (cpu/NAME.json)."""
-    cpu = {"cpu_s": process_cpu_s()}
+    included (counters/NAME.json), and the process's CPU time (cpu/NAME.json; a
+    group's under its own name, once, ``cpu_name=""`` for its members)."""
+    cpu_name = runtime.name if cpu_name is None else cpu_name
+    saved = [
+        ("published", runtime.name, runtime.published),
+        ("counters", runtime.name, runtime.counters),
+    ]
+    if cpu_name:
+        saved.append(("cpu", cpu_name, {"cpu_s": process_cpu_s()}))
     try:
-        for folder, data in (
-            ("published", runtime.published),
-            ("counters", runtime.counters),
-            ("cpu", cpu),
-        ):
+        for folder, name, data in saved:
             out = runtime.config.run_dir / folder
             out.mkdir(parents=True, exist_ok=True)
-            (out / f"{runtime.name}.json").write_text(json.dumps(data, indent=1))
+            (out / f"{name}.json").write_text(json.dumps(data, indent=1))
     except OSError as exc:
         runtime.warn("cannot save published counts", error=str(exc))
 
@@ -453,19 +495,112 @@ def service_main(
     if extra_args:
         extra_args(parser)
     args = parser.parse_args(argv)
+    full_name = name_of(args) if name_of else name
+    log = _setup_process(full_name, args.log_level)
+    opened = _open_run(args.config, full_name, log)
+    if isinstance(opened, int):
+        return opened
+    config, session = opened
+    runtime = Runtime(full_name, config, session, log)
+    runtime.args = args
+    # Held while the process lives: its death is seen by liveliness subscribers at once.
+    alive = session.liveliness().declare_token(keys.alive(full_name))
+    previous = _stop_on_signals([runtime])
+    startup_done()  # the imports are in (isp_hil.cli held collection off for them)
+    try:
+        code = _run_service(runtime, run)
+    finally:
+        alive.undeclare()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    _leave(code)
+
+
+def group_main(
+    group: str,
+    members: list[tuple[str, Callable[[Runtime], int], argparse.Namespace]],
+    config_path: str,
+    log_level: str = "INFO",
+) -> int:
+    """Several services in one process: each ``(name, run, args)`` runs as
+    :func:`service_main` would run it, on a thread of its own, with a runtime of its
+    own (its name, health, tokens, counters, published/NAME.json), and all share one
+    Zenoh session and one :class:`Dispatch`. What one publishes reaches the others as
+    a local delivery, on the publishing thread: no socket, no other process to wake;
+    it is handled once the handler that published it has finished. A member that fails stops the others. The process's CPU time is saved
+    once, as cpu/GROUP.json. Secured runs cannot group: each service presents its
+    own certificate to the routers' access control. Exit codes as service_main's
+    (the highest of the members')."""
+    names = tuple(name for name, _, _ in members)
+    log = _setup_process(group, log_level, names)
+    opened = _open_run(config_path, group, log, secured_ok=False)
+    if isinstance(opened, int):
+        return opened
+    config, session = opened
+    dispatch = Dispatch()
+    runtimes = []
+    for name, _, args in members:
+        runtime = Runtime(name, config, session, logging.getLogger(name), dispatch=dispatch)
+        runtime.args = args
+        runtimes.append(runtime)
+    alive = [session.liveliness().declare_token(keys.alive(name)) for name in names]
+    previous = _stop_on_signals(runtimes)
+    codes: dict[str, int] = {}
+
+    def run_member(runtime: Runtime, run: Callable[[Runtime], int]) -> None:
+        codes[runtime.name] = code = _run_service(runtime, run, cpu_name="")
+        if code:  # the others would wait for it until their step timeout
+            for other in runtimes:
+                other.stop.set()
+                other.events.put(("stop", "", b""))
+                other.wake.set()
+
+    threads = [
+        threading.Thread(target=run_member, args=(runtime, run), name=runtime.name)
+        for runtime, (_, run, _) in zip(runtimes, members, strict=True)
+    ]
+    startup_done()
+    try:
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        try:
+            out = config.run_dir / "cpu"
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{group}.json").write_text(json.dumps({"cpu_s": process_cpu_s()}))
+        except OSError as exc:
+            log.warning(f"cannot save the CPU time: {exc}")
+    finally:
+        for token in alive:
+            token.undeclare()
+        session.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    _leave(max(codes.values(), default=1))
+
+
+def _setup_process(name: str, log_level: str, members: tuple[str, ...] = ()) -> logging.Logger:
     # Zenoh delivers on its own threads: hand the GIL over quickly, so a frame never
     # waits the default 5 ms for a busy main thread.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     keep_thread_states()  # this process ends with os._exit, after its session closed
-    full_name = name_of(args) if name_of else name
-    log = setup_logging(full_name, args.log_level)
+    return setup_logging(name, log_level, members)
+
+
+def _open_run(config_path: str, name: str, log: logging.Logger, secured_ok: bool = True):
+    """(config, session), or the exit code: 2 for a bad config, 3 for no bus."""
     try:
-        config = load_run_config(args.config)
+        config = load_run_config(config_path)
     except ConfigError as exc:
         log.error(f"bad config: {exc}")
         return 2
+    if config.zenoh.certs and not secured_ok:
+        log.error("bad config: a group of services cannot run secured (one certificate each)")
+        return 2
     try:
-        identity = Identity.load(config.zenoh.certs, full_name) if config.zenoh.certs else None
+        identity = Identity.load(config.zenoh.certs, name) if config.zenoh.certs else None
         # open_session disables multicast scouting; the endpoints are the run config's.
         session = open_session(
             config.zenoh.mode,
@@ -481,41 +616,45 @@ def service_main(
     except ZenohSessionError as exc:
         log.error(f"bus unreachable: {exc}")
         return 3
-    runtime = Runtime(full_name, config, session, log)
-    runtime.args = args
-    # Held while the process lives: its death is seen by liveliness subscribers at once.
-    alive = session.liveliness().declare_token(keys.alive(full_name))
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(
-            sig,
-            lambda s, _f: (
-                runtime.stop.set(),
-                runtime.events.put(("stop", "", b"")),
-                runtime.wake.set(),
-            ),
-        )
+    return config, session
+
+
+def _stop_on_signals(runtimes: list[Runtime]) -> dict:
+    """SIGINT and SIGTERM stop every runtime; returns the handlers they replaced."""
+
+    def stop(_sig, _frame) -> None:
+        for runtime in runtimes:
+            runtime.stop.set()
+            runtime.events.put(("stop", "", b""))
+            runtime.wake.set()
+
+    return {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
+def _run_service(
+    runtime: Runtime, run: Callable[[Runtime], int], cpu_name: str | None = None
+) -> int:
+    """run(runtime), its failure logged; then its last health, and what it saves."""
     code = 1
-    startup_done()  # the imports are in (isp_hil.cli held collection off for them)
     try:
         code = run(runtime)
     except ServiceError as exc:
-        log.error(str(exc))
+        runtime.log.error(str(exc))
         runtime.health("failed", force=True)
         code = 1
     except Exception:
-        log.exception("unexpected error")
+        runtime.log.exception("unexpected error")
         code = 1
     finally:
         if runtime.stop.is_set():
             runtime.info("stopped by signal")
         runtime.health("stopped" if code == 0 else "failed", force=True)
         runtime.close()
-        _save_published(runtime)
-        alive.undeclare()
-        session.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        _save_published(runtime, cpu_name)
+    return code
+
+
+def _leave(code: int):
     # Everything is saved and the session closed. Leave without the interpreter's
     # finalization: a Zenoh thread still about to call into Python would be unwound
     # through Rust frames there, and the process abort ("exception not rethrown").
