@@ -528,10 +528,11 @@ def group_main(
     own (its name, health, tokens, counters, published/NAME.json), and all share one
     Zenoh session and one :class:`Dispatch`. What one publishes reaches the others as
     a local delivery, on the publishing thread: no socket, no other process to wake;
-    it is handled once the handler that published it has finished. A member that fails stops the others. The process's CPU time is saved
-    once, as cpu/GROUP.json. Secured runs cannot group: each service presents its
-    own certificate to the routers' access control. Exit codes as service_main's
-    (the highest of the members')."""
+    it is handled once the handler that published it has finished. A member that
+    fails stops the others. The process's CPU time is saved once, as
+    cpu/GROUP.json. Secured runs cannot group: each service presents its own
+    certificate to the routers' access control. Exit codes as service_main's (the
+    highest of the members')."""
     names = tuple(name for name, _, _ in members)
     log = _setup_process(group, log_level, names)
     opened = _open_run(config_path, group, log, secured_ok=False)
