@@ -146,8 +146,8 @@ class VesselModel:
         dt = (t[-1] - t[0]) / (n - 1)
         # m near sqrt(n) balances blocks and offsets; capped so each block's product
         # (9 x 2 harmonics x m) stays under OpenBLAS's 2^18 threading threshold: a
-        # threaded gemm leaves its workers spinning for ~0.1 s after it returns, CPU
-        # the service would pay every chunk for no gain at this size.
+        # threaded gemm leaves its workers spinning after it returns (for how long:
+        # bench/README.md), CPU the service would pay every chunk for no gain here.
         m = max(1, min(math.isqrt(n - 1) + 1, _GEMM_SINGLE_THREAD // (18 * harmonics)))
         blocks = -(-n // m)
         g = np.exp(1j * (np.outer(t[::m], self.w) + self.phase))[:, None, :] * self._weights
