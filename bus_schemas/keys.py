@@ -72,7 +72,7 @@ def gathered(key: str) -> str:
         and key.count("/") == _CAN_SLASHES
         and not key.endswith(_BURST_TAIL)
     ):
-        return key.rpartition("/")[0]
+        return can_channel_key(key)
     return key
 
 

@@ -1,5 +1,9 @@
 """MCAP recording: the subject-to-schema table, the recorder, recovery of a file cut
-short, the recorder service on a real Zenoh router, report and offline replay."""
+short, the recorder service on a real Zenoh router, report and offline replay.
+
+Every Zenoh session here comes from ``isp_hil.runtime.transport.zenoh_session``
+(``open_session``, and ``ZenohCanBus``, which opens its own with it): multicast
+scouting off, explicit loopback endpoints (the router of ``e2e.router``)."""
 
 from __future__ import annotations
 
@@ -563,6 +567,21 @@ def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 15.0) -> i
     return proc.returncode
 
 
+def _recorder_health(session, recorder: subprocess.Popen) -> tuple[list[dict], object]:
+    """The recorder's health as it comes (a list that grows) and its subscriber, once
+    the recorder has said ready."""
+    health: list[dict] = []
+    sub = session.declare_subscriber(
+        keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
+    )
+    deadline = time.monotonic() + 30
+    while not any(h["state"] == "ready" for h in health):
+        assert time.monotonic() < deadline, "the recorder never said ready"
+        assert recorder.poll() is None, "the recorder died"
+        time.sleep(0.05)
+    return health, sub
+
+
 @contextmanager
 def _recorder_on_a_router(tmp_path: Path, out: Path, run_section: str = "", **kw):
     """A router on a free port and the recorder service on it, recording to out, for a
@@ -595,15 +614,7 @@ def test_the_recorder_service_records_every_sample_of_every_key(tmp_path):
     with _recorder_on_a_router(tmp_path, out, run_section, env=env) as (endpoint, recorder):
         session = open_session("client", [endpoint])
         try:
-            health: list[dict] = []
-            sub = session.declare_subscriber(
-                keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
-            )
-            deadline = time.monotonic() + 30
-            while not any(h["state"] == "ready" for h in health):
-                assert time.monotonic() < deadline, "the recorder never said ready"
-                assert recorder.poll() is None, "the recorder died"
-                time.sleep(0.05)
+            health, sub = _recorder_health(session, recorder)
             samples, _ = every_kind()
             n = 40
             published: dict[str, int] = {}
@@ -659,15 +670,7 @@ def test_the_recorder_service_records_bursts_as_their_frames(tmp_path):
         )
         master, rack = open_bus(), open_bus()
         try:
-            health: list[dict] = []
-            sub = session.declare_subscriber(
-                keys.health("recorder"), lambda s: health.append(json.loads(s.payload.to_bytes()))
-            )
-            deadline = time.monotonic() + 30
-            while not any(h["state"] == "ready" for h in health):
-                assert time.monotonic() < deadline, "the recorder never said ready"
-                assert recorder.poll() is None, "the recorder died"
-                time.sleep(0.05)
+            health, sub = _recorder_health(session, recorder)
             assert master.wait_for_receivers(10) and rack.wait_for_receivers(10)
             for k, (sync, drives) in enumerate(drive_cycles(cycles)):
                 master.send(can_frame.decode(sync))

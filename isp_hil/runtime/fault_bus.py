@@ -9,6 +9,7 @@ from collections.abc import Callable
 import can
 
 from isp_hil.runtime.fault_injector import FaultInjector
+from isp_hil.runtime.transport.can_bus import can_burst
 
 
 class FaultyBus:
@@ -56,8 +57,7 @@ class FaultyBus:
         the frames the injector lets through inside it, delayed ones that
         :meth:`advance` sends inside it too, go out as one burst; a context that does
         nothing for a bus without bursts."""
-        burst = getattr(self.bus, "burst", None)
-        return burst() if burst is not None else contextlib.nullcontext()
+        return can_burst(self.bus)
 
     def send_periodic(self, msg: can.Message, period: float, duration: float | None = None):
         """The bus's own cyclic task (on SocketCAN the kernel's broadcast manager): its
