@@ -96,6 +96,12 @@ def drive_torque(node_id: int) -> str:
     return f"{ROOT}/drive/{node_id}/torque"
 
 
+def rack_torque(process: str) -> str:
+    """The torques of every drive of one process (a rack), in one message a step
+    (``messages.RackTorque``; rack -> plant and, in lockstep, controller)."""
+    return f"{ROOT}/rack/{process}/torque"
+
+
 def controller_telemetry() -> str:
     """The controller's internal signals (sliding variables, observer, references)."""
     return f"{ROOT}/controller/telemetry"
@@ -153,6 +159,10 @@ def drive_torque_all() -> str:
     return f"{ROOT}/drive/*/torque"
 
 
+def rack_torque_all() -> str:
+    return f"{ROOT}/rack/*/torque"
+
+
 def health_all() -> str:
     return f"{ROOT}/health/*"
 
@@ -167,3 +177,11 @@ def node_of_drive_key(key: str) -> int:
     if len(parts) != 3 or parts[0] != "drive" or not parts[1].isdigit():
         raise ValueError(f"not a drive key: {key!r}")
     return int(parts[1])
+
+
+def process_of_rack_key(key: str) -> str:
+    """The drive process of a rack's torque key: ``isp/v1/rack/drives/torque`` -> drives."""
+    parts = subject(key).split("/")
+    if len(parts) != 3 or parts[0] != "rack" or parts[2] != "torque" or not parts[1]:
+        raise ValueError(f"not a rack torque key: {key!r}")
+    return parts[1]

@@ -221,6 +221,7 @@ SUBJECTS: tuple[tuple[str, Codec], ...] = (
     ("plant/truth", _binary(messages.PlantTruth, "PlantTruth")),
     ("controller/telemetry", _binary(messages.ControllerTelemetry, "ControllerTelemetry")),
     ("drive/*/torque", _binary(messages.DriveTorque, "DriveTorque")),
+    ("rack/*/torque", _binary(messages.RackTorque, "RackTorque")),
     ("vessel/motion", _binary(messages.VesselChunk, "VesselChunk")),
     ("clock/tick", _binary(messages.ClockTick, "ClockTick")),
     ("clock/done/**", _binary(messages.StepDone, "StepDone")),

@@ -244,6 +244,72 @@ class DriveTorque:
     )
 
 
+_RACK_HEAD = struct.Struct("<BQdB")  # version, step, t, how many drives
+_RACK_DRIVE = struct.Struct("<BdI")  # node id, torque N m, frames
+
+
+@dataclass(frozen=True)
+class RackTorque:
+    """The ``DriveTorque`` of step k of every drive of one process (a rack), in one
+    message: what each drive applies and the frames it sent, by node id. One sample
+    a step instead of one per drive, for the plant and the controller alike."""
+
+    step: int
+    t: float
+    drives: tuple[tuple[int, float, int], ...]  # (node id, tau_nm, frames), nodes distinct
+
+    def encode(self) -> bytes:
+        return _RACK_HEAD.pack(LAYOUT_VERSION, self.step, self.t, len(self.drives)) + b"".join(
+            _RACK_DRIVE.pack(*d) for d in self.drives
+        )
+
+    @staticmethod
+    def decode(payload: bytes) -> RackTorque:
+        view = _check_version("RackTorque", payload)
+        if len(view) < _RACK_HEAD.size:
+            raise MessageError(f"RackTorque: {len(view)} bytes, shorter than its header")
+        _, step, t, n = _RACK_HEAD.unpack_from(view)
+        if n == 0 or len(view) != _RACK_HEAD.size + n * _RACK_DRIVE.size:
+            raise MessageError(f"RackTorque: {len(view)} bytes for {n} drives")
+        drives = tuple(_RACK_DRIVE.iter_unpack(view[_RACK_HEAD.size :]))
+        if len({d[0] for d in drives}) != n:
+            raise MessageError("RackTorque: a node id given twice")
+        if not math.isfinite(t) or not all(math.isfinite(d[1]) for d in drives):
+            raise MessageError("RackTorque: non-finite value")
+        return RackTorque(step, t, drives)
+
+    def torques(self):
+        """Each drive's ``(node id, DriveTorque)``, as if it had come on its own key."""
+        return [(n, DriveTorque(self.step, self.t, tau, f)) for n, tau, f in self.drives]
+
+    def to_json(self) -> dict:
+        return {
+            "step": self.step,
+            "t": self.t,
+            "drives": [{"node": n, "tau_nm": tau, "frames": f} for n, tau, f in self.drives],
+        }
+
+    SCHEMA = _schema(
+        "RackTorque",
+        {
+            "step": {"type": "integer"},
+            "t": {"type": "number"},
+            "drives": {
+                "type": "array",
+                "minItems": 1,
+                "items": _schema(
+                    "DriveOfRack",
+                    {
+                        "node": {"type": "integer"},
+                        "tau_nm": {"type": "number"},
+                        "frames": {"type": "integer"},
+                    },
+                ),
+            },
+        },
+    )
+
+
 # --- controller ------------------------------------------------------------------
 
 _TELEMETRY = struct.Struct("<BQdB" + "d" * 22)

@@ -46,6 +46,8 @@ def inject(endpoint: str) -> dict[str, list[bytes]]:
     torque_nan = struct.pack("<BQdd", 1, 10, 0.01, math.nan)
     torque_huge = messages.DriveTorque(10, 0.01, 1.0e6).encode()
     torque_nobody = messages.DriveTorque(10, 0.01, 1.0).encode()
+    rack_nobody = messages.RackTorque(10, 0.01, ((1, 1.0, 2), (2, 1.0, 2))).encode()
+    rack_not_its = messages.RackTorque(10, 0.01, ((2, 1.0, 2),)).encode()
     sent: dict[str, list[bytes]] = {}
     # open_session disables multicast scouting and uses the explicit endpoint.
     with zs.open_session("client", [endpoint]) as session:
@@ -58,6 +60,9 @@ def inject(endpoint: str) -> dict[str, list[bytes]]:
             keys.drive_torque(1): torque_nan,  # to the plant
             keys.drive_torque(2): torque_huge,
             keys.drive_torque(9): torque_nobody,
+            keys.rack_torque("drives"): rack_nobody,  # no rack in this run
+            keys.rack_torque("drive1"): rack_not_its,  # drive1 has no node 2
+            keys.rack_torque("drive2"): GARBAGE,
             keys.clock_tick(): GARBAGE,  # to the controller
             keys.health("plant"): GARBAGE,  # read by no service: recorded, as it came
             keys.mavlink_bytes("ins"): bad_crc_packet(),  # to the controller
@@ -115,7 +120,8 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
         assert counters(run_dir, name)["rejected_truth"] >= 3, name
     assert counters(run_dir, "ins")["rejected_truth"] >= 3
     plant = counters(run_dir, "plant")
-    assert plant["rejected_torque"] >= 9  # NaN, 1e6 N m, drive 9
+    assert plant["rejected_torque"] >= 15  # NaN, 1e6 N m, drive 9, two racks of no such nodes
+    assert plant["rejected_rack_torque"] >= 3  # garbage
     ctl = counters(run_dir, "controller")
     assert ctl["rejected_tick"] >= 3 and ctl["rejected_can_payloads"] >= 3
     report = json.loads((run_dir / "controller_report.json").read_text())

@@ -3,6 +3,7 @@ the order a recording puts a cycle's frames in."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -159,3 +160,20 @@ def test_a_drive_torque_says_how_many_frames_came_with_it_and_old_layouts_still_
     assert messages.DriveTorque.decode(msg.encode()) == msg
     old = msg.encode()[:-4]  # recorded before the frames count
     assert messages.DriveTorque.decode(old) == messages.DriveTorque(7, 0.007, -1.5, 0)
+
+
+def test_a_rack_tells_its_drives_torques_in_one_message_and_garbage_does_not_decode():
+    msg = messages.RackTorque(7, 0.007, ((1, -1.5, 2), (2, 0.25, 2), (3, 0.0, 3)))
+    assert messages.RackTorque.decode(msg.encode()) == msg
+    assert msg.torques()[1] == (2, messages.DriveTorque(7, 0.007, 0.25, 2))
+    bad = {
+        "truncated": msg.encode()[:-1],
+        "no drive": messages.RackTorque(7, 0.007, ()).encode(),
+        "a node twice": messages.RackTorque(7, 0.0, ((1, 1.0, 2), (1, 2.0, 2))).encode(),
+        "NaN": messages.RackTorque(7, 0.0, ((1, math.nan, 2),)).encode(),
+        "another version": b"\x02" + msg.encode()[1:],
+    }
+    for what, payload in bad.items():
+        with pytest.raises(messages.MessageError, match="RackTorque"):
+            messages.RackTorque.decode(payload)
+            pytest.fail(f"decoded a rack torque with {what}")

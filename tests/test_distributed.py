@@ -96,8 +96,9 @@ def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
 def test_a_rack_of_drives_puts_the_same_bytes_on_the_buses_as_a_process_per_drive(tmp_path):
     """--drives rack: one process carries the three CANopen nodes. The bus cannot tell:
     the same frames in every cycle and the same MAVLink bytes as three drive processes,
-    one report per drive, and the rack's log under its own name."""
-    captures = []
+    one report per drive, and the rack's log under its own name. The rack tells the
+    plant and the controller its torques in one message a step."""
+    captures, torque_keys = [], []
     for drives in ("separate", "rack"):
         mcap, run_dir = tmp_path / f"{drives}.mcap", tmp_path / drives
         metrics, _ = start_all(
@@ -105,9 +106,12 @@ def test_a_rack_of_drives_puts_the_same_bytes_on_the_buses_as_a_process_per_driv
             "--run-dir", str(run_dir),
         )  # fmt: skip
         captures.append(bus_traffic(mcap))
+        torque_keys.append(sorted(s.key for s in read_samples(mcap) if s.key.endswith("/torque")))
         for n in (1, 2, 3):
             report = json.loads((run_dir / f"drive{n}_report.json").read_text())
             assert report["node"] == n and report["counters"]["sent"] > 500, report
+    assert torque_keys[0] == sorted(keys.drive_torque(n) for n in (1, 2, 3) for _ in range(300))
+    assert torque_keys[1] == [keys.rack_torque("drives")] * 300
     (frames_a, mav_a), (frames_b, mav_b) = captures
     assert len(frames_a) > 2500 and frames_a == frames_b
     assert len(mav_a) > 1000 and mav_a == mav_b

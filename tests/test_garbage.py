@@ -30,6 +30,7 @@ CAN_IDS = [0x000, 0x080, 0x77F] + [
 KEYS = [keys.can_frame("can0", i) for i in CAN_IDS] + [
     keys.plant_truth(),
     *(keys.drive_torque(n) for n in (1, 2, 3)),
+    keys.rack_torque("drives"),
     keys.clock_tick(),
     *(keys.clock_done(p) for p in ("ins", "drive1", "drive2", "drive3")),
     keys.mavlink_bytes("ins"),

@@ -32,7 +32,7 @@ import zenoh
 from bus_schemas import keys, messages
 from bus_schemas.drive_profile import DRIVE_NODE_IDS
 from isp_hil.runtime.ratelimit import RateLimit
-from isp_hil.runtime.runconfig import RunConfig, load_run_config
+from isp_hil.runtime.runconfig import DRIVE_LAYOUTS, RunConfig, drive_processes, load_run_config
 from isp_hil.runtime.scenario import ConfigError
 from isp_hil.runtime.startup import startup_done
 from isp_hil.runtime.transport.security import Identity, SecurityError
@@ -442,6 +442,35 @@ def torque_key_node(runtime: Runtime, key: str) -> int | None:
         runtime.reject("torque", f"no drive {node}", key=key)
         return None
     return node
+
+
+#: Each drive layout's processes and the nodes each carries.
+_DRIVE_PROCESSES = {layout: drive_processes(layout) for layout in DRIVE_LAYOUTS}
+
+
+def drive_torques(runtime: Runtime, kind: str, key: str, msg) -> list:
+    """The drives' torques an event brings, as ``(node id, DriveTorque)``: a drive's
+    own (``"torque"``, ``keys.drive_torque``) or each of a rack's (``"rack_torque"``,
+    ``keys.rack_torque``, whose nodes must be those the run gives that process).
+    Nothing for another event, or for one rejected (counted, logged)."""
+    if kind == "torque":
+        node = torque_key_node(runtime, key)
+        return [] if node is None else [(node, msg)]
+    if kind != "rack_torque":
+        return []
+    try:
+        process = keys.process_of_rack_key(key)
+    except ValueError as exc:
+        runtime.reject("torque", str(exc), key=key)
+        return []
+    nodes = _DRIVE_PROCESSES[runtime.config.run.drives].get(process, ())
+    torques = msg.torques()
+    if not all(n in nodes for n, _ in torques):
+        runtime.reject(
+            "torque", f"drives {[n for n, _ in torques]} are not all {process}'s", key=key
+        )
+        return []
+    return torques
 
 
 def _ignore(kind: str, key: str, payload: object) -> None:

@@ -37,7 +37,7 @@ from isp_hil.runtime.fault_bus import FaultyBus
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import load_fault_plan
 from isp_hil.runtime.series import SeriesWriter
-from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, service_main
 from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
 from isp_hil.runtime.transport.socket_reader import read_udp_link
@@ -266,10 +266,9 @@ class ControllerService:
                 self.frames[node] += 1
             self.on_frame(payload, b.k * self.h)
             b.advance()
-        elif kind == "torque":
-            node = torque_key_node(self.runtime, key)
-            if node is not None:
-                b.arrive(f"drive{node}", payload.step, payload.frames)
+        elif kind in ("torque", "rack_torque"):
+            for node, torque in drive_torques(self.runtime, kind, key, payload):
+                b.arrive(f"drive{node}", torque.step, torque.frames)
         elif kind == "done":
             who = key.rsplit("/", 1)[-1]
             if who == "ins" or who in self.drive_parties:
@@ -498,6 +497,7 @@ def run(runtime: Runtime) -> int:
         runtime.subscribe(keys.clock_done("ins"), "done", messages.StepDone.decode)
         if ctl.scenario.drive.actuation_delay_steps:  # a drive's torque is its done
             runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+            runtime.subscribe(keys.rack_torque_all(), "rack_torque", messages.RackTorque.decode)
         else:  # torque on reception: the drives say done apart from their torque
             for party in ctl.drive_parties:
                 runtime.subscribe(keys.clock_done(party), "done", messages.StepDone.decode)

@@ -4,9 +4,9 @@ encoder reads the plant's truth and whose torque acts on the plant.
 One process runs one drive (``--node-id 2``, service ``drive2``) or a rack of
 them (``--node-id 1 2 3``, service ``drives``), as a multi-axis drive carries
 several CANopen nodes: the rack hears each SYNC and each truth once for all its
-nodes. Either way every node keeps its own object dictionary, encoder, fault
-injector, report and torque key, so the bus and the plant cannot tell the two
-apart.
+nodes, and tells the torques of a step in one message (``RackTorque``). Either
+way every node keeps its own object dictionary, encoder, fault injector and
+report, so the bus cannot tell the two apart.
 
 CiA 301 synchronous PDOs: at SYNC k a drive applies the torque it received in
 cycle k-1 (RPDO1 transmission type 1; 255 applies it on reception), samples its
@@ -15,11 +15,11 @@ encoder into TPDO1/TPDO2 and tells the plant the torque of step k.
 Lockstep (``isp_hil.runtime.clock.StepBarrier``): step k runs once SYNC k and the
 plant's truth of step k are in; the drives answer SYNC k in parallel, each with
 its one message of the step (its torque and the frames it sent in the cycle,
-``DriveTorque``). Frames that come after a SYNC wait until that SYNC has been
-handled. Real time: frames are handled as they come; each drive counts the
-cycles it missed (no RPDO between two SYNCs, CiA 301) and the SYNC-to-RPDO
-latency. Either way every input is handled on the thread it arrives on
-(``Runtime.run_inline``).
+``DriveTorque``; a rack's drives' in one ``RackTorque``). Frames that come after
+a SYNC wait until that SYNC has been handled. Real time: frames are handled as
+they come; each drive counts the cycles it missed (no RPDO between two SYNCs,
+CiA 301) and the SYNC-to-RPDO latency. Either way every input is handled on the
+thread it arrives on (``Runtime.run_inline``).
 """
 
 from __future__ import annotations
@@ -91,7 +91,6 @@ class DriveAxis:
         self.missed_cycles = 0  # ... of which came with no RPDO since the SYNC before
         self.sync_wall: float | None = None
         self.rpdo_seen = False
-        self.last_torque: float | None = None
 
     def feedback(self, truth: messages.PlantTruth) -> None:
         i = self.node_id - 1
@@ -103,17 +102,6 @@ class DriveAxis:
     def publish_faults(self) -> None:
         for event in self.faults.take_events():
             self.runtime.publish(keys.fault_event(), fault_event_payload(self.name, event))
-
-    def publish_torque(self, step: int, t: float, frames: int = 0) -> None:
-        self.runtime.publish(
-            keys.drive_torque(self.node_id),
-            messages.DriveTorque(step, t, self.node.torque_nm, frames).encode(),
-        )
-
-    def publish_if_changed(self, step: int, t: float) -> None:
-        if self.node.torque_nm != self.last_torque:
-            self.last_torque = self.node.torque_nm
-            self.publish_torque(step, t)
 
     def on_sync_realtime(self, msg: can.Message) -> None:
         """CiA 301: a cycle is missed when its RPDO is not in by the next SYNC; SYNCs
@@ -178,6 +166,30 @@ class DriveService:
         #: Torque on reception (255): the torque of step k is the one in effect when
         #: SYNC k+1 comes (after RPDO k), so the plant's step waits for the cycle.
         self.on_reception = scenario.drive.actuation_delay_steps == 0
+        #: A rack's drives tell their torques in one message a step (``RackTorque``).
+        self.rack_key = keys.rack_torque(runtime.name) if len(self.axes) > 1 else None
+
+    def publish_torques(self, step: int, t: float, frames=None) -> None:
+        """The torque of step k of each drive, and the frames each sent in the cycle
+        (``frames``, by drive; none in real time): one ``RackTorque`` for a rack, a
+        drive's ``DriveTorque`` else."""
+        frames = frames or [0] * len(self.axes)
+        if self.rack_key is None:
+            axis = self.axes[0]
+            payload = messages.DriveTorque(step, t, axis.node.torque_nm, frames[0]).encode()
+            self.runtime.publish(keys.drive_torque(axis.node_id), payload)
+            return
+        drives = tuple(
+            (a.node_id, a.node.torque_nm, f) for a, f in zip(self.axes, frames, strict=True)
+        )
+        self.runtime.publish(self.rack_key, messages.RackTorque(step, t, drives).encode())
+
+    def publish_if_changed(self, step: int, t: float) -> None:
+        """Real time: the torques, once one of them has changed (zero-order hold)."""
+        torques = [axis.node.torque_nm for axis in self.axes]
+        if torques != self.last_torques:
+            self.last_torques = torques
+            self.publish_torques(step, t)
 
     def handle(self, msg: can.Message, t: float) -> None:
         for axis in self.consumers.get(msg.arbitration_id, ()):
@@ -205,8 +217,7 @@ class DriveService:
             if payload.arbitration_id == drive_profile.SYNC_ID:
                 if self.on_reception and self.syncs and not self.held:
                     k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
-                    for axis in self.axes:
-                        axis.publish_torque(k, k * self.h)
+                    self.publish_torques(k, k * self.h)
                 self.held.append(payload)
                 self.syncs += 1
                 self.barrier.arrive("sync", self.syncs - 1)
@@ -221,6 +232,7 @@ class DriveService:
         s, t = self.runtime, k * self.h
         self.cycle_t = t
         sync, truth = self.held.popleft(), inputs["truth"]
+        frames = []  # what each drive sent in the cycle
         with can_burst(self.bus):  # the rack's frames of the cycle: one Zenoh sample
             for axis in self.axes:
                 if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
@@ -231,14 +243,13 @@ class DriveService:
                 axis.node.handle(sync, t)
                 axis.publish_faults()
                 sent = axis.faulty.sent
-                if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
-                    s.publish(
-                        keys.clock_done(axis.name),
-                        messages.StepDone(k, sent - axis.sent_before).encode(),
-                    )
-                else:
-                    axis.publish_torque(k, t, sent - axis.sent_before)
+                frames.append(sent - axis.sent_before)
                 axis.sent_before = sent
+        if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
+            for axis, n in zip(self.axes, frames, strict=True):
+                s.publish(keys.clock_done(axis.name), messages.StepDone(k, n).encode())
+        else:
+            self.publish_torques(k, t, frames)
         held = self.held
         while held and held[0].arbitration_id != drive_profile.SYNC_ID:
             self.handle(held.popleft(), t)
@@ -251,6 +262,7 @@ class DriveService:
         self.wall0 = time.monotonic()
         for axis in self.axes:
             axis.node.start(0.0)
+        self.last_torques = None
         s.ready()
         self.finished = False
 
@@ -261,7 +273,7 @@ class DriveService:
                 t = time.monotonic() - self.wall0
                 for axis in self.axes:
                     axis.node.advance_to(t)
-                    axis.publish_if_changed(s.step, t)
+                self.publish_if_changed(s.step, t)
 
         s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
 
@@ -292,8 +304,7 @@ class DriveService:
                     axis.node.handle(msg, t)
                     if cob_id == axis.rpdo_id:
                         axis.on_rpdo_realtime()
-        for axis in self.axes:
-            axis.publish_if_changed(s.step, t)
+        self.publish_if_changed(s.step, t)
         s.health()
 
     def close(self) -> None:

@@ -21,7 +21,7 @@ from bus_schemas import keys, messages
 from isp_hil.runtime import runconfig
 from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runtime.series import SeriesWriter
-from isp_hil.runtime.service import Runtime, ServiceError, service_main, torque_key_node
+from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, service_main
 from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.plant.model import Plant
 from services.plant.truth import TrueErrors, initial_joints
@@ -147,9 +147,9 @@ class PlantRun:
         s.run_lockstep(self.on_lockstep_event, self.barrier, on_wake=fetch_motion)
 
     def on_lockstep_event(self, kind: str, key: str, msg) -> None:
-        got = _take_torque(self.runtime, (kind, key, msg), self.scratch, self.limit_nm)
-        if got is not None:
-            node, step, value = got
+        for node, step, value in _take_torques(
+            self.runtime, (kind, key, msg), self.scratch, self.limit_nm
+        ):
             self.barrier.arrive(DRIVES[node - 1], step, value)
 
     def motion_ready(self, k: int, torques: dict) -> bool:
@@ -179,7 +179,7 @@ class PlantRun:
                         s.count("drives_lost")
                         s.warn("drive gone: its torque is off", node=node, t=round(s.t, 4))
                 return
-            _take_torque(s, (kind, key, payload), latest, self.limit_nm)
+            _take_torques(s, (kind, key, payload), latest, self.limit_nm)
 
         s.handle_inline(on_event)
         s.watch_liveliness(keys.alive_all(), "alive")
@@ -216,6 +216,7 @@ def run(runtime: Runtime) -> int:
     cfg = runtime.config
     plant = PlantRun(runtime)
     runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+    runtime.subscribe(keys.rack_torque_all(), "rack_torque", messages.RackTorque.decode)
     runtime.watch_liveliness(keys.ready_all(), "ready", history=True)
     plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     runtime.ready()
@@ -234,20 +235,22 @@ def run(runtime: Runtime) -> int:
     return plant.save()
 
 
-def _take_torque(
-    runtime: Runtime, event, latest: np.ndarray, limit_nm: float
-) -> tuple[int, int, float] | None:
+def _take_torques(runtime: Runtime, event, latest: np.ndarray, limit_nm: float) -> list:
+    """The torques a drive's or a rack's message brings, as ``(node, step, tau_nm)``,
+    each also put in ``latest``; none for another event. A torque beyond what a
+    drive can apply is not one of its: rejected (counted, logged), as is a message
+    of no drive."""
     kind, key, msg = event
-    if kind != "torque":
-        return None
-    node = torque_key_node(runtime, key)
-    if node is None:
-        return None
-    if abs(msg.tau_nm) > limit_nm:  # more than the drive can apply: not a torque of its
-        runtime.reject("torque", f"{msg.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key)
-        return None
-    latest[node - 1] = msg.tau_nm
-    return node, msg.step, msg.tau_nm
+    taken = []
+    for node, torque in drive_torques(runtime, kind, key, msg):
+        if abs(torque.tau_nm) > limit_nm:
+            runtime.reject(
+                "torque", f"{torque.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key
+            )
+            continue
+        latest[node - 1] = torque.tau_nm
+        taken.append((node, torque.step, torque.tau_nm))
+    return taken
 
 
 def main(argv=None) -> int:

@@ -106,7 +106,7 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         "vessel": Access(put=own("vessel"), answer=(keys.vessel_motion(),)),
         "plant": Access(
             put=(*own("plant"), keys.plant_truth(), keys.clock_tick()),
-            subscribe=(keys.drive_torque_all(),),
+            subscribe=(keys.drive_torque_all(), keys.rack_torque_all()),
             query=(keys.vessel_motion(),),
         ),
         "ins": Access(
@@ -137,6 +137,7 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
                 keys.clock_done_all(),
                 f"{keys.clock_done_all()}/**",
                 keys.drive_torque_all(),
+                keys.rack_torque_all(),
             ),
         ),
         "recorder": Access(put=(keys.health("recorder"),), subscribe=(keys.ALL,)),
@@ -168,7 +169,11 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
     # A rack of the three drives in one process (--drives rack) may do what each may.
     drives = [table[f"drive{n}"] for n in nodes]
     table["drives"] = Access(
-        put=tuple(dict.fromkeys((*own("drives"), *(k for a in drives for k in a.put)))),
+        put=tuple(
+            dict.fromkeys(
+                (*own("drives"), keys.rack_torque("drives"), *(k for a in drives for k in a.put))
+            )
+        ),
         subscribe=tuple(dict.fromkeys(k for a in drives for k in a.subscribe)),
     )
     return table
