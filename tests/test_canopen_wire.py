@@ -322,7 +322,10 @@ def test_next_controlword_walks_the_state_machine():
 class LockstepRig:
     """3 drive nodes + master + a sniffer on one virtual channel, driven in one thread."""
 
-    def __init__(self, make_bus, node_ids=NODES, **master_kwargs):
+    def __init__(self, make_bus, node_ids=NODES, one_step=False, **master_kwargs):
+        #: one_step: a drive takes SYNC through DriveNode.sync, as the drive service
+        #: does, not advance_to then handle.
+        self.one_step = one_step
         self.sniffer = make_bus()
         self.master_bus = make_bus()
         self.drive_buses = {n: make_bus() for n in node_ids}
@@ -353,7 +356,10 @@ class LockstepRig:
                 busy = True
             for n, bus in self.drive_buses.items():
                 while (msg := bus.recv(0)) is not None:
-                    self.drives[n].handle(msg, self.t)
+                    if self.one_step and msg.arbitration_id == drive_profile.SYNC_ID:
+                        self.drives[n].sync(msg, self.t)
+                    else:
+                        self.drives[n].handle(msg, self.t)
                     busy = True
 
     def boot(self) -> None:
@@ -368,7 +374,8 @@ class LockstepRig:
         for n, drive in self.drives.items():
             if feedback is not None:
                 drive.set_feedback(*feedback(n, self.t))
-            drive.advance_to(self.t)
+            if not self.one_step:
+                drive.advance_to(self.t)
         self.master.sync(self.t)
         self.pump()
         if torques is not None:
@@ -469,6 +476,62 @@ def test_stopping_rpdos_faults_the_drive_with_emcy_on_the_bus(buses):
     assert rig.master.all_in(S.OPERATION_ENABLED)
     assert rig.master.state(1).last_emcy.code == drive_profile.EMCY_ERROR_RESET
     assert rig.master.state(1).torque_actual_nm == pytest.approx(328 * 0.0061)
+
+
+@pytest.fixture
+def other_buses():
+    opened: list[can.BusABC] = []
+    channel = f"isp-test-{next(_channels)}"
+
+    def make() -> can.BusABC:
+        opened.append(new_bus(channel))
+        return opened[-1]
+
+    yield make
+    for bus in opened:
+        bus.shutdown()
+
+
+def test_a_sync_steps_the_drive_once_and_puts_the_same_frames_on_the_bus(buses, other_buses):
+    """DriveNode.sync(msg, t) is advance_to(t) then handle(msg, t) with one step of
+    the drive model, not two: boot, enable, torque, RPDOs stopped (the watchdog's
+    fault), reset, and NMT stop (a STOPPED node, whose SYNC steps nothing) give the
+    same frames at the same times, and the same torques."""
+
+    def scenario(rig: LockstepRig) -> int:
+        steps = 0
+        for drive in rig.drives.values():
+            model_step = drive.drive.step
+
+            def counted(*args, _step=model_step):
+                nonlocal steps
+                steps += 1
+                return _step(*args)
+
+            drive.drive.step = counted
+        rig.boot()
+        run_to_enabled(rig)
+        for k in range(20):
+            rig.cycle({1: 2.0, 2: -1.0, 3: 0.5 * k}, rpdos=not 5 <= k < 10)
+        rig.master.fault_reset()
+        for _ in range(10):
+            rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+        rig.master.send_nmt(drive_profile.NMT_STOP, 3)
+        for _ in range(5):
+            rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+        return steps
+
+    two = LockstepRig(buses)
+    two_steps = scenario(two)
+    one = LockstepRig(other_buses, one_step=True)  # a channel of its own
+    one_steps = scenario(one)
+    # The same frames at the same times (an EMCY of a step at t comes after the SYNC
+    # at t here, before it in the rig's advance_to, which runs before the SYNC).
+    assert sorted(one.frames) == sorted(two.frames)
+    for n in NODES:  # the torque in effect after each time (two steps may tell it twice)
+        assert dict(one.torques[n]) == dict(two.torques[n])
+    assert {0x81, 0x82, 0x83} <= set(one.ids())  # the watchdog's EMCYs are in both
+    assert one_steps < 0.7 * two_steps  # one step a cycle where it took two (boot, NMT stop: one)
 
 
 def test_bad_frames_are_rejected_and_counted(buses):

@@ -9,8 +9,8 @@ pre-operational, reset node, reset communication), the heartbeat producer
 and the EMCYs the model reports.
 
 Time is handed in, never read: ``advance_to(t)`` produces heartbeats and runs the
-drive's monitors; ``handle(msg, t)`` processes one received frame. Two ways to
-feed frames:
+drive's monitors; ``handle(msg, t)`` processes one received frame; ``sync(msg, t)``
+is the two for a SYNC at t, with one step of the model. Two ways to feed frames:
 
 - lockstep (default, ``notifier=False``): the service reads the bus itself and
   calls ``handle(msg, t)`` for every frame in arrival order, then
@@ -139,6 +139,7 @@ class DriveNode(FrameTime):
         self._sync_count = 0
         self._tpdo_last: dict[int, bytes] = {}
         self._last_delivered: float | None = None
+        self._stepped_t: float | None = None  # the time of the model's last step
         self._rx: dict[int, _Rx] = {}
         self._mode = drive_profile.MODE_CST
         self._monitored_id = 0
@@ -178,19 +179,38 @@ class DriveNode(FrameTime):
     def advance_to(self, t: float) -> None:
         """Advance simulated time: heartbeat when due, the drive's monitors and stops."""
         with self._lock:
-            self._now = t
+            self._advance(t)
             if self._nmt is not None:
-                self._refresh_pdo_config()
-                if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
-                    self.network.send_frame(
-                        drive_profile.heartbeat_id(self.node_id), bytes((self._nmt,))
-                    )
-                    self._next_hb_t += self._hb_period_s
-                    if self._next_hb_t <= t:
-                        self._next_hb_t = t + self._hb_period_s
                 self._step(t, sync=False)
             events = self._take_events()
         self._deliver(events)
+
+    def sync(self, msg: can.Message, t: float) -> bool:
+        """``advance_to(t)`` and ``handle(msg, t)`` of the SYNC that comes at t, with one
+        step of the drive model at t, not two: the SYNC's (that of ``advance_to`` only if
+        the SYNC steps none, a STOPPED node's or a malformed one)."""
+        with self._lock:
+            self._advance(t)
+            self._stepped_t = None
+            ok = self._handle(msg, t)
+            if self._nmt is not None and self._stepped_t != t:
+                self._step(t, sync=False)
+            events = self._take_events()
+        self._deliver(events)
+        return ok
+
+    def _advance(self, t: float) -> None:
+        """Time is t: the heartbeat when due (lock held)."""
+        self._now = t
+        if self._nmt is not None:
+            self._refresh_pdo_config()
+            if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
+                self.network.send_frame(
+                    drive_profile.heartbeat_id(self.node_id), bytes((self._nmt,))
+                )
+                self._next_hb_t += self._hb_period_s
+                if self._next_hb_t <= t:
+                    self._next_hb_t = t + self._hb_period_s
 
     def set_feedback(self, position_counts: int, velocity_counts_s: int) -> None:
         """Encoder feedback from the plant/encoder model (0x6064, 0x606C units)."""
@@ -353,6 +373,7 @@ class DriveNode(FrameTime):
     # --- drive model ---------------------------------------------------------------------------
 
     def _step(self, t: float, sync: bool) -> DriveOutputs:
+        self._stepped_t = t
         out = self.drive.step(
             t,
             DriveInputs(

@@ -239,8 +239,7 @@ class DriveService:
                     axis.node.start(t)
                 axis.faulty.advance(k, t)
                 axis.feedback(truth)
-                axis.node.advance_to(t)
-                axis.node.handle(sync, t)
+                axis.node.sync(sync, t)
                 axis.publish_faults()
                 sent = axis.faulty.sent
                 frames.append(sent - axis.sent_before)
@@ -300,7 +299,8 @@ class DriveService:
                     if cob_id == drive_profile.SYNC_ID:
                         axis.on_sync_realtime(msg)
                         axis.faulty.advance(s.step, s.t)
-                        axis.node.advance_to(t)
+                        axis.node.sync(msg, t)
+                        continue
                     axis.node.handle(msg, t)
                     if cob_id == axis.rpdo_id:
                         axis.on_rpdo_realtime()
