@@ -14,6 +14,7 @@ range of the object's data type. NaN raises ``ValueError``; +/-inf saturates.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 from enum import IntEnum
@@ -256,6 +257,7 @@ STATE_PATTERNS: dict[Cia402State, tuple[int, int]] = {
 }
 
 
+@functools.cache  # a drive's statusword, every TPDO1, is nearly always the last one
 def state_from_statusword(statusword: int) -> Cia402State | None:
     """The CiA 402 state a statusword reports, or None for an invalid bit pattern."""
     for state, (mask, value) in STATE_PATTERNS.items():

@@ -138,6 +138,15 @@ def _rpdo1_packer(codec: struct.Struct, indices: tuple[int, ...]) -> Callable[[i
     return lambda cw, torque: codec.pack(torque, cw)
 
 
+#: What the master reads from the TPDOs, wherever the mapping puts it.
+_TPDO_FIELDS = (
+    drive_profile.OD_STATUSWORD,
+    drive_profile.OD_POSITION_ACTUAL,
+    drive_profile.OD_VELOCITY_ACTUAL,
+    drive_profile.OD_TORQUE_ACTUAL,
+)
+
+
 def next_controlword(state: S | None, target: str, fault_reset: bool, previous: int) -> int:
     """The controlword that moves a drive one step from ``state`` towards ``target``.
 
@@ -200,8 +209,9 @@ class CanopenMaster(FrameTime):
         self._nodes: dict[int, NodeState] = {}
         self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
         #: The fast path, codecs from the EDS's PDO mapping: TPDO COB-ID -> (node state,
-        #: TPDO number, codec, mapped indices); node id -> RPDO1 (COB-ID, its packer).
-        self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple[int, ...]]] = {}
+        #: TPDO number, codec, where each of _TPDO_FIELDS is in it or None); node id ->
+        #: RPDO1 (COB-ID, its packer).
+        self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple]] = {}
         self._rpdo_codecs: dict[int, tuple[int, Callable[[int, int], bytes]]] = {}
         for n in self.node_ids:
             remote = canopen.RemoteNode(n, str(eds))
@@ -213,7 +223,8 @@ class CanopenMaster(FrameTime):
             for number, pdo_map in remote.tpdo.map.items():
                 if pdo_map.enabled and pdo_map.cob_id:
                     codec, indices = _codec(remote, pdo_map)
-                    self._tpdo_codecs[pdo_map.cob_id] = (st, number, codec, indices)
+                    fields = tuple(indices.index(i) if i in indices else None for i in _TPDO_FIELDS)
+                    self._tpdo_codecs[pdo_map.cob_id] = (st, number, codec, fields)
                     self._rx[pdo_map.cob_id] = ((codec.size,), self._on_tpdo)
             rpdo1 = remote.rpdo[1]
             self._rpdo_codecs[n] = (rpdo1.cob_id, _rpdo1_packer(*_codec(remote, rpdo1)))
@@ -263,24 +274,22 @@ class CanopenMaster(FrameTime):
         self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO client, PDO maps
 
     def _on_tpdo(self, cob_id: int, data: bytes, t: float) -> None:
-        st, number, codec, indices = self._tpdo_codecs[cob_id]
-        for index, value in zip(indices, codec.unpack(data), strict=True):
-            if index == drive_profile.OD_STATUSWORD:
-                st.statusword = value
-                st.state = drive_profile.state_from_statusword(value)
-                if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
-                    st.fault_reset = False  # done (or never needed)
-            elif index == drive_profile.OD_POSITION_ACTUAL:
-                st.position_counts = value
-                st.position_rad = drive_profile.counts_to_rad(value, self.counts_per_rev)
-            elif index == drive_profile.OD_VELOCITY_ACTUAL:
-                st.velocity_counts_s = value
-                st.velocity_rad_s = drive_profile.counts_s_to_rad_s(value, self.counts_per_rev)
-            elif index == drive_profile.OD_TORQUE_ACTUAL:
-                st.torque_actual = value
-                st.torque_actual_nm = drive_profile.permille_to_torque_nm(
-                    value, self.rated_torque_nm
-                )
+        st, number, codec, (sw, pos, vel, tq) = self._tpdo_codecs[cob_id]
+        values = codec.unpack(data)
+        if sw is not None:
+            st.statusword = value = values[sw]
+            st.state = drive_profile.state_from_statusword(value)
+            if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+                st.fault_reset = False  # done (or never needed)
+        if pos is not None:
+            st.position_counts = value = values[pos]
+            st.position_rad = drive_profile.counts_to_rad(value, self.counts_per_rev)
+        if vel is not None:
+            st.velocity_counts_s = value = values[vel]
+            st.velocity_rad_s = drive_profile.counts_s_to_rad_s(value, self.counts_per_rev)
+        if tq is not None:
+            st.torque_actual = value = values[tq]
+            st.torque_actual_nm = drive_profile.permille_to_torque_nm(value, self.rated_torque_nm)
         if number == 1:
             st.last_tpdo1_t = t
         else:
