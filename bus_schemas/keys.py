@@ -116,6 +116,12 @@ def clock_done(service: str) -> str:
     return f"{ROOT}/clock/done/{service}"
 
 
+def clock_open(service: str) -> str:
+    """Lockstep clock: step k is open for a party that acts on some steps only (the
+    INS, on its sampling steps): the controller's word, sent once SYNC k is out."""
+    return f"{ROOT}/clock/open/{service}"
+
+
 def alive(service: str) -> str:
     """A service's Zenoh liveliness token: there while its process runs, gone (a
     DELETE to liveliness subscribers) within milliseconds of its death."""

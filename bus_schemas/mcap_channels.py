@@ -212,6 +212,7 @@ FAULT_EVENT = Codec(
     _json_object,
     lambda r: json.dumps(r).encode(),
 )
+CLOCK_TICK = _binary(messages.ClockTick, "ClockTick")
 RAW_BYTES = _bytes_codec("RawBytes", "The bytes of a sample on a key with no schema here.")
 
 #: Subject pattern (``*`` one segment, ``**`` one or more) -> codec, first match wins.
@@ -222,7 +223,8 @@ SUBJECTS: tuple[tuple[str, Codec], ...] = (
     ("controller/telemetry", _binary(messages.ControllerTelemetry, "ControllerTelemetry")),
     ("drive/*/torque", _binary(messages.DriveTorque, "DriveTorque")),
     ("vessel/motion", _binary(messages.VesselChunk, "VesselChunk")),
-    ("clock/tick", _binary(messages.ClockTick, "ClockTick")),
+    ("clock/tick", CLOCK_TICK),
+    ("clock/open/*", CLOCK_TICK),
     ("clock/done/**", _binary(messages.StepDone, "StepDone")),
     ("health/*", HEALTH),
     ("fault/event", FAULT_EVENT),

@@ -69,7 +69,9 @@ TICK_EVERY_STEPS = 100
 
 @dataclass(frozen=True)
 class ClockTick:
-    """The plant is at step k, time t (published every TICK_EVERY_STEPS steps)."""
+    """A clock is at step k, time t: the plant's tick (every TICK_EVERY_STEPS steps,
+    ``keys.clock_tick``), or the controller opening a lockstep step for a party that
+    acts on some steps only (``keys.clock_open``)."""
 
     step: int
     t: float

@@ -97,6 +97,7 @@ def every_kind() -> tuple[list[tuple[str, bytes]], dict]:
             (keys.controller_telemetry(), telemetry(i).encode()),
             (keys.drive_torque(2), messages.DriveTorque(i, i * 1e-3, 0.5).encode()),
             (keys.clock_tick(), messages.ClockTick(i, i * 1e-3).encode()),
+            (keys.clock_open("ins"), messages.ClockTick(5 * i, 5 * i * 1e-3).encode()),
             (keys.clock_done("controller/drive1"), messages.StepDone(i, 3).encode()),
             (keys.health("plant"), messages.encode_health("plant", "running", i, 0.0, {"n": i})),
             (keys.vessel_motion(), messages.VesselChunk(i, np.ones((2, 25))).encode()),
@@ -179,6 +180,7 @@ def test_every_kind_is_recorded_and_reads_back_with_mcaps_reader(tmp_path):
             assert set(spec.get("required", [])) <= set(body), channel.topic
             if spec.get("additionalProperties") is False:
                 assert set(body) <= set(spec["properties"]), channel.topic
+        assert by_topic[keys.clock_open("ins")].schema_id == by_topic[keys.clock_tick()].schema_id
         # channel metadata says what each channel is
         assert by_topic[CAN_KEY].metadata == {"key": CAN_KEY, "kind": "raw"}
         assert by_topic[f"{CAN_KEY}/decoded/SYNC"].metadata["kind"] == "decoded"
@@ -189,6 +191,7 @@ def test_every_kind_is_recorded_and_reads_back_with_mcaps_reader(tmp_path):
     for key in (
         keys.drive_torque(2),
         keys.clock_tick(),
+        keys.clock_open("ins"),
         keys.clock_done("controller/drive1"),
         keys.vessel_motion(),
         keys.fault_event(),
@@ -256,6 +259,7 @@ def test_the_decoder_never_raises(tmp_path):
         keys.plant_truth(),
         keys.health("x"),
         keys.clock_done("ins"),
+        keys.clock_open("ins"),
         "not/an/isp/key",
     ):
         for _ in range(200):
