@@ -54,11 +54,11 @@ def inject(endpoint: str) -> dict[str, list[bytes]]:
         raw = {
             keys.can_frame("can0", 0x201): GARBAGE,  # to drive 1: no CAN frame
             keys.can_frame("can0", 0x181): GARBAGE,  # to the controller
-            keys.plant_truth(): GARBAGE,  # to the drives and the INS
+            keys.plant_truth(): GARBAGE,  # to the drives
             keys.drive_torque(1): torque_nan,  # to the plant
             keys.drive_torque(2): torque_huge,
             keys.drive_torque(9): torque_nobody,
-            keys.clock_tick(): GARBAGE,  # to the controller
+            keys.clock_tick(): GARBAGE,  # to the controller and the INS
             keys.health("plant"): GARBAGE,  # read by no service: recorded, as it came
             keys.mavlink_bytes("ins"): bad_crc_packet(),  # to the controller
         }
@@ -113,7 +113,7 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
     assert counters(run_dir, "drive1")["rejected_can_payloads"] >= 3
     for name in ("drive1", "drive2", "drive3"):
         assert counters(run_dir, name)["rejected_truth"] >= 3, name
-    assert counters(run_dir, "ins")["rejected_truth"] >= 3
+    assert counters(run_dir, "ins")["rejected_tick"] >= 3
     plant = counters(run_dir, "plant")
     assert plant["rejected_torque"] >= 9  # NaN, 1e6 N m, drive 9
     ctl = counters(run_dir, "controller")
@@ -123,7 +123,7 @@ def test_bad_input_is_counted_logged_and_recorded_and_nothing_crashes(tmp_path):
     assert report["mavlink"]["rejected_bad_crc"] >= 3
     # ... and said so in its log.
     assert "rejected torque" in (run_dir / "plant.log").read_text()
-    assert "rejected truth" in (run_dir / "ins.log").read_text()
+    assert "rejected tick" in (run_dir / "ins.log").read_text()
 
     # The recording is complete and holds every sample, the rejected ones too.
     recorded: dict[str, list[bytes]] = {}

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from e2e import start_all
 
-from bus_schemas import can_frame, keys
+from bus_schemas import can_frame, keys, messages
+from isp_hil.runtime.clock import ins_due_steps
 from isp_hil.runtime.recording import read_samples
 from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run as run_embedded
@@ -91,6 +92,16 @@ def test_lockstep_runs_put_the_same_bytes_on_the_buses(tmp_path):
         assert ids == sorted(ids)
     assert frames_a == frames_b
     assert len(mav_a) > 1000 and mav_a == mav_b
+    # The INS is on no CAN bus: the controller opens its sampling steps only (200 Hz,
+    # a fifth of the SYNCs), and nothing else wakes it.
+    opened = [
+        messages.ClockTick.decode(sample.payload).step
+        for sample in read_samples(tmp_path / "run0.mcap")
+        if sample.key == keys.clock_open("ins")
+    ]
+    assert opened == [k for k, due in enumerate(ins_due_steps(Scenario(duration_s=0.3))) if due]
+    ins = json.loads((tmp_path / "run0" / "counters" / "ins.json").read_text())
+    assert ins["clock_inputs"] == ins["samples"] == len(opened) == 60, ins
 
 
 def test_a_rack_of_drives_puts_the_same_bytes_on_the_buses_as_a_process_per_drive(tmp_path):
@@ -169,6 +180,15 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
         assert metrics[key] is not None and np.isfinite(metrics[key]), key
     plant = np.load(tmp_path / "rt" / "plant_series.npz")
     assert np.all(np.isfinite(plant["q"])) and np.any(plant["tau"] != 0)
+    # The INS keeps a schedule of its own at its rate (200 Hz, 2000 periods in the
+    # 10 s) on the plant's clock, which it hears in ticks (one every 100 steps), not
+    # in the plant's truth at every step; a period it wakes too late for is skipped.
+    ins = json.loads((tmp_path / "rt" / "counters" / "ins.json").read_text())
+    assert ins["clock_inputs"] <= 10 * 250 / 100 + 1, ins
+    assert 1900 <= ins["samples"] + ins.get("skipped_periods", 0) <= 2000, ins
+    assert ins["samples"] >= 1000, ins
+    published = json.loads((tmp_path / "rt" / "published" / "ins.json").read_text())
+    assert published[keys.mavlink_bytes("ins")] == ins["samples"]
     print(
         "realtime:",
         {
@@ -271,7 +291,7 @@ def test_start_all_records_every_published_sample_and_it_replays(tmp_path):
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
         # Lockstep plumbing, and the boot (NMT) and heartbeats the embedded run does not model.
-        skip = ("/health/", "/clock/done/", "/decoded/NMT", "/decoded/Heartbeat")
+        skip = ("/health/", "/clock/done/", "/clock/open/", "/decoded/NMT", "/decoded/Heartbeat")
         return {
             (c.topic, summary.schemas[c.schema_id].name)
             for c in summary.channels.values()

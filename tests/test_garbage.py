@@ -4,9 +4,10 @@ An eleventh process, a client of the run's router, floods every key a service
 reads (CAN frames of every identifier a node consumes, the truth, the torques,
 the clock, the done messages, the INS's MAVLink link) with payloads no
 sender would make: empty, a wrong layout version, truncated, kilobytes, broken
-JSON, an invalid CAN header, random bytes, about 1000 a second. The run is
-slowed, never stalled, and ends with the metrics and the plant's series of a
-clean run of the same seed; each service counted what it refused.
+JSON, an invalid CAN header, random bytes, steps opened out of order, about
+1000 a second. The run is slowed, never stalled, and ends with the metrics and
+the plant's series of a clean run of the same seed; each service counted what it
+refused.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import threading
 import numpy as np
 from e2e import free_port, log_tails, spawn_start_all, stop_start_all, wait_running
 
-from bus_schemas import can_frame, keys
+from bus_schemas import can_frame, keys, messages
 from isp_hil.runtime.transport import zenoh_session as zs
 from isp_hil.sweep import NONDETERMINISTIC
 
@@ -31,6 +32,7 @@ KEYS = [keys.can_frame("can0", i) for i in CAN_IDS] + [
     keys.plant_truth(),
     *(keys.drive_torque(n) for n in (1, 2, 3)),
     keys.clock_tick(),
+    keys.clock_open("ins"),
     *(keys.clock_done(p) for p in ("ins", "drive1", "drive2", "drive3")),
     keys.mavlink_bytes("ins"),
 ]
@@ -56,7 +58,14 @@ def flood(endpoint: str, stop: threading.Event, rate_hz: float = 1000.0) -> int:
     rnd, sent = random.Random(3), 0
     with zs.open_session("client", [endpoint]) as session:
         pubs = [session.declare_publisher(k) for k in KEYS]
-        pairs = itertools.cycle(itertools.product(pubs, garbage(rnd)))
+        opens = pubs[KEYS.index(keys.clock_open("ins"))]
+        pairs = itertools.cycle(
+            [
+                *itertools.product(pubs, garbage(rnd)),
+                # Well-formed, out of order: never the INS's next sampling step.
+                *((opens, messages.ClockTick(k, k / 1000).encode()) for k in (1, 10**9)),
+            ]
+        )
         batch = 8
         while not stop.wait(batch / rate_hz):
             for pub, payload in itertools.islice(pairs, batch):
@@ -100,10 +109,11 @@ def test_garbage_on_every_key_slows_a_lockstep_run_but_changes_nothing(tmp_path)
     }
     assert np.array_equal(dirty["plant_tau"], clean["plant_tau"])
     # Every consumer counted what it refused (the services' counters files).
-    for name in ("drive1", "drive2", "drive3", "ins"):
+    for name in ("drive1", "drive2", "drive3"):
         assert counters[name].get("rejected_can_payloads", 0) > 0, name
-        if name != "ins":  # in lockstep SYNC is the INS's clock, not the truth
-            assert counters[name].get("rejected_truth", 0) > 0, name
+        assert counters[name].get("rejected_truth", 0) > 0, name
+    # The INS, on no CAN bus: its lockstep clock is the controller's opened steps.
+    assert counters["ins"].get("rejected_open", 0) > 0
     assert counters["plant"].get("rejected_torque", 0) > 0
     ctl = counters["controller"]
     assert ctl.get("rejected_tick", 0) > 0 and ctl.get("rejected_done", 0) > 0

@@ -11,7 +11,7 @@ import pytest
 import zenoh
 from e2e import free_port
 
-from bus_schemas import can_frame, drive_profile, keys
+from bus_schemas import can_frame, drive_profile, keys, messages
 from isp_hil.cli import main as cli_main
 from isp_hil.runtime.transport.security import (
     Identity,
@@ -153,6 +153,28 @@ def test_the_controller_may_command_the_drives_and_the_observer_may_put_nothing(
         assert nmt.keys == [can_key(drive_profile.NMT_ID)]  # the controller's only
     finally:
         for s in (drive2, controller, observer):
+            s.close()
+
+
+def test_only_the_controller_opens_the_ins_steps_and_the_ins_hears_no_can_frame(certs, router):
+    """The INS is on no CAN bus: its router refuses it every frame, SYNC too; its
+    lockstep clock is the controller's word that a step is open, which no drive
+    may give."""
+    ins = client(certs, router, "ins")
+    controller = client(certs, router, "controller")
+    drive1 = client(certs, router, "drive1")
+    try:
+        opened = Seen(ins, keys.clock_open("ins"))
+        frames = Seen(ins, keys.can_frames_all("can0"))
+        time.sleep(0.3)  # the subscriptions reach the router
+        drive1.put(keys.clock_open("ins"), b"refused")
+        controller.put(can_key(drive_profile.SYNC_ID), b"")
+        controller.put(keys.clock_open("ins"), messages.ClockTick(0, 0.0).encode())
+        assert opened.wait_for(keys.clock_open("ins"))
+        time.sleep(0.3)
+        assert opened.keys == [keys.clock_open("ins")] and frames.keys == []
+    finally:
+        for s in (ins, controller, drive1):
             s.close()
 
 

@@ -6,7 +6,9 @@
   bytes count, a SYNC frame), and the service's own condition holds (the frames
   a done message announced have all arrived). One barrier per step, nothing
   sent back: the step's own outputs are the next barrier's inputs.
-  The INS is a party on its sampling steps only (:func:`ins_due_steps`).
+  The INS is a party on its sampling steps only (:func:`ins_due_steps`), and
+  only those the controller opens for it (``keys.clock_open``): it is on no CAN
+  bus, and SYNC would wake it at the control rate, not at its own.
 - Real time: :class:`RealTimeSchedule`. Cycle k starts at ``t0 + k * period`` on
   the monotonic clock, an absolute schedule that never drifts; a late cycle is
   late, the next one is still on the grid; the period error of every start is
@@ -21,8 +23,12 @@ critical path in Zenoh hops (client -> router -> client each)::
     controller --SYNC k-->  drives      1 hop: each drive, once it has the truth of
                                         step k, applies RPDO k-1, sends TPDO1/2 k and
                                         its DriveTorque k, all three in parallel
+    controller --open k-->  INS         1 hop, on its sampling steps, right after
+                                        SYNC k: its sample of step k and StepDone k,
+                                        in parallel with the drives
     drives --TPDOs, DriveTorque k--> controller   1 hop: cycle k, RPDOs k, SYNC k+1
-    drives --DriveTorque k--> plant --truth k+1--> drives, INS   (in parallel)
+                                                  (and open k+1)
+    drives --DriveTorque k--> plant --truth k+1--> drives   (in parallel)
 
 Two hops in sequence per step (before: six, the drives one after another and
 the plant between the controller and the drives).

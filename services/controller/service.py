@@ -11,11 +11,13 @@ Lockstep (``isp_hil.runtime.clock.StepBarrier``): cycle 0 starts (SYNC 0) on the
 plant's first clock tick; cycle k runs once every drive's message of step k
 (its torque, with the frames it sent in the cycle) and, on the steps the INS
 samples, the INS's are in, and those frames and bytes have arrived: control,
-RPDOs, telemetry, then SYNC k+1. Real time: SYNC on the absolute 1 kHz schedule
-(``RealTimeSchedule``), or from the bus's cyclic task (``[can] sync = "cyclic"``:
-the kernel's CAN_BCM on SocketCAN); the RPDOs go out once the TPDOs are in or at
-the cycle deadline with the last data. Either way every input is
-handled on the thread it arrives on (``Runtime.run_inline``).
+RPDOs, telemetry, then SYNC k+1 and, if the INS samples at k+1, its word that
+step k+1 is open (``keys.clock_open``: the INS is on no CAN bus). Real time:
+SYNC on the absolute 1 kHz schedule (``RealTimeSchedule``), or from the bus's
+cyclic task (``[can] sync = "cyclic"``: the kernel's CAN_BCM on SocketCAN); the
+RPDOs go out once the TPDOs are in or at the cycle deadline with the last data.
+Either way every input is handled on the thread it arrives on
+(``Runtime.run_inline``).
 """
 
 from __future__ import annotations
@@ -145,6 +147,7 @@ class ControllerService:
         self.drive_parties = tuple(f"drive{n}" for n in NODES)
         self.series = SeriesWriter(cfg.run_dir / "controller_series.f64", SERIES_COLUMNS)
         self.telemetry_key = keys.controller_telemetry()
+        self.ins_open_key = keys.clock_open("ins")
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
@@ -238,7 +241,7 @@ class ControllerService:
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.runtime
-        ins_due = ins_due_steps(self.scenario)
+        self.ins_due = ins_due = ins_due_steps(self.scenario)
         drives = self.drive_parties
         with_ins = (*drives, "ins")
         self.barrier = StepBarrier(
@@ -281,6 +284,7 @@ class ControllerService:
             # The plant's first tick says every service is up: cycle 0 starts.
             self.started = True
             self.start_cycle(0)
+            self.open_ins_step(0)
 
     def cycle_arrived(self, k: int, got: dict) -> bool:
         """Every frame and MAVLink datagram the done messages of cycle k announced has
@@ -294,6 +298,14 @@ class ControllerService:
     def on_step(self, k: int, got: dict) -> None:
         with can_burst(self.bus):  # RPDOs k and SYNC k+1: one Zenoh sample
             self.run_cycle(k, got)
+        self.open_ins_step(k + 1)
+
+    def open_ins_step(self, k: int) -> None:
+        """Open step k for the INS if it samples then: once SYNC k is out, so its
+        sample of step k never goes out before SYNC k. The INS is on no CAN bus; this
+        wakes it on its steps only, not at every SYNC."""
+        if k < self.n_steps and self.ins_due[k]:
+            self.runtime.publish(self.ins_open_key, messages.ClockTick(k, k * self.h).encode())
 
     def run_cycle(self, k: int, got: dict) -> None:
         for n in NODES:

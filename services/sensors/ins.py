@@ -122,6 +122,11 @@ class InsModel:
     def sample(self, motion: BaseMotion) -> InsSample | None:
         if not self.due(motion.t):
             return None
+        return self.sample_now(motion)
+
+    def sample_now(self, motion: BaseMotion) -> InsSample:
+        """The next sample, of ``motion``, due or not: for an INS on a clock of its
+        own, which samples at each of its periods (the next due time moves on one)."""
         self.advance()
         out = np.empty(OUT_COLUMNS)
         self.measure_row(motion_row(motion), out)

@@ -112,13 +112,9 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
         "ins": Access(
             put=(*own("ins"), keys.mavlink_bytes("ins"), keys.fault_event()),
             # A MAVLink link is two-way: the INS end listens on it too. Its clock:
-            # SYNC in lockstep, the plant's truth in real time.
-            subscribe=(
-                keys.plant_truth(),
-                keys.clock_tick(),
-                keys.mavlink_bytes("ins"),
-                *can(drive_profile.SYNC_ID),
-            ),
+            # the controller's opened steps in lockstep, the plant's ticks in real
+            # time. It is on no CAN bus.
+            subscribe=(keys.clock_open("ins"), keys.clock_tick(), keys.mavlink_bytes("ins")),
             query=(keys.vessel_motion(),),
         ),
         "controller": Access(
@@ -128,6 +124,7 @@ def service_access(channel: str = "can0") -> dict[str, Access]:
                 *can(*(drive_profile.rpdo_id(n) for n in nodes)),
                 *can(*(drive_profile.sdo_rx_id(n) for n in nodes)),
                 keys.controller_telemetry(),
+                keys.clock_open("ins"),
                 keys.fault_event(),
             ),
             subscribe=(
