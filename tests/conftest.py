@@ -1,5 +1,6 @@
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -7,6 +8,14 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+
+# A suite started in the background of a shell without job control (`cmd &` in a
+# script, nohup) inherits SIGINT ignored, and so would every process it starts:
+# can.logger and `isp-hil sweep` would not stop on the SIGINT the tests send them.
+# A handler here is reset to the default in each child at exec; an ignored
+# signal is not.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def ip(*args: str) -> None:

@@ -67,9 +67,14 @@ def test_can_logger_records_the_bus(running, tmp_path):
     log = tmp_path / "bus.asc"
     cmd = [sys.executable, "-m", "can.logger", "-i", "zenoh", "-c", "can0", "-f", str(log)]
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
-    time.sleep(6.0)
-    proc.send_signal(signal.SIGINT)  # can.logger flushes its file on SIGINT
-    _, err = proc.communicate(timeout=30)
+    try:
+        time.sleep(6.0)
+        proc.send_signal(signal.SIGINT)  # can.logger flushes its file on SIGINT
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:  # it did not stop: not left behind
+            proc.kill()
+            proc.communicate(timeout=10)
     frames = list(can.ASCReader(str(log)))
     ids = {m.arbitration_id for m in frames}
     assert drive_profile.SYNC_ID in ids and drive_profile.tpdo_id(1) in ids, (
