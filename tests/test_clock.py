@@ -177,3 +177,10 @@ def test_a_rack_tells_its_drives_torques_in_one_message_and_garbage_does_not_dec
         with pytest.raises(messages.MessageError, match="RackTorque"):
             messages.RackTorque.decode(payload)
             pytest.fail(f"decoded a rack torque with {what}")
+
+
+def test_a_schedule_behind_by_whole_periods_skips_back_to_the_grid():
+    schedule = RealTimeSchedule(1.0, t0=time.monotonic() - 5.5)  # now in cycle 5
+    assert schedule.next_cycle(6) == (7, 0)  # ahead of the clock: the next one
+    assert schedule.next_cycle(4) == (5, 0)  # in time for cycle 5
+    assert schedule.next_cycle(1) == (6, 3)  # 2, 3 and 4 are past: skipped

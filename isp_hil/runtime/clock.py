@@ -116,6 +116,13 @@ class RealTimeSchedule:
         """The cycle the clock is in now."""
         return max(0, int((time.monotonic() - self.t0) / self.period_s))
 
+    def next_cycle(self, k: int) -> tuple[int, int]:
+        """The cycle to run after k and how many it skips: k + 1, or, when the clock
+        is already a whole period past it, the one after the current (back on the
+        grid, no burst of late cycles)."""
+        now, nxt = self.current(), k + 1
+        return (now + 1, now - nxt) if now > nxt else (nxt, 0)
+
     def wait(self, k: int) -> float:
         """Sleep until the start of cycle k; the lateness (s) is kept and returned."""
         start = self.start_of(k)

@@ -384,11 +384,8 @@ class ControllerService:
                 time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
                 with s.exclusive():
                     self.close_late_cycle()
-            cycle += 1
-            now = schedule.current()
-            if now > cycle:  # a whole period behind: skip to the grid, do not burst
-                self.skipped_cycles += now - cycle
-                cycle = now + 1
+            cycle, skipped = schedule.next_cycle(cycle)
+            self.skipped_cycles += skipped
 
     def cycle_on_cyclic_sync(self) -> None:
         """The bus's cyclic task sends SYNC (the kernel's CAN_BCM on SocketCAN): each

@@ -172,11 +172,9 @@ def run_realtime(
                         raise runtime.failure
                     sample_step(k)
                     runtime.health()
-            period += 1
-            now = schedule.current()
-            if now > period:  # a whole period behind: skip to the grid, do not burst
-                runtime.count("skipped_periods", now - period)
-                period = now + 1
+            period, skipped = schedule.next_cycle(period)
+            if skipped:
+                runtime.count("skipped_periods", skipped)
     finally:
         runtime.end_inline()
 
