@@ -153,6 +153,15 @@ class ControllerService:
         self.schedule: RealTimeSchedule | None = None
         self.sync_stamps: list[float] = []  # cyclic SYNC: when each came (the bus's stamps)
         self.faults = 0
+        # Real time: the cycle open until its TPDOs are all in or its deadline passes.
+        self.awaited: set[int] = set()  # the TPDOs it still waits for
+        self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start)
+        #: The TPDOs each cycle waits for.
+        self.tpdos = frozenset(
+            f(n)
+            for n in NODES
+            for f in (drive_profile.tpdo_id, lambda n: drive_profile.tpdo_id(n, 2))
+        )
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the law's kernels now, on a scratch
@@ -337,14 +346,6 @@ class ControllerService:
         ``run.cycle_deadline_ms`` after SYNC, by default just before the next SYNC."""
         s = self.runtime
         self.offset = None  # plant time - wall time, from the plant's clock ticks
-        self.awaited: set[int] = set()  # the TPDOs this cycle still waits for
-        self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start) until done
-        #: The TPDOs each cycle waits for.
-        self.tpdos = {
-            f(n)
-            for n in NODES
-            for f in (drive_profile.tpdo_id, lambda n: drive_profile.tpdo_id(n, 2))
-        }
         s.handle_inline(self.on_realtime_event)
         s.ready()
         # Wait for the plant's clock before starting to cycle.
@@ -377,8 +378,7 @@ class ControllerService:
                 k = int(round(t / self.h))
                 self.faulty.advance(k, t)
                 self.supervise()
-                self.awaited = set(self.tpdos)
-                self.open_cycle = (k, t, cycle_start)
+                self.open(k, t, cycle_start)
                 self.master.sync(t)
             if deadline_s:
                 time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
@@ -417,8 +417,12 @@ class ControllerService:
         self.faulty.advance(k, t)
         self.supervise()
         self.master.send_heartbeat_if_due(t)
+        self.open(k, t, now)
+
+    def open(self, k: int, t: float, start: float) -> None:
+        """Cycle k (plant time t, wall time start) waits for its TPDOs from now on."""
         self.awaited = set(self.tpdos)
-        self.open_cycle = (k, t, now)
+        self.open_cycle = (k, t, start)
 
     def cyclic_jitter_us(self) -> dict[str, float | None]:
         """p50 and p99 of the cyclic SYNCs' period error as they came, us."""
@@ -456,7 +460,11 @@ class ControllerService:
                 if self.offset is not None:
                     self.open_cycle_at_sync(payload)
                 return
-            self.on_frame(payload, s.t)
+            # A frame that comes while a cycle is open answers its SYNC: stamped with
+            # its time, not the last closed cycle's, which after a stall (cycles
+            # skipped) would make fresh joint data look stale and hold the law.
+            cycle = self.open_cycle
+            self.on_frame(payload, s.t if cycle is None else cycle[1])
             if self.awaited:
                 self.awaited.discard(payload.arbitration_id)
                 if not self.awaited and self.open_cycle is not None:

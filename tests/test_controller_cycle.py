@@ -1,0 +1,106 @@
+"""The controller's real-time cycle, on its own: which data a cycle takes as fresh.
+
+A real controller service (its CANopen master, supervisor and law) on a python-can
+``virtual`` bus, handed real TPDO frames and MAVLink bytes as its receiving thread
+would hand them, with the cycles opened as its schedule opens them.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import can
+import numpy as np
+import pytest
+
+from bus_schemas import drive_profile
+from bus_schemas.mavlink_ins import InsEncoder
+from isp_hil.core.ins_sample import InsSample
+from isp_hil.launcher import free_port
+from isp_hil.runtime.runconfig import RunConfig
+from isp_hil.runtime.service import Runtime
+from services.controller.canopen_master import _TPDO_FIELDS
+from services.controller.service import ControllerService
+
+_channels = itertools.count()
+OPERATION_ENABLED = 0x0027  # statusword
+
+
+@pytest.fixture
+def controller(tmp_path):
+    config = RunConfig()
+    config.run.clock = "realtime"
+    config.run.run_dir = str(tmp_path)
+    config.can.interface = "virtual"
+    config.can.channel = f"test-controller-cycle-{next(_channels)}"
+    config.mavlink.url = f"udpin:127.0.0.1:{free_port()}"
+    runtime = Runtime("controller", config, session=None)
+    published: list[str] = []
+    runtime.publish = lambda key, payload: published.append(key)  # no session to publish on
+    runtime.health = lambda *a, **k: None
+    service = ControllerService(runtime)
+    for st in service.node_states:
+        st.started = True  # as after NMT start
+    yield service
+    runtime.stop.set()  # the bus's reader thread ends
+    service.bus.shutdown()
+    service.link.close()
+
+
+def tpdos(service: ControllerService) -> list[can.Message]:
+    """The six TPDOs of a cycle: every drive enabled, at rest at zero."""
+    frames = []
+    for cob_id, (_, _, codec, fields) in sorted(service.master._tpdo_codecs.items()):
+        values = [0] * len(codec.format.lstrip("<"))
+        sw = fields[_TPDO_FIELDS.index(drive_profile.OD_STATUSWORD)]
+        if sw is not None:
+            values[sw] = OPERATION_ENABLED
+        frames.append(
+            can.Message(arbitration_id=cob_id, data=codec.pack(*values), is_extended_id=False)
+        )
+    return frames
+
+
+def ins_bytes(encoder: InsEncoder, t: float) -> bytes:
+    zero = np.zeros(3)
+    return encoder.encode(InsSample(t, np.array([1.0, 0.0, 0.0, 0.0]), zero, zero, zero, zero))
+
+
+def run_cycle(service: ControllerService, encoder: InsEncoder, k: int) -> None:
+    """Cycle k as the real-time loop runs it: opened at its SYNC, closed by its last TPDO."""
+    t = k * service.h
+    service.open(k, t, 0.0)
+    service.on_realtime_event("mavlink", "", ins_bytes(encoder, t))
+    for frame in tpdos(service):
+        service.on_realtime_event("can", "", frame)
+    assert service.open_cycle is None, "the cycle's last TPDO closes it"
+
+
+def test_after_a_stall_the_tpdos_answering_the_open_sync_are_fresh(controller):
+    """A process stalled for longer than the joints' staleness limit skips cycles;
+    the TPDOs that answer the next SYNC are that cycle's data, not stale ones: the
+    law runs on, with no hold and no restart."""
+    encoder = InsEncoder()
+    for k in range(1000, 1005):
+        run_cycle(controller, encoder, k)
+    supervisor = controller.supervisor
+    assert supervisor.active_since == pytest.approx(1.0)
+    law = supervisor.law
+    run_cycle(controller, encoder, 1100)  # 95 cycles skipped: a 95 ms stall
+    assert supervisor.holds == 0
+    assert supervisor.law is law, "the law was restarted"
+    k, t, active, _, _ = controller._to_record
+    assert (k, active) == (1100, True)
+
+
+def test_a_cycle_whose_tpdos_do_not_come_runs_on_the_old_data_and_holds(controller):
+    """The other side: the joint data of cycles long past are stale at the deadline."""
+    encoder = InsEncoder()
+    for k in range(1000, 1005):
+        run_cycle(controller, encoder, k)
+    controller.open(1100, 1.1, 0.0)
+    controller.on_realtime_event("mavlink", "", ins_bytes(encoder, 1.1))
+    controller.close_late_cycle()
+    assert controller.supervisor.holds == 1
+    assert controller.deadline_misses == 1
+    assert controller._to_record[2] is False
