@@ -209,10 +209,10 @@ class CanopenMaster(FrameTime):
         self._nodes: dict[int, NodeState] = {}
         self._rx: dict[int, tuple[tuple[int, ...], Callable[[int, bytes, float], None]]] = {}
         #: The fast path, codecs from the EDS's PDO mapping: TPDO COB-ID -> (node state,
-        #: TPDO number, codec, where each of _TPDO_FIELDS is in it or None); node id ->
-        #: RPDO1 (COB-ID, its packer).
+        #: TPDO number, codec, where each of _TPDO_FIELDS is in it or None); RPDO1 of
+        #: each node in node order: (node state, COB-ID, its packer).
         self._tpdo_codecs: dict[int, tuple[NodeState, int, struct.Struct, tuple]] = {}
-        self._rpdo_codecs: dict[int, tuple[int, Callable[[int, int], bytes]]] = {}
+        self._rpdo_codecs: list[tuple[NodeState, int, Callable[[int, int], bytes]]] = []
         for n in self.node_ids:
             remote = canopen.RemoteNode(n, str(eds))
             self.network.add_node(remote)
@@ -227,7 +227,7 @@ class CanopenMaster(FrameTime):
                     self._tpdo_codecs[pdo_map.cob_id] = (st, number, codec, fields)
                     self._rx[pdo_map.cob_id] = ((codec.size,), self._on_tpdo)
             rpdo1 = remote.rpdo[1]
-            self._rpdo_codecs[n] = (rpdo1.cob_id, _rpdo1_packer(*_codec(remote, rpdo1)))
+            self._rpdo_codecs.append((st, rpdo1.cob_id, _rpdo1_packer(*_codec(remote, rpdo1))))
             self._rx[drive_profile.emcy_id(n)] = ((drive_profile.EMCY_DLC,), self._on_emcy)
             self._rx[drive_profile.sdo_tx_id(n)] = ((drive_profile.SDO_DLC,), self._notify)
             self._rx[drive_profile.heartbeat_id(n)] = (
@@ -357,18 +357,18 @@ class CanopenMaster(FrameTime):
         """RPDO1 to every started node: next controlword and the target torque."""
         with self._lock:
             self._time(t)
-            for n in self.node_ids:
-                st = self._nodes[n]
+            send, rated = self.network.send_frame, self.rated_torque_nm
+            for st, cob_id, pack in self._rpdo_codecs:
                 if not st.started:
                     continue
-                cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
-                torque = 0
-                if st.target == ENABLED and st.state == S.OPERATION_ENABLED:
-                    torque = drive_profile.torque_nm_to_permille(
-                        st.torque_command_nm, self.rated_torque_nm
-                    )
-                cob_id, pack = self._rpdo_codecs[n]
-                self.network.send_frame(cob_id, pack(cw, torque))
+                if st.target == ENABLED and st.state is S.OPERATION_ENABLED:
+                    # next_controlword's answer there, without the call: the cycle's case
+                    cw = drive_profile.CMD_ENABLE_OPERATION
+                    torque = drive_profile.torque_nm_to_permille(st.torque_command_nm, rated)
+                else:
+                    cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
+                    torque = 0
+                send(cob_id, pack(cw, torque))
                 st.controlword = cw
                 st.target_torque = torque
 
@@ -407,20 +407,22 @@ class CanopenMaster(FrameTime):
 
     def set_torque(self, node_id: int, torque_nm: float) -> None:
         """Torque command in N m, sent with the next RPDO (rounded, INTEGER16 saturating)."""
-        if math.isnan(torque_nm):
-            raise ValueError(f"torque command for node {node_id} is NaN")
-        with self._lock:
-            self._nodes[node_id].torque_command_nm = float(torque_nm)
+        self.set_torques({node_id: torque_nm})
 
     def set_torques(self, torques: Mapping[int, float] | Sequence[float]) -> None:
-        """Torques by node id, or a sequence in the order of ``node_ids``."""
+        """Torques by node id, or a sequence in the order of ``node_ids``; a NaN raises
+        ValueError, and the torques before it in the order given are set."""
         items = (
             torques.items()
             if isinstance(torques, Mapping)
             else zip(self.node_ids, torques, strict=True)
         )
-        for n, tau in items:
-            self.set_torque(n, tau)
+        nodes = self._nodes
+        with self._lock:
+            for n, tau in items:
+                if math.isnan(tau):
+                    raise ValueError(f"torque command for node {n} is NaN")
+                nodes[n].torque_command_nm = float(tau)
 
     def _set_target(self, node_ids: Iterable[int] | None, target: str) -> None:
         with self._lock:
