@@ -37,6 +37,7 @@ the plant between the controller and the drives).
 from __future__ import annotations
 
 import time
+from array import array
 from collections.abc import Callable, Iterable
 
 import numpy as np
@@ -107,7 +108,8 @@ class RealTimeSchedule:
     def __init__(self, period_s: float, t0: float | None = None):
         self.period_s = period_s
         self.t0 = time.monotonic() if t0 is None else t0
-        self.errors_s: list[float] = []
+        # 8 bytes a cycle (a list of floats takes four times that: a long run's millions)
+        self.errors_s = array("d")
 
     def start_of(self, k: int) -> float:
         return self.t0 + k * self.period_s

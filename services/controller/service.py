@@ -26,6 +26,7 @@ import json
 import sys
 import threading
 import time
+from array import array
 
 import numpy as np
 
@@ -151,7 +152,7 @@ class ControllerService:
         self.deadline_misses = 0
         self.skipped_cycles = 0  # real time: SYNCs not sent, the process being too late
         self.schedule: RealTimeSchedule | None = None
-        self.sync_stamps: list[float] = []  # cyclic SYNC: when each came (the bus's stamps)
+        self.sync_stamps = array("d")  # cyclic SYNC: when each came (the bus's stamps)
         self.faults = 0
         # Real time: the cycle open until its TPDOs are all in or its deadline passes.
         self.awaited: set[int] = set()  # the TPDOs it still waits for
