@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from e2e import background, free_port, router, wait_port
 
+from isp_hil.core.base_motion import MOTION_COLUMNS, MOTION_T, motion_row
 from isp_hil.core.random_streams import rng_streams
 from isp_hil.runtime.scenario import load_scenario
 from isp_hil.runtime.service import ServiceError
@@ -65,6 +66,19 @@ def test_a_step_on_the_boundary_is_served_from_both_chunks(feed):
     assert feed.ready(999, 1)
     assert_motion_at(feed, 999, 1)
     assert_motion_at(feed, 1000, 1)
+
+
+def test_rows_are_the_motions_half_a_step_apart_within_a_chunk_and_across_two(feed):
+    """What the plant integrates a step over: the rows at k h, (k + 1/2) h, (k + 1) h,
+    the same motions ``at`` gives, also where they span two chunks (chunk 1 starts
+    at step 1000)."""
+    for k, count in ((7, 3), (999, 3), (998, 6), (1000, 1)):
+        rows = feed.rows(k, count)
+        assert rows.shape == (count, MOTION_COLUMNS)
+        for i, row in enumerate(rows):
+            motion = feed.at(k + i // 2, i % 2)
+            np.testing.assert_array_equal(row, motion_row(motion))
+            assert row[MOTION_T] == pytest.approx((2 * k + i) * 0.0005)
 
 
 def test_a_chunk_dropped_long_ago_is_fetched_again(feed):

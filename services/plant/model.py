@@ -175,6 +175,13 @@ class Plant:
             self.base_input(base, self._base3[i])
         return self.step_inputs(h, tau, self._base3)
 
+    def step_rows(self, h: float, tau: np.ndarray, rows3: np.ndarray) -> PlantState:
+        """``step`` with the base motion as motion rows (isp_hil.core.base_motion
+        layout) at the start, middle and end of the step: one kernel call for the
+        three, not a BaseMotion and a call each."""
+        chain.base_inputs(rows3, self.gravity, self._base3)
+        return self.step_inputs(h, tau, self._base3)
+
     def step_inputs(self, h: float, tau: np.ndarray, base3: np.ndarray) -> PlantState:
         """``step`` with the base motion as kernel input rows (3 x chain.BASE_COLUMNS)."""
         tau = np.asarray(tau, dtype=float)

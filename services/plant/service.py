@@ -87,6 +87,7 @@ class PlantRun:
         )
         self.row = np.empty(self.series.width)  # step k's: its truth, then its torque
         self.tau_cols = self.series.columns["tau"]
+        self.truth_cols = [self.series.columns[c] for c in ("q", "dq", "rpy_err", "s_y")]
         self.k = 0
         self.scratch = np.zeros(3)  # lockstep: the torques are the barrier's
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
@@ -96,21 +97,24 @@ class PlantRun:
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels of a step, on a copy: the
         first step of the loop must not wait for a compiler while every service waits."""
-        base = self.feed.at(0, 0)
-        copy.deepcopy(self.plant).step(self.h, np.zeros(3), base, self.feed.at(0, 1), base)
-        copy.deepcopy(self.truth_errors).evaluate(0.0, self.plant.state.q, np.zeros(3), base)
+        rows = self.feed.rows(0)
+        copy.deepcopy(self.plant).step_rows(self.h, np.zeros(3), rows)
+        copy.deepcopy(self.truth_errors).evaluate_row(0.0, self.plant.state.q, np.zeros(3), rows[0])
 
     def publish_truth(self) -> None:
         """The truth of step k (and every 100 steps the clock tick)."""
         k, t, s = self.k, self.k * self.h, self.plant.state
-        rpy_err, s_y = self.truth_errors.evaluate(t, s.q, s.dq, self.feed.at(k, 0))
+        rpy_err, s_y = self.truth_errors.evaluate_row(t, s.q, s.dq, self.feed.rows(k, 1)[0])
         self.runtime.step, self.runtime.t = k, t
         self.runtime.publish(
             keys.plant_truth(), messages.PlantTruth(k, t, s.q, s.dq, self.tau, rpy_err).encode()
         )
         if k % messages.TICK_EVERY_STEPS == 0:
             self.runtime.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
-        self.row[: self.tau_cols.start] = (t, *s.q, *s.dq, *rpy_err, *s_y)
+        row = self.row
+        row[0] = t
+        for cols, values in zip(self.truth_cols, (s.q, s.dq, rpy_err, s_y), strict=True):
+            row[cols] = values
 
     def integrate(self, tau: np.ndarray) -> None:
         """Step k -> k+1 under tau."""
@@ -118,7 +122,7 @@ class PlantRun:
         self.row[self.tau_cols] = tau
         self.series.append(self.row)
         self.tau = tau
-        self.plant.step(self.h, tau, feed.at(k, 0), feed.at(k, 1), feed.at(k + 1, 0))
+        self.plant.step_rows(self.h, tau, feed.rows(k))
         self.k = k + 1
         self.runtime.health()
         t = self.k * self.h

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from isp_hil.core import quaternion as quat
-from isp_hil.core.base_motion import BaseMotion
+from isp_hil.core.base_motion import MOTION_A, MOTION_P, MOTION_R, MOTION_V, MOTION_W, BaseMotion
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig, TargetConfig
 from services.controller.nominal import camera_in_base, joints_for_orientation
@@ -42,6 +42,27 @@ def true_errors(t, q, dq, R0, p0, v0, a0, w0, target, k_c):
     return quat.to_rpy(e), e_w + k_c * e[1:]
 
 
+@njit(cache=True)
+def true_errors_of_row(t, q, dq, row, target, k_c):
+    """``true_errors`` on the base motion of a motion row (isp_hil.core.base_motion
+    layout): one call with the row, not a call with each of its parts."""
+    R0 = np.empty((3, 3))
+    for i in range(9):
+        R0[i // 3, i % 3] = row[MOTION_R + i]
+    return true_errors(
+        t,
+        q,
+        dq,
+        R0,
+        row[MOTION_P : MOTION_P + 3],
+        row[MOTION_V : MOTION_V + 3],
+        row[MOTION_A : MOTION_A + 3],
+        row[MOTION_W : MOTION_W + 3],
+        target,
+        k_c,
+    )
+
+
 class TrueErrors:
     """The errors a user cares about, from the plant's truth, against the controller's
     target and K_c."""
@@ -57,6 +78,12 @@ class TrueErrors:
         return true_errors(
             float(t), q, dq, base.R, base.p, base.v, base.a, base.w, self.target, self.k_c
         )
+
+    def evaluate_row(
+        self, t: float, q: np.ndarray, dq: np.ndarray, row: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``evaluate`` on the base motion of a motion row."""
+        return true_errors_of_row(float(t), q, dq, row, self.target, self.k_c)
 
 
 def warm_up() -> None:

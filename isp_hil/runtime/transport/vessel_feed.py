@@ -117,6 +117,23 @@ class VesselFeedClient:
                 self._ask(n)
             return rows is not None
 
+    def rows(self, k: int, count: int = 3) -> np.ndarray:
+        """``count`` motion rows from t = k h on, half a step apart (isp_hil.core.
+        base_motion layout), each the row ``at`` gives: those a step integrates over,
+        the last also the next step's start. A view into a chunk, or a copy where
+        they reach into the next (``at`` takes a chunk's overlapping last row from
+        the next chunk, as its first: the two may differ in the last bit)."""
+        return self._rows_from(2 * k, count)
+
+    def _rows_from(self, i: int, count: int) -> np.ndarray:
+        n = i // self.per
+        rows = self._chunk(n)
+        j = i - n * self.per
+        if j + count <= self.per:
+            return rows[j : j + count]
+        rest = self.per - j
+        return np.concatenate((rows[j : self.per], self._rows_from(i + rest, count - rest)))
+
     def at(self, k: int, half: int):
         i = 2 * k + half
         last_i, motion = self._last  # one tuple: read and replaced atomically
