@@ -134,6 +134,21 @@ def encode(msg: can.Message, *, sender: int = 0, timestamp: float | None = None)
     return HEADER.pack(VERSION, flags, dlc, msg.arbitration_id, ts, sender) + data
 
 
+def encode_standard(arbitration_id: int, data: bytes, sender: int, timestamp: float) -> bytes:
+    """``encode`` of a classic data frame with an 11-bit identifier, from its fields
+    (no ``can.Message``): the same bytes, the same checks."""
+    dlc = len(data)
+    if (
+        dlc <= CLASSIC_MAX_DLC
+        and 0 <= arbitration_id <= MAX_STANDARD_ID
+        and timestamp - timestamp == 0.0  # finite
+        and 0 <= sender <= MAX_SENDER
+    ):
+        return HEADER.pack(VERSION, 0, dlc, arbitration_id, timestamp, sender) + bytes(data)
+    _check(0, dlc, arbitration_id, timestamp, sender)
+    raise CanFrameError(f"dlc {dlc} > {CLASSIC_MAX_DLC}")  # pragma: no cover - _check raises
+
+
 def decode(payload: bytes | bytearray | memoryview, *, channel: Any = None) -> can.Message:
     """The ``can.Message`` of wire bytes (``is_rx`` True); see :func:`decode_with_sender`."""
     return decode_with_sender(payload, channel=channel)[0]

@@ -12,7 +12,9 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -163,6 +165,15 @@ class VesselChunk:
 _TRUTH = struct.Struct("<BQd" + "d" * 12)
 
 
+class TruthJoints(NamedTuple):
+    """The joints of a ``PlantTruth`` (``PlantTruth.decode_joints``): the drives'."""
+
+    step: int
+    t: float
+    q: tuple[float, ...]
+    dq: tuple[float, ...]
+
+
 @dataclass(frozen=True)
 class PlantTruth:
     """The plant's truth at step k: for the drive and sensor emulators, never the controller."""
@@ -184,6 +195,13 @@ class PlantTruth:
         v = _unpack("PlantTruth", _TRUTH, payload)
         a = np.array(v[2:])
         return PlantTruth(v[0], v[1], a[0:3], a[3:6], a[6:9], a[9:12])
+
+    @staticmethod
+    def decode_joints(payload: bytes) -> TruthJoints:
+        """What a drive reads of the truth (step, t, q, dq as tuples of floats), with
+        the checks of ``decode``: the same payloads refused, no arrays made."""
+        v = _unpack("PlantTruth", _TRUTH, payload)
+        return TruthJoints(v[0], v[1], v[2:5], v[5:8])
 
     def to_json(self) -> dict:
         return {
@@ -279,6 +297,17 @@ class RackTorque:
         if not math.isfinite(t) or not all(math.isfinite(d[1]) for d in drives):
             raise MessageError("RackTorque: non-finite value")
         return RackTorque(step, t, drives)
+
+    @staticmethod
+    def encoder(n: int) -> Callable[[int, float, Sequence], bytes]:
+        """``encode`` for racks of n drives, as ``pack(step, t, drives)`` with ``drives``
+        flat (node id, tau_nm, frames, node id, ...): the same bytes, from one struct."""
+        packer = struct.Struct(_RACK_HEAD.format + _RACK_DRIVE.format.lstrip("<") * n).pack
+
+        def pack(step: int, t: float, drives: Sequence) -> bytes:
+            return packer(LAYOUT_VERSION, step, t, n, *drives)
+
+        return pack
 
     def torques(self):
         """Each drive's ``(node id, DriveTorque)``, as if it had come on its own key."""

@@ -31,8 +31,23 @@ class FaultyBus:
         self.cycle = 0
         self._delayed: list[tuple[int, can.Message]] = []
         self.sent = 0  # frames put on the bus
+        #: ``send_frame(can_id, data)`` of the wrapped bus, if it has one (no
+        #: ``can.Message`` made on the way: ``ZenohCanBus.send_frame``).
+        self._bus_send_frame = getattr(bus, "send_frame", None)
         if injector is None or not injector.touches_can:
             self.send = self._put
+            if self._bus_send_frame is not None and on_sent is None:
+                self.send_frame = self._put_frame
+
+    def _put_frame(self, can_id: int, data: bytes) -> None:
+        self._bus_send_frame(can_id, data)
+        self.sent += 1
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """``send`` of a classic data frame with an 11-bit identifier, given as its
+        identifier and data (straight to the bus's ``send_frame`` when no CAN fault
+        is in the plan and nobody watches the frames sent)."""
+        self.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
     def _put(self, msg: can.Message, timeout: float | None = None) -> None:
         self.bus.send(msg)

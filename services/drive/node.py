@@ -36,6 +36,7 @@ PRE-OPERATIONAL).
 from __future__ import annotations
 
 import logging
+import operator
 import os
 import threading
 from collections.abc import Callable
@@ -66,6 +67,34 @@ TorqueCallback = Callable[[float, float], None]
 
 _EPS = 1e-9
 _SUPPORTED_MODES = (0, drive_profile.MODE_CST)
+
+#: Where a TPDO takes each object it maps from (``_tpdo_values``); 7, a zero, for
+#: an object the node does not produce.
+_TPDO_SOURCES = {
+    drive_profile.OD_STATUSWORD: 0,
+    drive_profile.OD_POSITION_ACTUAL: 1,
+    drive_profile.OD_VELOCITY_ACTUAL: 2,
+    drive_profile.OD_TORQUE_ACTUAL: 3,
+    drive_profile.OD_TORQUE_DEMAND: 3,
+    drive_profile.OD_MODES_OF_OPERATION_DISPLAY: 4,
+    drive_profile.OD_ERROR_CODE: 5,
+    drive_profile.OD_ERROR_REGISTER: 6,
+}
+_TPDO_ZERO = 7
+#: An RPDO mapping controlword and target torque, in that order (RPDO1's default).
+_RPDO_COMMAND = (drive_profile.OD_CONTROLWORD, drive_profile.OD_TARGET_TORQUE)
+
+
+def _picker(slots: tuple[int, ...]) -> Callable[[tuple], tuple]:
+    """The values at ``slots`` of a tuple, as a tuple (an ``itemgetter`` that returns
+    a tuple for one slot and for none too)."""
+    if len(slots) >= 2:
+        return operator.itemgetter(*slots)
+    if len(slots) == 1:
+        (slot,) = slots
+        return lambda values: (values[slot],)
+    return lambda values: ()
+
 
 # SDO abort codes (CiA 301).
 _ABORT_VALUE_RANGE = 0x06090030
@@ -145,7 +174,8 @@ class DriveNode(FrameTime):
         self._monitored_id = 0
         self._rpdo_sync = True
         #: The fast path: RPDO COB-ID -> (codec, mapped indices); TPDOs on SYNC as
-        #: (number, COB-ID, transmission type, codec, mapped indices).
+        #: (number, COB-ID, transmission type, the codec's pack, the picker of its
+        #: values from ``_transmit_tpdos``'s).
         self._rpdo_codecs: dict[int, tuple] = {}
         self._tpdo_codecs: list[tuple] = []
         self._pdo_dirty = False
@@ -170,8 +200,13 @@ class DriveNode(FrameTime):
     def handle(self, msg: can.Message, t: float | None = None) -> bool:
         """Process one received frame; True if it was consumed. Never raises on bad input."""
         with self._lock:
-            t = self._time(t)
+            if t is None:
+                t = self._time(t)
+            else:
+                self._now = t
             ok = self._handle(msg, t)
+            if not self._events:  # no torque callback, or nothing to tell it
+                return ok
             events = self._take_events()
         self._deliver(events)
         return ok
@@ -195,6 +230,8 @@ class DriveNode(FrameTime):
             ok = self._handle(msg, t)
             if self._nmt is not None and self._stepped_t != t:
                 self._step(t, sync=False)
+            if not self._events:  # no torque callback, or nothing to tell it
+                return ok
             events = self._take_events()
         self._deliver(events)
         return ok
@@ -203,7 +240,8 @@ class DriveNode(FrameTime):
         """Time is t: the heartbeat when due (lock held)."""
         self._now = t
         if self._nmt is not None:
-            self._refresh_pdo_config()
+            if self._pdo_dirty:
+                self._load_pdo_config()
             if self._hb_period_s > 0 and t + _EPS >= self._next_hb_t:
                 self.network.send_frame(
                     drive_profile.heartbeat_id(self.node_id), bytes((self._nmt,))
@@ -214,13 +252,11 @@ class DriveNode(FrameTime):
 
     def set_feedback(self, position_counts: int, velocity_counts_s: int) -> None:
         """Encoder feedback from the plant/encoder model (0x6064, 0x606C units)."""
-        with self._lock:
-            self._position = drive_profile.saturate(
-                int(position_counts), drive_profile.INT32_MIN, drive_profile.INT32_MAX
-            )
-            self._velocity = drive_profile.saturate(
-                int(velocity_counts_s), drive_profile.INT32_MIN, drive_profile.INT32_MAX
-            )
+        position, velocity = int(position_counts), int(velocity_counts_s)
+        lo, hi = drive_profile.INT32_MIN, drive_profile.INT32_MAX
+        with self._lock:  # drive_profile.saturate, written out
+            self._position = lo if position < lo else hi if position > hi else position
+            self._velocity = lo if velocity < lo else hi if velocity > hi else velocity
 
     def set_encoder_resolution(self, counts_per_rev: int) -> None:
         """The encoder this drive is fitted with (0x608F, read-only on the bus)."""
@@ -277,7 +313,8 @@ class DriveNode(FrameTime):
         if frame is None:
             return False
         cob_id, data = frame
-        self._refresh_pdo_config()
+        if self._pdo_dirty:
+            self._load_pdo_config()
         rx = self._rx.get(cob_id)
         if rx is None:
             count_unconsumed(cob_id, c)
@@ -351,6 +388,13 @@ class DriveNode(FrameTime):
             return "ignored"
         codec, indices = self._rpdo_codecs[cob_id]
         received = self._received
+        if indices == _RPDO_COMMAND:  # RPDO1 as the EDS maps it: the loop below, in short
+            received.controlword, received.target_torque = codec.unpack(data)
+            self._last_rpdo_t = t
+            if not self._rpdo_sync:  # event-driven RPDO: actuate at once
+                self._applied.take(received)
+                self._step(t, sync=False)
+            return "handled"
         for index, value in zip(indices, codec.unpack(data), strict=True):
             if index == drive_profile.OD_CONTROLWORD:
                 received.controlword = value
@@ -374,15 +418,16 @@ class DriveNode(FrameTime):
 
     def _step(self, t: float, sync: bool) -> DriveOutputs:
         self._stepped_t = t
+        applied = self._applied
         out = self.drive.step(
             t,
-            DriveInputs(
-                controlword=self._applied.controlword,
-                target_torque=self._applied.target_torque,
-                modes_of_operation=self._mode,
-                velocity=self._velocity,
-                last_rpdo_t=self._last_rpdo_t,
-                last_heartbeat_t=self._last_hb_t,
+            DriveInputs(  # controlword, target torque, mode, velocity, RPDO and heartbeat times
+                applied.controlword,
+                applied.target_torque,
+                self._mode,
+                self._velocity,
+                self._last_rpdo_t,
+                self._last_hb_t,
             ),
         )
         if out.emcy and self._nmt in (
@@ -391,8 +436,8 @@ class DriveNode(FrameTime):
         ):
             for e in out.emcy:  # no EMCY in STOPPED (CiA 301)
                 self.node.emcy.send(e.code, e.register, e.data)
-        if sync or out.torque_nm != self._last_delivered:
-            self._events.append((t, out.torque_nm))
+        if self._on_torque is not None and (sync or out.torque_nm != self._last_delivered):
+            self._events.append((t, out.torque_nm))  # told outside the lock (_deliver)
             self._last_delivered = out.torque_nm
         return out
 
@@ -402,25 +447,28 @@ class DriveNode(FrameTime):
             self._step(t, sync=False)
 
     def _transmit_tpdos(self, out: DriveOutputs) -> None:
-        values = {
-            drive_profile.OD_STATUSWORD: out.statusword,
-            drive_profile.OD_POSITION_ACTUAL: self._position,
-            drive_profile.OD_VELOCITY_ACTUAL: self._velocity,
-            drive_profile.OD_TORQUE_ACTUAL: out.torque,
-            drive_profile.OD_TORQUE_DEMAND: out.torque,
-            drive_profile.OD_MODES_OF_OPERATION_DISPLAY: out.modes_of_operation_display,
-            drive_profile.OD_ERROR_CODE: out.error_code,
-            drive_profile.OD_ERROR_REGISTER: out.error_register,
-        }
-        for number, cob_id, tt, codec, indices in self._tpdo_codecs:
-            if tt >= 1 and self._sync_count % tt:
+        # The objects a TPDO may map, in the order of _TPDO_SOURCES' slots.
+        values = (
+            out.statusword,
+            self._position,
+            self._velocity,
+            out.torque,
+            out.modes_of_operation_display,
+            out.error_code,
+            out.error_register,
+            0,
+        )
+        send = self.network.send_frame
+        sync_count = self._sync_count
+        for number, cob_id, tt, pack, pick in self._tpdo_codecs:
+            if tt >= 1 and sync_count % tt:
                 continue
-            data = codec.pack(*[values.get(index, 0) for index in indices])
+            data = pack(*pick(values))
             if tt == 0:
                 if self._tpdo_last.get(number) == data:
                     continue  # acyclic synchronous: only when changed
                 self._tpdo_last[number] = data
-            self.network.send_frame(cob_id, data)
+            send(cob_id, data)
 
     # --- NMT state and configuration -----------------------------------------------------------
 
@@ -523,7 +571,10 @@ class DriveNode(FrameTime):
                 continue
             codec = self._codec(pdo_map)
             if codec is not None:
-                self._tpdo_codecs.append((number, pdo_map.cob_id, tt, *codec))
+                slots = tuple(_TPDO_SOURCES.get(index, _TPDO_ZERO) for index in codec[1])
+                self._tpdo_codecs.append(
+                    (number, pdo_map.cob_id, tt, codec[0].pack, _picker(slots))
+                )
         if self._monitored_id:
             rx[drive_profile.heartbeat_id(self._monitored_id)] = _Rx(
                 (drive_profile.HEARTBEAT_DLC,), self._on_heartbeat

@@ -85,6 +85,8 @@ class DriveAxis:
         if cfg.run.rpdo_timeout_ms:
             rpdo1[5].raw = cfg.run.rpdo_timeout_ms
         self.rpdo_id = drive_profile.rpdo_id(node_id)
+        self.index = node_id - 1  # its joint in the plant's truth
+        self.planned_faults = bool(plan.faults)
         self.sent_before = 0  # lockstep: frames put on the bus before this cycle's
         self.latencies_us: list[float] = []
         self.cycles = 0  # real time: SYNCs received while operational
@@ -92,9 +94,9 @@ class DriveAxis:
         self.sync_wall: float | None = None
         self.rpdo_seen = False
 
-    def feedback(self, truth: messages.PlantTruth) -> None:
-        i = self.node_id - 1
-        if self.faults.plan.faults:
+    def feedback(self, truth: messages.TruthJoints | messages.PlantTruth) -> None:
+        i = self.index
+        if self.planned_faults:
             self.encoder.offset_counts[0] = self.faults.encoder_offset(truth.t, self.node_id)
             self.faults.silent = self.faults.drive_silent(truth.t, self.node_id)
         self.node.set_feedback(*self.encoder.read_joint(truth.q[i], truth.dq[i]))
@@ -168,6 +170,7 @@ class DriveService:
         self.on_reception = scenario.drive.actuation_delay_steps == 0
         #: A rack's drives tell their torques in one message a step (``RackTorque``).
         self.rack_key = keys.rack_torque(runtime.name) if len(self.axes) > 1 else None
+        self.encode_rack = messages.RackTorque.encoder(len(self.axes))
 
     def publish_torques(self, step: int, t: float, frames=None) -> None:
         """The torque of step k of each drive, and the frames each sent in the cycle
@@ -179,10 +182,10 @@ class DriveService:
             payload = messages.DriveTorque(step, t, axis.node.torque_nm, frames[0]).encode()
             self.runtime.publish(keys.drive_torque(axis.node_id), payload)
             return
-        drives = tuple(
-            (a.node_id, a.node.torque_nm, f) for a, f in zip(self.axes, frames, strict=True)
-        )
-        self.runtime.publish(self.rack_key, messages.RackTorque(step, t, drives).encode())
+        drives = []  # flat: node id, torque, frames of each drive
+        for a, f in zip(self.axes, frames, strict=True):
+            drives += (a.node_id, a.node.torque_nm, f)
+        self.runtime.publish(self.rack_key, self.encode_rack(step, t, drives))
 
     def publish_if_changed(self, step: int, t: float) -> None:
         """Real time: the torques, once one of them has changed (zero-order hold)."""
@@ -235,13 +238,15 @@ class DriveService:
         frames = []  # what each drive sent in the cycle
         with can_burst(self.bus):  # the rack's frames of the cycle: one Zenoh sample
             for axis in self.axes:
+                node, faulty = axis.node, axis.faulty
                 if k == 0:  # power on in cycle 0, so the master hears the boot-up in a cycle
-                    axis.node.start(t)
-                axis.faulty.advance(k, t)
+                    node.start(t)
+                faulty.advance(k, t)
                 axis.feedback(truth)
-                axis.node.sync(sync, t)
-                axis.publish_faults()
-                sent = axis.faulty.sent
+                node.sync(sync, t)
+                if axis.faults.events:
+                    axis.publish_faults()
+                sent = faulty.sent
                 frames.append(sent - axis.sent_before)
                 axis.sent_before = sent
         if self.on_reception:  # the torque comes with SYNC k+1: only done for the master
@@ -315,7 +320,7 @@ class DriveService:
 
 def run(runtime: Runtime) -> int:
     drives = DriveService(runtime, runtime.args.node_id)
-    runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode)
+    runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode_joints)
     try:
         drives.run_lockstep() if drives.lockstep else drives.run_realtime()
     finally:

@@ -46,7 +46,9 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   counted in ``overrun_frames`` (0: unbounded).
 - ``on_receive``: a callable given each received frame instead of queueing it
   for ``recv`` (as a python-can Listener would be, minus the Notifier thread),
-  for services that merge CAN frames into an event loop of their own.
+  for services that merge CAN frames into an event loop of their own;
+  ``on_receive_many``: with it, a callable given the frames of a burst that pass
+  the filters as one list, in order (one call a burst instead of one a frame).
 - ``bursts`` (default True): ``burst()`` packs the frames sent inside it into one
   sample, and a bus with exact filters also subscribes to the burst key. False:
   ``burst()`` does nothing (each frame goes out at once) and a bus with exact
@@ -200,10 +202,15 @@ class ZenohCanBus(can.BusABC):
         fd: bool = False,
         rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
         on_receive: Callable[[can.Message], None] | None = None,
+        on_receive_many: Callable[[list[can.Message]], None] | None = None,
         bursts: bool = True,
         **kwargs: Any,
     ) -> None:
         self._on_receive = on_receive
+        self._on_receive_many = on_receive_many if on_receive is not None else None
+        #: The last burst this bus sent, to drop it whole when it comes back (a shared
+        #: session delivers it to this bus's own subscriber) rather than split it.
+        self._last_burst: bytes | None = None
         self._channel = channel_name(channel)
         self._key = keys.can_frames(self._channel)
         self._all_key = keys.can_frames_all(self._channel)
@@ -313,14 +320,26 @@ class ZenohCanBus(can.BusABC):
             )
         timestamp = msg.timestamp if self._preserve_timestamps else time.time()
         payload = can_frame.encode(msg, sender=self._sender, timestamp=timestamp)
+        self._put(msg.arbitration_id, msg.is_extended_id, payload)
+
+    def send_frame(self, can_id: int, data: bytes) -> None:
+        """``send`` of a classic data frame with an 11-bit identifier, given as its
+        identifier and data, with no ``can.Message`` made (the frames of a cycle:
+        PDOs, SYNC, heartbeats): the same bytes on the channel, the same checks."""
+        self._check_open()
+        timestamp = 0.0 if self._preserve_timestamps else time.time()  # a new Message's
+        payload = can_frame.encode_standard(can_id, data, self._sender, timestamp)
+        self._put(can_id, False, payload)
+
+    def _put(self, can_id: int, extended: bool, payload: bytes) -> None:
         held = getattr(self._local, "held", None)
         if held is not None:  # in a burst: it goes out at the burst's end
-            held.append((msg.arbitration_id, msg.is_extended_id, payload))
+            held.append((can_id, extended, payload))
             return
-        publisher = self._publishers.get((msg.arbitration_id, msg.is_extended_id))
+        publisher = self._publishers.get((can_id, extended))
         if publisher is None:
             with self._send_lock:
-                publisher = self._publisher_for(msg.arbitration_id, msg.is_extended_id)
+                publisher = self._publisher_for(can_id, extended)
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
@@ -507,7 +526,9 @@ class ZenohCanBus(can.BusABC):
                 if publisher is None:
                     with self._send_lock:
                         publisher = self._burst_publisher_for()
-                publisher.put(can_frame.encode_burst([p for _, _, p in part]))
+                burst = can_frame.encode_burst([p for _, _, p in part])
+                self._last_burst = burst
+                publisher.put(burst)
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
         with self._send_lock:
@@ -551,6 +572,8 @@ class ZenohCanBus(can.BusABC):
         """Each frame of a burst through ``_deliver``, in order; a malformed burst is
         rejected whole. With exact filters the subscription did not filter the burst's
         frames: they are checked here, on their headers, before any is decoded."""
+        if payload == self._last_burst and not self.receive_own_messages:
+            return  # this bus's own burst, back from its session: only its own frames
         try:
             frames = can_frame.split_burst(payload)
         except can_frame.CanFrameError as exc:
@@ -560,29 +583,45 @@ class ZenohCanBus(can.BusABC):
             ids = self._exact_ids
             unpack_id = _FLAGS_ID.unpack_from
             extended = can_frame.FLAG_EXTENDED
+            passed = []
             for frame in frames:
                 flags, can_id = unpack_id(frame)
                 if can_id | (flags & extended) << _EXTENDED_SHIFT in ids:
-                    self._deliver(frame)
-        else:  # the whole channel: _deliver checks the filters
+                    passed.append(frame)
+            frames = passed
+        many = self._on_receive_many
+        if many is None:  # the whole channel: _deliver checks the filters
             for frame in frames:
                 self._deliver(frame)
+            return
+        accept = self._accept
+        msgs = [msg for msg in map(accept, frames) if msg is not None]
+        if msgs:
+            many(msgs)
 
-    def _deliver(self, payload: bytes) -> None:
-        """Decode a frame's payload and put it in the receive queue (or count why not)."""
+    def _accept(self, payload: bytes) -> can.Message | None:
+        """The frame of a payload if this bus takes it (decoded, not its own unless
+        asked for, passing the filters); None, counted if rejected, else."""
         try:
             msg, sender = can_frame.decode_with_sender(payload, channel=self._channel)
         except can_frame.CanFrameError as exc:
             self._reject(str(exc), payload)
-            return
+            return None
         if sender == self._sender:
             if not self.receive_own_messages:
-                return
+                return None
             msg.is_rx = False
         if msg.is_fd and not self._fd:
             self._reject("CAN FD frame on a classic channel (open it with fd=True)", payload)
-            return
+            return None
         if self._filters and not self._exact_keys and not self._matches_filters(msg):
+            return None
+        return msg
+
+    def _deliver(self, payload: bytes) -> None:
+        """Decode a frame's payload and put it in the receive queue (or count why not)."""
+        msg = self._accept(payload)
+        if msg is None:
             return
         if self._on_receive is not None:
             self._on_receive(msg)

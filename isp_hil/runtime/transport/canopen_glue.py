@@ -31,6 +31,9 @@ class CountingNetwork(canopen.Network):
     def __init__(self, bus: CanSender, counters: drive_profile.FrameCounters):
         super().__init__(bus)
         self._counters = counters
+        send_frame = getattr(bus, "send_frame", None)
+        if send_frame is not None:  # a FaultyBus, a ZenohCanBus: no can.Message made here
+            self._send_frame = send_frame
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
         super().send_message(can_id, data, remote)
@@ -41,8 +44,11 @@ class CountingNetwork(canopen.Network):
         ``can.Message`` straight to the bus. Without canopen's send lock, which the
         caller's own lock makes redundant (python-can buses take sends from several
         threads), and its check for a Notifier's error, left to the next SDO or NMT."""
-        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self._send_frame(can_id, data)
         self._counters.sent += 1
+
+    def _send_frame(self, can_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
 
 class FrameTime:
