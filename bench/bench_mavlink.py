@@ -2,9 +2,11 @@
 
     python bench/bench_mavlink.py [--samples N] [--runs R]
 
+Encode and decode are the codec's fast path (its own structs and CRC).
 Decode is timed two ways: one feed() per sample (as a link delivers them)
-and the whole stream in one feed(); pymavlink's own parse_buffer on the same
-bytes is the reference for the framing and assembly overhead.
+and the whole stream in one feed(). The references are pymavlink on the same
+messages: pack() of the decoded messages (the same bytes, checked) and
+parse_buffer() of the same bytes (framing, CRC and unpacking only).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def main() -> None:
         "encode": [],
         "decode, one feed per sample": [],
         "decode, one feed for all": [],
+        "pymavlink pack only": [],
         "pymavlink parse_buffer only": [],
     }
     for _ in range(args.runs):
@@ -75,6 +78,15 @@ def main() -> None:
         msgs = [m for c in chunks for m in mav.parse_buffer(c) or ()]
         times["pymavlink parse_buffer only"].append(time.perf_counter() - t0)
         assert len(msgs) == 3 * n
+
+        sender = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_IMU)
+        t0 = time.perf_counter()
+        packed = []
+        for m in msgs:
+            packed.append(m.pack(sender))
+            sender.seq = (sender.seq + 1) % 256
+        times["pymavlink pack only"].append(time.perf_counter() - t0)
+        assert b"".join(packed) == stream
 
     size = len(b"".join(chunks)) / n
     print(f"INS sample = 3 MAVLink v2 messages, {size:.0f} bytes on average")

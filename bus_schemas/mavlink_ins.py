@@ -31,12 +31,23 @@ the output never goes back in time; at most ``max_pending`` partial sets are
 held. Two samples closer than 1 ms would share a stamp: the encoder is for
 rates up to 1 kHz. A device whose HIGHRES_IMU.time_usec is not the same clock
 as time_boot_ms (UNIX time, say) never completes a set under this rule.
+
+Fast path: these three messages are packed and unpacked here, with pymavlink's
+own payload structs, wire field order and CRC_EXTRA (taken from its message
+classes, nothing copied), its v2 truncation of trailing zero bytes, and the
+X.25 CRC computed in C (``x25crc``): the bytes are identical to pymavlink's,
+and so are the decoded values, counters and rejections. Any other frame (v1,
+signed, another message id, a payload longer than the message's) goes through
+pymavlink's ``MAVLink.decode``.
 """
 
 from __future__ import annotations
 
+import binascii
 import logging
 import math
+import operator
+import struct
 from collections import Counter
 
 import numpy as np
@@ -71,13 +82,77 @@ QUATERNION_NORM_TOLERANCE = 1e-3
 
 _STX_V2 = mavlink.PROTOCOL_MARKER_V2  # 0xFD
 _STX_V1 = mavlink.PROTOCOL_MARKER_V1  # 0xFE
+_V2_START = bytes([_STX_V2])
 _HEADER_V2 = mavlink.HEADER_LEN_V2  # 10 bytes, start byte included
 _HEADER_V1 = mavlink.HEADER_LEN_V1  # 6
 _SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 _IFLAG_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 _MS_WRAP = 1 << 32
 
-_SLOT = {ATTITUDE_QUATERNION: 0, HIGHRES_IMU: 1, LOCAL_POSITION_NED: 2}
+# v2 header after the start byte: length, incompat and compat flags, seq,
+# system, component, message id (24 bits, little-endian).
+_HEADER_V2_BODY = struct.Struct("<BBBBBBHB")
+_CRC = struct.Struct("<H")
+
+_BIT_REVERSED = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
+
+
+def x25crc(data: bytes | bytearray) -> int:
+    """MAVLink's X.25 CRC (CRC-16/MCRF4XX) of data, in C.
+
+    It is binascii's CRC-CCITT (same polynomial 0x1021, same start 0xFFFF) with
+    reflected bits: run on bit-reversed bytes, its result bit-reversed back.
+    pymavlink's own helper is pure Python, some 20 times slower on a 50-byte
+    frame, unless the fastcrc package is installed."""
+    crc = binascii.crc_hqx(data.translate(_BIT_REVERSED), 0xFFFF)
+    return _BIT_REVERSED[crc >> 8] | _BIT_REVERSED[crc & 0xFF] << 8
+
+
+class _Layout:
+    """Wire layout of one INS message, all of it from pymavlink's message class."""
+
+    def __init__(self, slot: int, cls: type[mavlink.MAVLink_message], names: tuple[str, ...]):
+        self.slot = slot
+        self.name = cls.msgname
+        self.msgid = cls.id
+        self.struct = cls.unpacker  # the payload at full length, fields in wire order
+        self.size = cls.unpacker.size
+        self.crc_extra = bytes([cls.crc_extra])
+        index = {}  # field name -> its index in the struct's tuple (arrays are flat)
+        k = 0
+        for name, length in zip(cls.ordered_fieldnames, cls.lengths, strict=True):
+            index[name] = k
+            k += length
+        picked = [index[name] for name in names]
+        #: struct tuple -> values of ``names``; a decoded message -> the same values.
+        self.read = operator.itemgetter(*picked)
+        self.attrs = operator.attrgetter(*names)
+        #: values of ``names`` + (0,) -> struct tuple (the other fields 0).
+        where = {i: j for j, i in enumerate(picked)}
+        self.write = operator.itemgetter(*(where.get(i, len(names)) for i in range(k)))
+
+
+#: The messages of a sample (INS_MESSAGES order), each with the fields the codec
+#: writes and reads, the time stamp first; the encoder leaves the others 0.
+_LAYOUTS = (
+    _Layout(
+        0,
+        mavlink.MAVLink_attitude_quaternion_message,
+        ("time_boot_ms", "q1", "q2", "q3", "q4", "rollspeed", "pitchspeed", "yawspeed"),
+    ),
+    _Layout(
+        1,
+        mavlink.MAVLink_highres_imu_message,
+        ("time_usec", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro", "fields_updated"),
+    ),
+    _Layout(
+        2,
+        mavlink.MAVLink_local_position_ned_message,
+        ("time_boot_ms", "x", "y", "z", "vx", "vy", "vz"),
+    ),
+)
+_BY_ID = {layout.msgid: layout for layout in _LAYOUTS}  # raw frames of the fast path
+_BY_NAME = {layout.name: layout for layout in _LAYOUTS}  # messages pymavlink decoded
 
 
 def time_stamps(t: float) -> tuple[int, int]:
@@ -100,56 +175,62 @@ class InsEncoder:
         for name, value in (("system_id", system_id), ("component_id", component_id)):
             if not 0 <= value <= 255:
                 raise ValueError(f"{name} must be in 0..255, got {value}")
-        self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._mav.seq = seq % 256
+        self._system = system_id
+        self._component = component_id
+        self._seq = seq % 256
 
     @property
     def seq(self) -> int:
         """Sequence number of the next packet."""
-        return self._mav.seq
-
-    def messages(self, sample: InsSample) -> list[mavlink.MAVLink_message]:
-        """The three messages of a sample, in MAVLink frames, not yet packed."""
-        usec, ms = time_stamps(sample.t)
-        w, qx, qy, qz = (float(v) for v in sample.q)
-        gx, gy, gz = (float(v) for v in sample.gyro)
-        ax, ay, az = (float(v) for v in sample.accel)
-        px, py, pz = (float(v) for v in sample.position)
-        vx, vy, vz = (float(v) for v in sample.velocity)
-        mav = self._mav
-        return [
-            mav.attitude_quaternion_encode(ms, w, qx, -qy, -qz, gx, -gy, -gz),
-            mav.highres_imu_encode(
-                time_usec=usec,
-                xacc=ax,
-                yacc=-ay,
-                zacc=-az,
-                xgyro=gx,
-                ygyro=-gy,
-                zgyro=-gz,
-                xmag=0.0,
-                ymag=0.0,
-                zmag=0.0,
-                abs_pressure=0.0,
-                diff_pressure=0.0,
-                pressure_alt=0.0,
-                temperature=0.0,
-                fields_updated=IMU_FIELDS_UPDATED,
-            ),  # fmt: skip
-            mav.local_position_ned_encode(ms, px, -py, -pz, vx, -vy, -vz),
-        ]
+        return self._seq
 
     def encode(self, sample: InsSample) -> bytes:
-        """The sample as MAVLink v2 bytes; advances the sequence number by 3."""
-        out = bytearray()
-        mav = self._mav
-        for msg in self.messages(sample):
+        """The sample as MAVLink v2 bytes; advances the sequence number by 3 (if it succeeds)."""
+        frames = []
+        seq = self._seq
+        for layout, values in zip(_LAYOUTS, _wire_values(sample), strict=True):
             try:
-                out += msg.pack(mav)
+                payload = layout.struct.pack(*layout.write((*values, 0)))
             except (OverflowError, ValueError) as exc:  # e.g. |value| > float32 max
-                raise ValueError(f"cannot encode {msg.get_type()} at t={sample.t}: {exc}") from exc
-            mav.seq = (mav.seq + 1) % 256  # pack() does not advance it; send() would
-        return bytes(out)
+                raise ValueError(f"cannot encode {layout.name} at t={sample.t}: {exc}") from exc
+            # v2 truncation as pymavlink does it: trailing zeros go, one byte stays.
+            payload = payload.rstrip(b"\0") or b"\0"
+            body = (
+                _HEADER_V2_BODY.pack(
+                    len(payload),
+                    0,
+                    0,
+                    seq,
+                    self._system,
+                    self._component,
+                    layout.msgid & 0xFFFF,
+                    layout.msgid >> 16,
+                )
+                + payload
+            )
+            frames += (_V2_START, body, _CRC.pack(x25crc(body + layout.crc_extra)))
+            seq = (seq + 1) % 256
+        self._seq = seq
+        return b"".join(frames)
+
+
+def _wire_values(sample: InsSample) -> tuple[tuple, tuple, tuple]:
+    """The values of the _LAYOUTS' fields of a sample's three messages, NED/FRD."""
+    usec, ms = time_stamps(sample.t)
+    w, qx, qy, qz = _floats(sample.q)
+    gx, gy, gz = _floats(sample.gyro)
+    ax, ay, az = _floats(sample.accel)
+    px, py, pz = _floats(sample.position)
+    vx, vy, vz = _floats(sample.velocity)
+    return (
+        (ms, w, qx, -qy, -qz, gx, -gy, -gz),
+        (usec, ax, -ay, -az, gx, -gy, -gz, IMU_FIELDS_UPDATED),
+        (ms, px, -py, -pz, vx, -vy, -vz),
+    )
+
+
+def _floats(vector) -> list[float]:
+    return np.asarray(vector, dtype=np.float64).tolist()
 
 
 class InsDecoder:
@@ -163,7 +244,9 @@ class InsDecoder:
     CRC, bad header, unknown message id) the decoder skips only its start byte
     and searches again, so good packets swallowed by a corrupted length byte
     are still found (pymavlink's robust parser drops the whole wrong-length
-    frame). pymavlink's ``MAVLink.decode`` checks the CRC and unpacks.
+    frame). An unsigned v2 frame of an INS message is checked and unpacked
+    here (the module's fast path); pymavlink's ``MAVLink.decode`` checks and
+    unpacks any other frame.
 
     Counters: ``rejected`` (total) and ``reasons`` (per reason) count bad
     input: ``garbage`` (a run of bytes with no start byte), ``bad_crc``,
@@ -244,6 +327,34 @@ class InsDecoder:
                 size = _HEADER_V1 + buf[pos + 1] + 2
             if n - pos < size:
                 break  # wait for the rest of the frame
+            layout = None
+            if stx == _STX_V2 and not flags:
+                layout = _BY_ID.get(buf[pos + 7] | buf[pos + 8] << 8 | buf[pos + 9] << 16)
+                if layout is not None and buf[pos + 1] > layout.size:
+                    layout = None  # pymavlink cuts it; a rare frame, left to pymavlink
+            if layout is not None:
+                end = pos + size
+                crc = buf[end - 2] | buf[end - 1] << 8
+                expected = x25crc(buf[pos + 1 : end - 2] + layout.crc_extra)
+                if crc != expected:
+                    detail = (
+                        f"invalid MAVLink CRC in msgID {layout.msgid} 0x{crc:04x} "
+                        f"should be 0x{expected:04x}"
+                    )  # pymavlink's words
+                    self._bad_frame(pos, size, "bad_crc", detail)
+                    pos += 1
+                    continue
+                payload = buf[pos + _HEADER_V2 : end - 2]
+                if len(payload) < layout.size:  # v2 truncated trailing zeros: put them back
+                    payload += bytes(layout.size - len(payload))
+                system, component = buf[pos + 5], buf[pos + 6]
+                pos = end
+                self.packets += 1
+                values = layout.read(layout.struct.unpack(payload))
+                sample = self._on_values(layout, system, component, values)
+                if sample is not None:
+                    out.append(sample)
+                continue
             try:
                 msg = self._mav.decode(buf[pos : pos + size])
             except mavlink.MAVError as exc:
@@ -322,26 +433,31 @@ class InsDecoder:
     # -- assembly ------------------------------------------------------------
 
     def _on_message(self, msg: mavlink.MAVLink_message) -> InsSample | None:
-        name = msg.get_type()
-        slot = _SLOT.get(name)
+        """A message that pymavlink decoded: any frame the fast path leaves to it."""
+        layout = _BY_NAME.get(msg.get_type())
+        if layout is None:
+            self.ignored += 1
+            return None
         header = msg.get_header()
-        if (
-            slot is None
-            or (self.system_id is not None and header.srcSystem != self.system_id)
-            or (self.component_id is not None and header.srcComponent != self.component_id)
+        return self._on_values(layout, header.srcSystem, header.srcComponent, layout.attrs(msg))
+
+    def _on_values(
+        self, layout: _Layout, system: int, component: int, values: tuple
+    ) -> InsSample | None:
+        """One INS message, as the values of its layout's fields."""
+        if (self.system_id is not None and system != self.system_id) or (
+            self.component_id is not None and component != self.component_id
         ):
             self.ignored += 1
             return None
+        slot = layout.slot
         if slot == 1:
-            stamp = (msg.time_usec // 1000) % _MS_WRAP
-            values = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
-        elif slot == 0:
-            stamp = msg.time_boot_ms
-            values = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+            stamp = (values[0] // 1000) % _MS_WRAP
+            used = values[1:7]  # not fields_updated
         else:
-            stamp = msg.time_boot_ms
-            values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
-        key = (header.srcSystem, header.srcComponent, stamp)
+            stamp = values[0]
+            used = values[1:]
+        key = (system, component, stamp)
         entry = self._pending.get(key)
         if entry is None:
             entry = self._pending[key] = [None, None, None, False]
@@ -352,15 +468,15 @@ class InsDecoder:
             return None  # this sample is already rejected
         # Exact test: float32 values cannot add up to an overflow in float64,
         # and NaN or +-inf anywhere makes the sum non-finite.
-        if not math.isfinite(sum(values)):
-            self._reject("non_finite", f"{name} at stamp {stamp} ms: {values}")
+        if not math.isfinite(sum(used)):
+            self._reject("non_finite", f"{layout.name} at stamp {stamp} ms: {used}")
             entry[3] = True
             return None
-        if slot == 1 and msg.fields_updated & IMU_FIELDS_UPDATED != IMU_FIELDS_UPDATED:
-            self._reject("imu_fields_missing", f"fields_updated=0x{msg.fields_updated:x}")
+        if slot == 1 and values[7] & IMU_FIELDS_UPDATED != IMU_FIELDS_UPDATED:
+            self._reject("imu_fields_missing", f"fields_updated=0x{values[7]:x}")
             entry[3] = True
             return None
-        entry[slot] = msg  # a repeated message replaces the earlier one
+        entry[slot] = values  # a repeated message replaces the earlier one
         if entry[0] is None or entry[1] is None or entry[2] is None:
             return None
         for older in list(self._pending):
@@ -375,20 +491,23 @@ class InsDecoder:
         if not entry[3]:
             self.incomplete += 1
 
-    def _sample(self, att, imu, pos) -> InsSample | None:
-        q = np.array([att.q1, att.q2, -att.q3, -att.q4])
+    def _sample(self, att: tuple, imu: tuple, pos: tuple) -> InsSample | None:
+        ms, q1, q2, q3, q4 = att[:5]
+        q = np.array([q1, q2, -q3, -q4])
         norm = math.sqrt(float(q @ q))
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            self._reject("bad_quaternion", f"norm {norm} at stamp {att.time_boot_ms} ms")
+            self._reject("bad_quaternion", f"norm {norm} at stamp {ms} ms")
             return None
+        usec, ax, ay, az, gx, gy, gz, _ = imu
+        _, px, py, pz, vx, vy, vz = pos
         self.samples += 1
         return InsSample(
-            t=imu.time_usec / 1e6,
+            t=usec / 1e6,
             q=q,
-            gyro=np.array([imu.xgyro, -imu.ygyro, -imu.zgyro]),
-            accel=np.array([imu.xacc, -imu.yacc, -imu.zacc]),
-            position=np.array([pos.x, -pos.y, -pos.z]),
-            velocity=np.array([pos.vx, -pos.vy, -pos.vz]),
+            gyro=np.array([gx, -gy, -gz]),
+            accel=np.array([ax, -ay, -az]),
+            position=np.array([px, -py, -pz]),
+            velocity=np.array([vx, -vy, -vz]),
         )
 
 

@@ -15,7 +15,7 @@ import zenoh
 from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.quaternion import Quaternion
 
-from bus_schemas import keys
+from bus_schemas import keys, mavlink_ins
 from bus_schemas.mavlink_ins import (
     COMPONENT_ID,
     IMU_FIELDS_UPDATED,
@@ -81,6 +81,33 @@ def assert_same_samples(got: list[InsSample], sent: list[InsSample]) -> None:
     assert len(got) == len(sent)
     for g, s in zip(got, sent, strict=True):
         assert_decoded(g, s)
+
+
+def pymavlink_messages(sample: InsSample) -> list[mavlink.MAVLink_message]:
+    """The reference: the three messages of a sample, made by pymavlink."""
+    usec, ms = time_stamps(sample.t)
+    w, qx, qy, qz = (float(v) for v in sample.q)
+    gx, gy, gz = (float(v) for v in sample.gyro)
+    ax, ay, az = (float(v) for v in sample.accel)
+    px, py, pz = (float(v) for v in sample.position)
+    vx, vy, vz = (float(v) for v in sample.velocity)
+    zeros = [0.0] * 7  # magnetometer, pressures, altitude, temperature
+    return [
+        mavlink.MAVLink_attitude_quaternion_message(ms, w, qx, -qy, -qz, gx, -gy, -gz),
+        mavlink.MAVLink_highres_imu_message(
+            usec, ax, -ay, -az, gx, -gy, -gz, *zeros, IMU_FIELDS_UPDATED
+        ),
+        mavlink.MAVLink_local_position_ned_message(ms, px, -py, -pz, vx, -vy, -vz),
+    ]
+
+
+def pymavlink_encode(sample: InsSample, mav: mavlink.MAVLink, **pack) -> bytes:
+    """The reference: the sample packed by pymavlink (``pack``: e.g. force_mavlink1)."""
+    out = b""
+    for msg in pymavlink_messages(sample):
+        out += msg.pack(mav, **pack)
+        mav.seq = (mav.seq + 1) % 256
+    return out
 
 
 def parse_with_pymavlink(data: bytes) -> list[mavlink.MAVLink_message]:
@@ -418,7 +445,7 @@ def test_rejections_are_logged_rate_limited(caplog):
 def test_json_schemas_match_the_messages():
     s = make_samples(1)[0]
     s = InsSample(s.t, s.q, np.array([math.nan, 0.0, 0.0]), s.accel, s.position, s.velocity)
-    for msg in InsEncoder().messages(s) + parse_with_pymavlink(InsEncoder().encode(s)):
+    for msg in pymavlink_messages(s) + parse_with_pymavlink(InsEncoder().encode(s)):
         schema = SCHEMAS[msg.get_type()]
         record = message_to_json(msg)
         json.dumps(record, allow_nan=False)
@@ -433,8 +460,279 @@ def test_json_schemas_match_the_messages():
                 assert len(value) == prop["minItems"] == prop["maxItems"]
             else:
                 assert value is None or isinstance(value, (int, float))
-    assert message_to_json(InsEncoder().messages(s)[0])["rollspeed"] is None
+    assert message_to_json(pymavlink_messages(s)[0])["rollspeed"] is None
     assert MAVLINK_BYTES_SCHEMA["properties"]["data"]["contentEncoding"] == "base64"
+
+
+# -- fast path: the codec against pymavlink -----------------------------------
+# The three INS messages are packed and unpacked by the codec itself; pymavlink
+# is the reference, and the decoder's path for every other frame.
+
+INS_CLASSES = (
+    mavlink.MAVLink_attitude_quaternion_message,
+    mavlink.MAVLink_highres_imu_message,
+    mavlink.MAVLink_local_position_ned_message,
+)
+
+
+def odd_samples(n: int, seed: int) -> list[InsSample]:
+    """Samples with zeros (the v2 truncation of trailing zero bytes), -0.0, NaN and inf."""
+    rng = np.random.default_rng(seed)
+    zero = np.array([0.0, -0.0, -0.0])  # all zero bytes in NED
+    out = [InsSample(0.0, quat.IDENTITY, zero, zero, zero, zero)]  # a 1-byte LOCAL_POSITION_NED
+    for k in range(1, n):
+        sample = make_sample(k * 0.002, rng)
+        vectors = [sample.q, sample.gyro, sample.accel, sample.position, sample.velocity]
+        for v in vectors:
+            r = rng.random(len(v))
+            v[r < 0.2] = 0.0
+            v[(r >= 0.2) & (r < 0.4)] = -0.0  # zero bytes once its sign is flipped
+            v[(r >= 0.4) & (r < 0.42)] = rng.choice([math.nan, math.inf, -math.inf])
+        norm = np.linalg.norm(sample.q)
+        if 0 < norm < math.inf:
+            sample.q[:] /= norm  # keeps its zeros, of either sign
+        out.append(InsSample(sample.t, *vectors))
+    return out
+
+
+def frame_lengths(data: bytes) -> list[int]:
+    out, pos = [], 0
+    while pos < len(data):
+        out.append(data[pos + 1])
+        pos += 12 + data[pos + 1]
+    return out
+
+
+def v2_frame(cls, payload: bytes, seq: int = 0, system: int = 1, component: int = COMPONENT_ID):
+    """An unsigned v2 frame with any payload length, its CRC right."""
+    body = bytes([len(payload), 0, 0, seq, system, component]) + cls.id.to_bytes(3, "little")
+    crc = mavlink.x25crc(body + payload + bytes([cls.crc_extra])).crc
+    return b"\xfd" + body + payload + crc.to_bytes(2, "little")
+
+
+def decode(chunks, datagram: bool = False, fast: bool = True, **kwargs):
+    """Samples and counters of a decoder fed ``chunks``; ``fast=False``: all through pymavlink."""
+    dec = InsDecoder(**kwargs)
+    with pytest.MonkeyPatch.context() as mp:
+        if not fast:
+            mp.setattr(mavlink_ins, "_BY_ID", {})
+        got = [s for c in chunks for s in dec.feed(c, datagram=datagram)]
+    return got, dec.counters()
+
+
+def assert_as_pymavlink(chunks, datagram: bool = False, **kwargs):
+    """The fast decoder gives the same samples and counters as pymavlink's path."""
+    got, counters = decode(chunks, datagram, **kwargs)
+    ref, ref_counters = decode(chunks, datagram, fast=False, **kwargs)
+    assert counters == ref_counters
+    assert len(got) == len(ref)
+    for g, r in zip(got, ref, strict=True):
+        assert g.t == r.t
+        for name in ("q", "gyro", "accel", "position", "velocity"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(r, name))
+    return got, counters
+
+
+def spy_on_pymavlink(dec: InsDecoder, monkeypatch) -> list[bytes]:
+    """The frames that dec hands to pymavlink's decode, as a list that fills up."""
+    calls, decode_ = [], dec._mav.decode
+
+    def spy(buf):
+        calls.append(bytes(buf))
+        return decode_(buf)
+
+    monkeypatch.setattr(dec._mav, "decode", spy)
+    return calls
+
+
+def test_x25crc_is_pymavlinks():
+    rnd = random.Random(20)
+    for n in [*range(64), 255, 280]:
+        data = rnd.randbytes(n)
+        assert mavlink_ins.x25crc(data) == mavlink.x25crc(data).crc
+        assert mavlink_ins.x25crc(bytearray(data)) == mavlink.x25crc(data).crc
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fast_encoder_bytes_are_pymavlinks(seed):
+    system, component, seq = [(1, COMPONENT_ID, 0), (0, 0, 255), (255, 255, 250), (7, 1, 128)][seed]
+    enc = InsEncoder(system, component, seq)
+    mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+    mav.seq = seq
+    lengths = set()
+    for sample in odd_samples(300, seed) + make_samples(100, seed=seed, t0=2**32 / 1000):
+        data = enc.encode(sample)
+        assert data == pymavlink_encode(sample, mav)
+        assert enc.seq == mav.seq  # 1200 packets: it wraps
+        lengths.update(zip((31, 105, 32), frame_lengths(data), strict=True))
+    # Truncation happened, down to the one byte v2 keeps of an all-zero payload.
+    full = {cls.id: cls.unpacker.size for cls in INS_CLASSES}
+    assert {msgid for msgid, n in lengths if n < full[msgid]} == set(full)
+    assert (32, 1) in lengths
+
+
+def test_encoder_keeps_its_sequence_when_a_sample_fails():
+    sample = make_samples(1)[0]
+    huge = InsSample(
+        sample.t, sample.q, sample.gyro, sample.accel, sample.position, np.full(3, 1e39)
+    )
+    enc = InsEncoder(seq=7)
+    with pytest.raises(ValueError, match="LOCAL_POSITION_NED"):
+        enc.encode(huge)
+    assert enc.seq == 7
+
+
+def test_fast_decoder_as_pymavlink_on_clean_streams(monkeypatch):
+    sent = odd_samples(60, seed=21)
+    enc = InsEncoder()
+    chunks = [enc.encode(s) for s in sent]
+    got, counters = assert_as_pymavlink([b"".join(chunks)])
+    assert counters["packets"] == 180 and counters["incomplete"] == 0
+    reasons = {k for k in counters if k.startswith("rejected_")}
+    assert reasons <= {"rejected_non_finite", "rejected_bad_quaternion"}  # of the odd values
+    assert counters["samples"] == len(got) > 30
+    assert_as_pymavlink(chunks)
+    assert_as_pymavlink(chunks, datagram=True)
+    assert_as_pymavlink(chunks, system_id=1, component_id=COMPONENT_ID)
+    assert_as_pymavlink(chunks, system_id=2)
+    dec = InsDecoder()
+    calls = spy_on_pymavlink(dec, monkeypatch)
+    assert len(dec.feed(b"".join(chunks))) == len(got)
+    assert calls == []  # every frame took the fast path
+
+
+def test_fast_decoder_as_pymavlink_split_at_every_byte():
+    data = b"".join(InsEncoder().encode(s) for s in odd_samples(3, seed=22))
+    for cut in range(len(data) + 1):
+        assert_as_pymavlink([data[:cut], data[cut:]])
+        assert_as_pymavlink([data[:cut], data[cut:]], datagram=True)  # the cut frame is lost
+
+
+@pytest.mark.parametrize("which", [0, 1, 2])
+@pytest.mark.parametrize("where", ["payload", "crc"])
+def test_fast_decoder_as_pymavlink_on_a_flipped_bit(which, where):
+    sent = make_samples(6, seed=23)
+    enc = InsEncoder()
+    chunks = [packets(enc, s) for s in sent]
+    for bit in range(8):
+        bad = [list(c) for c in chunks]
+        frame = bytearray(bad[2][which])
+        frame[11 if where == "payload" else -2 + bit % 2] ^= 1 << bit
+        bad[2][which] = bytes(frame)
+        stream = b"".join(b"".join(c) for c in bad)
+        got, counters = assert_as_pymavlink([stream])
+        assert_same_samples(got, sent[:2] + sent[3:])
+        assert counters["rejected"] == counters["rejected_bad_crc"] == 1
+        assert_as_pymavlink([b"".join(c) for c in bad], datagram=True)
+
+
+def test_fast_decoder_as_pymavlink_on_truncated_and_overlong_payloads(monkeypatch):
+    sample = make_samples(1, seed=24)[0]
+    # The untruncated frames (what a C sender may send), each then cut at every length.
+    att, imu, pos = (
+        v2_frame(cls, frame[10:-2].ljust(cls.unpacker.size, b"\0"), seq=k)
+        for k, (cls, frame) in enumerate(
+            zip(INS_CLASSES, packets(InsEncoder(), sample), strict=True)
+        )
+    )
+    assert len(att) - 12 == 48 and len(imu) - 12 == 63
+    got, _ = assert_as_pymavlink([att + imu + pos])
+    assert_same_samples(got, [sample])
+    for cls, frame in zip(INS_CLASSES, (att, imu, pos), strict=True):
+        for mlen in range(cls.unpacker.size + 1):
+            cut = v2_frame(cls, frame[10 : 10 + mlen])
+            assert_as_pymavlink([att + imu + pos + cut + att + imu + pos])
+    short_pos = v2_frame(INS_CLASSES[2], pos[10:26])  # time and x, y, z only
+    (got,) = InsDecoder().feed(att + imu + short_pos)
+    np.testing.assert_array_equal(got.position, f32(sample.position))
+    np.testing.assert_array_equal(got.velocity, np.zeros(3))
+    # Longer than the message: pymavlink takes the front; the fast path leaves it to pymavlink.
+    long_pos = v2_frame(INS_CLASSES[2], pos[10:-2] + b"\x55" * 9)
+    dec = InsDecoder()
+    calls = spy_on_pymavlink(dec, monkeypatch)
+    assert_same_samples(dec.feed(att + imu + long_pos), [sample])
+    assert calls == [long_pos]
+    assert_as_pymavlink([att + imu + long_pos])
+
+
+def test_fast_decoder_as_pymavlink_with_garbage_between_frames():
+    sent = odd_samples(40, seed=25)
+    enc = InsEncoder()
+    rnd = random.Random(25)
+    stream = bytearray()
+    for s in sent:
+        for p in packets(enc, s):
+            junk = bytearray(rnd.randbytes(rnd.randint(0, 40)))
+            for _ in range(rnd.randint(0, 3) if junk else 0):
+                junk[rnd.randrange(len(junk))] = rnd.choice([0xFD, 0xFE])
+            stream += junk + p
+    got, counters = assert_as_pymavlink([bytes(stream)])
+    assert counters["rejected_garbage"] > 0 and len(got) > 20
+    pieces, pos = [], 0
+    while pos < len(stream):
+        size = rnd.randint(1, 100)
+        pieces.append(bytes(stream[pos : pos + size]))
+        pos += size
+    assert_as_pymavlink(pieces)
+    assert_as_pymavlink(pieces, datagram=True)
+
+
+def test_v1_and_signed_frames_go_through_pymavlink(monkeypatch):
+    sent = make_samples(9, seed=26)
+    v2 = mavlink.MAVLink(None, srcSystem=1, srcComponent=COMPONENT_ID)
+    v1 = mavlink.MAVLink(None, srcSystem=1, srcComponent=COMPONENT_ID)
+    signed = mavlink.MAVLink(None, srcSystem=1, srcComponent=COMPONENT_ID)
+    signed.signing.secret_key = bytes(range(32))
+    signed.signing.sign_outgoing = True
+    signed.signing.timestamp = 1
+    chunks = [
+        pymavlink_encode(s, v2)
+        if k % 3 == 0
+        else pymavlink_encode(s, v1, force_mavlink1=True)
+        if k % 3 == 1
+        else pymavlink_encode(s, signed)
+        for k, s in enumerate(sent)
+    ]
+    assert chunks[1][0] == 0xFE and chunks[2][2] == mavlink.MAVLINK_IFLAG_SIGNED
+    got, counters = assert_as_pymavlink([b"".join(chunks)])
+    assert_same_samples(got, sent)
+    assert counters["rejected"] == 0 and counters["packets"] == 27
+    assert_as_pymavlink(chunks, datagram=True)
+    bad = bytearray(chunks[2])
+    bad[12] ^= 0x10  # a signed frame's bad CRC, counted by pymavlink's path
+    got, counters = assert_as_pymavlink([b"".join([*chunks[:2], bytes(bad), *chunks[3:]])])
+    assert counters["rejected_bad_crc"] == 1 and len(got) == 8
+    dec = InsDecoder()
+    calls = spy_on_pymavlink(dec, monkeypatch)
+    assert_same_samples(dec.feed(b"".join(chunks)), sent)
+    assert len(calls) == 18 and all(c[0] == 0xFE or c[2] for c in calls)
+
+
+def test_fast_decoder_as_pymavlink_on_mutated_streams():
+    enc = InsEncoder()
+    clean = b"".join(enc.encode(s) for s in odd_samples(30, seed=27))
+    for seed in range(40):
+        rnd = random.Random(seed)
+        data = bytearray(clean)
+        for _ in range(rnd.randint(1, 20)):
+            op, i = rnd.randrange(4), rnd.randrange(len(data))
+            if op == 0:
+                data[i] = rnd.randrange(256)
+            elif op == 1:
+                data[i] ^= 1 << rnd.randrange(8)
+            elif op == 2:
+                data[i:i] = rnd.randbytes(rnd.randint(1, 30))
+            else:
+                del data[i : i + rnd.randint(1, 30)]
+        data = bytes(data)
+        pieces, pos = [], 0
+        while pos < len(data):
+            size = rnd.randint(1, 120)
+            pieces.append(data[pos : pos + size])
+            pos += size
+        assert_as_pymavlink([data])
+        assert_as_pymavlink(pieces)
+        assert_as_pymavlink(pieces, datagram=True)
 
 
 # -- links --------------------------------------------------------------------
