@@ -10,6 +10,7 @@ import contextlib
 import errno
 import fcntl
 import json
+import math
 import os
 import pty
 import queue
@@ -309,6 +310,19 @@ def burst_frames() -> list[bytes]:
     return [can_frame.encode(m, sender=i + 1) for i, m in enumerate(frames)]
 
 
+def test_a_frame_encoded_from_its_fields_is_the_frame_encode_gives():
+    """``encode_standard`` (a cycle's frames, sent with no can.Message) writes the
+    bytes ``encode`` writes, and refuses what it refuses."""
+    cases = ((0x000, b""), (0x080, b""), (0x201, b"\x0f\x00\x10\x00"), (0x7FF, bytes(8)))
+    for can_id, data in cases:
+        message = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        want = can_frame.encode(message, sender=77, timestamp=12.5)
+        assert can_frame.encode_standard(can_id, data, 77, 12.5) == want
+    for can_id, data, ts in ((0x800, b"", 0.0), (0x1, bytes(9), 0.0), (0x1, b"", math.nan)):
+        with pytest.raises(can_frame.CanFrameError):
+            can_frame.encode_standard(can_id, data, 1, ts)
+
+
 def test_burst_layout_round_trip_is_exact():
     frames = burst_frames()
     payload = can_frame.encode_burst(frames)
@@ -558,6 +572,12 @@ def test_buses_sharing_a_session_see_each_other_but_not_themselves(zenv, buses):
         x.send(msg(0x1, b"x"))
         assert [m.data for m in drain(y, 0.2)] == [b"x"]
         assert drain(x, 0.1) == []
+        with x.burst():  # a burst comes back to its sender's session whole: dropped whole
+            x.send(msg(0x2, b"b1"))
+            x.send(msg(0x3, b"b2"))
+        assert [m.data for m in drain(y, 0.2)] == [b"b1", b"b2"]
+        assert drain(x, 0.1) == []
+        assert x.rejected_frames == 0
         recorded = can_frame.decode(seen.get(timeout=1.0))  # a co-located recorder sees it
         assert recorded.data == b"x"
         x.shutdown()
@@ -671,6 +691,50 @@ def test_a_burst_arrives_as_its_frames_in_order_filtered(zenv, buses):
         assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in rx] == wanted
         assert all(m.is_rx and m.channel == ch for m in rx)
         assert bus.rejected_frames == 0
+
+
+def test_send_frame_puts_what_send_puts_and_a_burst_comes_to_on_receive_many_whole(zenv, buses):
+    """A cycle's frames sent from their fields (``send_frame``) arrive as those sent
+    as messages do; a receiver with ``on_receive_many`` gets a burst's frames that
+    pass its filters in one call, in order, and a lone frame through ``on_receive``."""
+    ch = "sendframe"
+    single, many = [], []
+    sender = buses(channel=ch)
+    buses(  # a service's bus: its frames to the runtime, a burst's in one call
+        channel=ch,
+        can_filters=exact(0x080, 0x201, 0x7F0),
+        on_receive=single.append,
+        on_receive_many=many.append,
+    )
+    plain = buses(channel=ch, can_filters=exact(0x080, 0x201, 0x7F0))
+    settle_bursts(sender, plain)
+    deadline = time.monotonic() + 5.0
+    while not many:  # the drive's burst subscription has reached the router
+        assert time.monotonic() < deadline
+        with sender.burst():
+            sender.send_frame(0x7F0, b"settle")
+            sender.send_frame(0x7F0, b"settle")
+        time.sleep(0.05)
+    time.sleep(0.1)
+    drain(plain, 0.05)
+    single.clear()
+    many.clear()
+    with sender.burst():
+        sender.send_frame(0x201, b"\x0f\x00\x10\x00")
+        sender.send_frame(0x181, b"\x01")  # passes no filter of the drive's
+        sender.send(msg(0x080))
+    sender.send_frame(0x201, b"alone")
+    got = drain(plain, 0.2)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (0x201, b"\x0f\x00\x10\x00"),
+        (0x080, b""),
+        (0x201, b"alone"),
+    ]
+    assert [[(m.arbitration_id, bytes(m.data)) for m in burst] for burst in many] == [
+        [(0x201, b"\x0f\x00\x10\x00"), (0x080, b"")]
+    ]
+    assert [(m.arbitration_id, bytes(m.data)) for m in single] == [(0x201, b"alone")]
+    assert all(m.is_rx and not m.is_extended_id for m in got + single + many[0])
 
 
 def test_a_burst_of_one_frame_goes_on_its_identifiers_key(zenv, buses):

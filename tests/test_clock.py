@@ -179,6 +179,28 @@ def test_a_rack_tells_its_drives_torques_in_one_message_and_garbage_does_not_dec
             pytest.fail(f"decoded a rack torque with {what}")
 
 
+def test_a_racks_one_struct_encoder_gives_the_bytes_of_encode():
+    """The rack packs its step's message with one struct (``RackTorque.encoder``):
+    the same bytes as ``encode``, for any number of drives."""
+    for drives in (((1, -1.5, 2),), ((1, -1.5, 2), (2, 0.25, 0), (3, 12.2, 7))):
+        msg = messages.RackTorque(123456789, 123.456, drives)
+        flat = [x for d in drives for x in d]
+        assert messages.RackTorque.encoder(len(drives))(msg.step, msg.t, flat) == msg.encode()
+
+
+def test_the_drives_read_of_the_truth_has_its_joints_and_refuses_what_decode_refuses():
+    truth = messages.PlantTruth(
+        9, 0.009, np.array([0.1, -0.2, 0.3]), np.array([1.0, 2.0, -3.0]), np.zeros(3), np.ones(3)
+    )
+    joints = messages.PlantTruth.decode_joints(truth.encode())
+    assert (joints.step, joints.t) == (9, 0.009)
+    assert joints.q == (0.1, -0.2, 0.3) and joints.dq == (1.0, 2.0, -3.0)
+    for payload in (truth.encode()[:-1], b"\x02" + truth.encode()[1:], b""):
+        for decode in (messages.PlantTruth.decode, messages.PlantTruth.decode_joints):
+            with pytest.raises(messages.MessageError, match="PlantTruth"):
+                decode(payload)
+
+
 def test_a_schedule_behind_by_whole_periods_skips_back_to_the_grid():
     schedule = RealTimeSchedule(1.0, t0=time.monotonic() - 5.5)  # now in cycle 5
     assert schedule.next_cycle(6) == (7, 0)  # ahead of the clock: the next one
