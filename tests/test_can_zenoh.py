@@ -585,6 +585,29 @@ def test_buses_sharing_a_session_see_each_other_but_not_themselves(zenv, buses):
         assert not session.is_closed()  # a shared session is the caller's to close
 
 
+def test_a_bus_alone_on_a_shared_session_publishes_to_other_sessions_only(zenv, buses):
+    """``co_located=False`` (a service alone in its process): the frames reach the
+    other sessions, not the session's own subscribers, and come back to the bus
+    itself only when it asks for its own, as on a session of its own."""
+    with zs.open_session() as session:
+        remote = buses(channel="solo")
+        solo = buses(channel="solo", session=session, co_located=False)
+        loud = buses(channel="solo", session=session, co_located=False, receive_own_messages=True)
+        local = buses(channel="solo", session=session)
+        settle(remote, local)
+        time.sleep(0.2)  # the solo buses' publishers: matched with remote's subscriber
+        for bus in (solo, loud):
+            drain(bus, 0.05)  # what settle sent: they hear the others as any bus does
+        solo.send(msg(0x5, b"s"))
+        with loud.burst():
+            loud.send(msg(0x6, b"l1"))
+            loud.send(msg(0x7, b"l2"))
+        assert [m.data for m in drain(remote, 0.2)] == [b"s", b"l1", b"l2"]
+        assert drain(local, 0.1) == []
+        assert drain(solo, 0.1) == []
+        assert [(m.data, m.is_rx) for m in drain(loud, 0.1)] == [(b"l1", False), (b"l2", False)]
+
+
 def test_garbage_payloads_are_counted_not_raised(zenv, buses):
     bus = buses(channel="junk")
     good = msg(0x42, b"ok")

@@ -123,10 +123,13 @@ class Runtime:
         session,
         log: logging.Logger | None = None,
         dispatch: Dispatch | None = None,
+        shares_session: bool = False,
     ):
         self.name = name
         self.config = config
         self.session = session
+        #: Other services of this process use the session too (a group).
+        self.shares_session = shares_session
         self.log = log or logging.getLogger(name)
         self.events: queue.SimpleQueue = queue.SimpleQueue()
         self.stop = threading.Event()
@@ -571,7 +574,9 @@ def group_main(
     dispatch = Dispatch()
     runtimes = []
     for name, _, args in members:
-        runtime = Runtime(name, config, session, logging.getLogger(name), dispatch=dispatch)
+        runtime = Runtime(
+            name, config, session, logging.getLogger(name), dispatch=dispatch, shares_session=True
+        )
         runtime.args = args
         runtimes.append(runtime)
     alive = [session.liveliness().declare_token(keys.alive(name)) for name in names]

@@ -27,6 +27,8 @@ def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) ->
         kwargs |= {
             "session": runtime.session,
             "on_receive": lambda msg: runtime.post(("can", "", msg)),
+            # Alone in its process, nobody else on the session listens to the bus.
+            "co_located": runtime.shares_session,
             # A burst's frames under one hold of the runtime's lock.
             "on_receive_many": lambda msgs: runtime.post_many([("can", "", m) for m in msgs]),
             # A secured run's routers allow each service the keys of its own CAN

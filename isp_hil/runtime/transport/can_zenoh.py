@@ -49,6 +49,11 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   for services that merge CAN frames into an event loop of their own;
   ``on_receive_many``: with it, a callable given the frames of a burst that pass
   the filters as one list, in order (one call a burst instead of one a frame).
+- ``co_located`` (default True; with ``session`` only): whether other
+  subscribers on the shared session may listen on the channel (a group's other
+  services). False: the bus publishes to remote sessions only and loops its own
+  frames back itself, as on a session of its own, which spares Zenoh delivering
+  each frame it sends back to it (a service alone in its process).
 - ``bursts`` (default True): ``burst()`` packs the frames sent inside it into one
   sample, and a bus with exact filters also subscribes to the burst key. False:
   ``burst()`` does nothing (each frame goes out at once) and a bus with exact
@@ -204,6 +209,7 @@ class ZenohCanBus(can.BusABC):
         on_receive: Callable[[can.Message], None] | None = None,
         on_receive_many: Callable[[list[can.Message]], None] | None = None,
         bursts: bool = True,
+        co_located: bool = True,
         **kwargs: Any,
     ) -> None:
         self._on_receive = on_receive
@@ -294,11 +300,12 @@ class ZenohCanBus(can.BusABC):
         self._handler = on_sample
         self._channel_handler = on_channel_sample
         self._burst_handler = on_burst_sample
-        # On its own session nobody else listens locally: publish to remote sessions
-        # only (saves a local delivery per frame; its cost: bench/README.md) and loop own
-        # frames back in send(). On a shared session, co-located subscribers must see
-        # the frames.
-        self._destination = zenoh.Locality.REMOTE if self._own_session else zenoh.Locality.ANY
+        # On its own session, or a shared one where nobody else listens, publish to
+        # remote sessions only (saves a local delivery per frame; its cost:
+        # bench/README.md) and loop own frames back in send(). Else co-located
+        # subscribers must see the frames.
+        self._solo = self._own_session or not co_located
+        self._destination = zenoh.Locality.REMOTE if self._solo else zenoh.Locality.ANY
         self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}
         self._burst_publisher: zenoh.Publisher | None = None
         self._subscribers: list[zenoh.Subscriber] = []
@@ -346,7 +353,7 @@ class ZenohCanBus(can.BusABC):
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
         with self._send_lock:
             self.sent_frames += 1
-        if self._own_session and self.receive_own_messages:
+        if self._solo and self.receive_own_messages:
             self._deliver(payload)
 
     def burst(self) -> contextlib.AbstractContextManager[None]:
@@ -533,7 +540,7 @@ class ZenohCanBus(can.BusABC):
             raise can.CanOperationError(f"zenoh CAN channel {self._channel!r}: {exc}") from exc
         with self._send_lock:
             self.sent_frames += len(held)
-        if self._own_session and self.receive_own_messages:
+        if self._solo and self.receive_own_messages:
             for _, _, payload in held:
                 self._deliver(payload)
 
