@@ -29,6 +29,7 @@ import collections
 import json
 import sys
 import time
+from array import array
 
 import can
 import numpy as np
@@ -88,7 +89,7 @@ class DriveAxis:
         self.index = node_id - 1  # its joint in the plant's truth
         self.planned_faults = bool(plan.faults)
         self.sent_before = 0  # lockstep: frames put on the bus before this cycle's
-        self.latencies_us: list[float] = []
+        self.latencies_us = array("d")  # real time: 8 bytes a cycle, as RealTimeSchedule's
         self.cycles = 0  # real time: SYNCs received while operational
         self.missed_cycles = 0  # ... of which came with no RPDO since the SYNC before
         self.sync_wall: float | None = None
