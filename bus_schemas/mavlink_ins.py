@@ -102,8 +102,8 @@ def x25crc(data: bytes | bytearray) -> int:
 
     It is binascii's CRC-CCITT (same polynomial 0x1021, same start 0xFFFF) with
     reflected bits: run on bit-reversed bytes, its result bit-reversed back.
-    pymavlink's own helper is pure Python, some 20 times slower on a 50-byte
-    frame, unless the fastcrc package is installed."""
+    pymavlink's own helper is pure Python unless the fastcrc package is installed
+    (what it costs: bench/README.md)."""
     crc = binascii.crc_hqx(data.translate(_BIT_REVERSED), 0xFFFF)
     return _BIT_REVERSED[crc >> 8] | _BIT_REVERSED[crc & 0xFF] << 8
 
