@@ -361,13 +361,10 @@ class CanopenMaster(FrameTime):
             for st, cob_id, pack in self._rpdo_codecs:
                 if not st.started:
                     continue
+                cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
+                torque = 0
                 if st.target == ENABLED and st.state is S.OPERATION_ENABLED:
-                    # next_controlword's answer there, without the call: the cycle's case
-                    cw = drive_profile.CMD_ENABLE_OPERATION
                     torque = drive_profile.torque_nm_to_permille(st.torque_command_nm, rated)
-                else:
-                    cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
-                    torque = 0
                 send(cob_id, pack(cw, torque))
                 st.controlword = cw
                 st.target_torque = torque

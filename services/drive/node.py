@@ -200,10 +200,7 @@ class DriveNode(FrameTime):
     def handle(self, msg: can.Message, t: float | None = None) -> bool:
         """Process one received frame; True if it was consumed. Never raises on bad input."""
         with self._lock:
-            if t is None:
-                t = self._time(t)
-            else:
-                self._now = t
+            t = self._time(t)
             ok = self._handle(msg, t)
             if not self._events:  # no torque callback, or nothing to tell it
                 return ok
@@ -252,11 +249,10 @@ class DriveNode(FrameTime):
 
     def set_feedback(self, position_counts: int, velocity_counts_s: int) -> None:
         """Encoder feedback from the plant/encoder model (0x6064, 0x606C units)."""
-        position, velocity = int(position_counts), int(velocity_counts_s)
         lo, hi = drive_profile.INT32_MIN, drive_profile.INT32_MAX
-        with self._lock:  # drive_profile.saturate, written out
-            self._position = lo if position < lo else hi if position > hi else position
-            self._velocity = lo if velocity < lo else hi if velocity > hi else velocity
+        with self._lock:
+            self._position = drive_profile.saturate(int(position_counts), lo, hi)
+            self._velocity = drive_profile.saturate(int(velocity_counts_s), lo, hi)
 
     def set_encoder_resolution(self, counts_per_rev: int) -> None:
         """The encoder this drive is fitted with (0x608F, read-only on the bus)."""
@@ -347,7 +343,7 @@ class DriveNode(FrameTime):
             return "foreign"
         if command == drive_profile.NMT_START:
             if self._nmt != drive_profile.NMT_OPERATIONAL:
-                self._refresh_pdo_config(force=True)
+                self._load_pdo_config()
                 self._last_rpdo_t = None  # deadline monitoring restarts with the next RPDO
                 self._sync_count = 0
                 self._tpdo_last.clear()
@@ -493,7 +489,7 @@ class DriveNode(FrameTime):
         self._sync_count = 0
         self._tpdo_last.clear()
         self._load_od_settings()
-        self._refresh_pdo_config(force=True)
+        self._load_pdo_config()
         self._boot(t)
         self._step(t, sync=False)
 
@@ -537,10 +533,6 @@ class DriveNode(FrameTime):
         self._monitored_id = node_id if valid else 0
         self.drive.params.heartbeat_consumer_s = time_ms / 1000.0 if valid else 0.0
         self._last_hb_t = None
-
-    def _refresh_pdo_config(self, force: bool = False) -> None:
-        if force or self._pdo_dirty:
-            self._load_pdo_config()
 
     def _load_pdo_config(self) -> None:
         """(Re)read the PDO maps from the local object dictionary and rebuild the rx table."""

@@ -171,7 +171,7 @@ class DriveService:
         self.on_reception = scenario.drive.actuation_delay_steps == 0
         #: A rack's drives tell their torques in one message a step (``RackTorque``).
         self.rack_key = keys.rack_torque(runtime.name) if len(self.axes) > 1 else None
-        self.encode_rack = messages.RackTorque.encoder(len(self.axes))
+        self.encode_rack = messages.RackTorque.encoder(len(self.axes)) if self.rack_key else None
 
     def publish_torques(self, step: int, t: float, frames=None) -> None:
         """The torque of step k of each drive, and the frames each sent in the cycle
