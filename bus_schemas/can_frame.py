@@ -297,6 +297,41 @@ def split_burst(payload: bytes | bytearray | memoryview) -> list[bytes]:
     return frames
 
 
+def split_burst_data(
+    payload: bytes | bytearray | memoryview,
+) -> list[tuple[int, int, bytes]] | None:
+    """``(arbitration_id, sender, data)`` of each frame of a burst, in order, when
+    it is a whole version-1 burst of classic data frames with 11-bit identifiers
+    that pass ``split_burst``'s checks: nearly every burst, its fields read in one
+    pass with no frame payload or message made. None for any other payload (a
+    frame of another kind in it, or not a valid burst): ``split_burst`` then
+    takes it, or says what is wrong with it."""
+    raw = bytes(payload)
+    size = len(raw)
+    if size < BURST_HEADER_SIZE or raw[0] != BURST_VERSION or not raw[1]:
+        return None
+    frames = []
+    pos = BURST_HEADER_SIZE
+    header = HEADER.unpack_from
+    for _ in range(raw[1]):
+        start = pos + HEADER_SIZE
+        if start > size:
+            return None
+        version, flags, dlc, arbitration_id, timestamp, sender = header(raw, pos)
+        pos = start + dlc
+        if (
+            pos > size
+            or version != VERSION
+            or flags
+            or dlc > CLASSIC_MAX_DLC
+            or arbitration_id > MAX_STANDARD_ID
+            or timestamp - timestamp != 0.0  # not finite
+        ):
+            return None
+        frames.append((arbitration_id, sender, raw[start:pos]))
+    return frames if pos == size else None
+
+
 def _check(flags: int, dlc: int, arbitration_id: int, timestamp: float, sender: int) -> None:
     if flags & ~_KNOWN_FLAGS:
         raise CanFrameError(f"unknown CAN frame flags 0x{flags:02x}")

@@ -378,6 +378,40 @@ def test_burst_layout_rejects_garbage(payload, reason):
     assert isinstance(info.value, ValueError)
 
 
+def test_a_burst_of_data_frames_splits_into_their_fields_in_one_pass():
+    """``split_burst_data`` reads what ``split_burst`` then ``unpack`` read, for a
+    burst of classic 11-bit data frames; any other burst is left to ``split_burst``."""
+    classic = burst_frames()[:9]
+    payload = can_frame.encode_burst(classic)
+    want = [(u[2], u[4], u[5]) for u in map(can_frame.unpack, can_frame.split_burst(payload))]
+    assert can_frame.split_burst_data(payload) == want
+    assert can_frame.split_burst_data(memoryview(payload)) == want
+    for other in burst_frames()[9:]:  # extended, remote, FD: the general path
+        assert can_frame.split_burst_data(can_frame.encode_burst([*classic, other])) is None
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"",
+        b"\x01",
+        _burst(_GOOD, _GOOD, version=2),
+        _burst(count=0),
+        _burst(_GOOD, _GOOD, count=3),
+        _burst(_GOOD, _GOOD, count=1),
+        _burst(_GOOD, _GOOD[:10]),
+        _burst(_GOOD, _GOOD[:-1]),
+        _burst(b"\x02" + _GOOD[1:]),
+        _burst(can_frame.HEADER.pack(1, 0, 9, 1, 0.0, 0) + bytes(9)),
+        _burst(can_frame.HEADER.pack(1, 0, 0, 0x800, 0.0, 0)),
+        _burst(can_frame.HEADER.pack(1, 0, 0, 1, math.inf, 0)),
+        _GOOD,
+    ],
+)
+def test_a_burst_split_burst_rejects_is_no_burst_of_data_frames(payload):
+    assert can_frame.split_burst_data(payload) is None
+
+
 def test_burst_keys():
     assert keys.can_burst("can0") == "isp/v1/can/can0/burst"
     assert keys.is_can_burst(keys.can_burst("can0"))
@@ -758,6 +792,51 @@ def test_send_frame_puts_what_send_puts_and_a_burst_comes_to_on_receive_many_who
     ]
     assert [(m.arbitration_id, bytes(m.data)) for m in single] == [(0x201, b"alone")]
     assert all(m.is_rx and not m.is_extended_id for m in got + single + many[0])
+
+
+def test_a_burst_of_data_frames_comes_to_on_receive_data_as_pairs(zenv, buses):
+    """With ``on_receive_data`` a burst of classic data frames comes as one list of
+    (identifier, data) pairs, filtered and in order, with no message made; a burst
+    holding another kind of frame still comes to ``on_receive_many`` as messages."""
+    ch = "recvdata"
+    single, many, pairs = [], [], []
+    sender = buses(channel=ch)
+    receiver = buses(
+        channel=ch,
+        can_filters=exact(0x080, 0x201, 0x7F0)
+        + [{"can_id": 0x1ABC, "can_mask": 0x1FFFFFFF, "extended": True}],
+        on_receive=single.append,
+        on_receive_many=many.append,
+        on_receive_data=pairs.append,
+    )
+    deadline = time.monotonic() + 5.0
+    while not pairs:  # the burst subscription has reached the router
+        assert time.monotonic() < deadline
+        with sender.burst():
+            sender.send_frame(0x7F0, b"settle")
+            sender.send_frame(0x7F0, b"settle")
+        time.sleep(0.05)
+    time.sleep(0.1)
+    single.clear(), many.clear(), pairs.clear()
+    with sender.burst():
+        sender.send_frame(0x201, b"\x0f\x00\x10\x00")
+        sender.send_frame(0x181, b"\x01")  # passes no filter
+        sender.send_frame(0x080, b"")
+    with sender.burst():
+        sender.send_frame(0x201, b"mixed")
+        sender.send(can.Message(arbitration_id=0x1ABC, data=b"x", is_extended_id=True))
+    deadline = time.monotonic() + 5.0
+    while not many:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert pairs == [[(0x201, b"\x0f\x00\x10\x00"), (0x080, b"")]]
+    assert [[(m.arbitration_id, bytes(m.data)) for m in b] for b in many] == [
+        [(0x201, b"mixed"), (0x1ABC, b"x")]
+    ]
+    assert single == [] and receiver.rejected_frames == 0
+    pairs.clear()  # its own frames (a burst back from a shared session) are left out
+    receiver._deliver_data([(0x201, receiver.sender_id, b"own"), (0x201, 5, b"other")])
+    assert pairs == [[(0x201, b"other")]]
 
 
 def test_a_burst_of_one_frame_goes_on_its_identifiers_key(zenv, buses):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from dataclasses import replace
 
 import can
 import canopen
@@ -571,6 +572,46 @@ def test_bad_frames_are_rejected_and_counted(buses):
     assert rig.master.all_in(S.OPERATION_ENABLED)
     # Other nodes' traffic is "foreign", not unknown.
     assert drive.counters.foreign > 0
+
+
+def test_frames_given_as_pairs_are_handled_as_messages_are(buses, other_buses):
+    """``handle_data`` (a Zenoh burst's frames as (COB-ID, data), no message made)
+    leaves a master in the state ``handle`` leaves it in, counters included: a twin
+    master fed every frame the rig's master gets, good and bad, as pairs."""
+    rig = LockstepRig(buses)
+    twin = CanopenMaster(other_buses(), NODES)
+    handle = rig.master.handle
+
+    def both(msg, t=None):
+        if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+            twin.handle_data([(msg.arbitration_id, bytes(msg.data))], t)
+        else:  # not a classic 11-bit data frame: never a pair
+            twin.handle(msg, t)
+        return handle(msg, t)
+
+    rig.master.handle = both
+    rig.boot()
+    twin.start_nodes(), twin.enable()
+    run_to_enabled(rig)
+    for _ in range(3):
+        rig.cycle({1: 1.0, 2: -2.0, 3: 3.0})
+    injector = buses()
+    for msg in (
+        can.Message(arbitration_id=0x181, data=b"\x37", is_extended_id=False),  # TPDO short
+        can.Message(arbitration_id=0x081, data=b"\x00\x10", is_extended_id=False),  # EMCY short
+        can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False),  # unknown id
+        can.Message(arbitration_id=0x181, data=bytes(4), is_extended_id=True),  # 29-bit
+    ):
+        injector.send(msg)
+    rig.cycle({1: 1.0, 2: -2.0, 3: 3.0})
+    sent = {"torque_command_nm": 0.0, "controlword": 0, "target_torque": 0}  # the twin sends none
+    heard = [{n: replace(st, **sent) for n, st in m.states().items()} for m in (twin, rig.master)]
+    assert heard[0] == heard[1]
+    counts = [
+        {k: v for k, v in m.counters.as_dict().items() if k != "sent"} for m in (twin, rig.master)
+    ]
+    assert counts[0] == counts[1]
+    assert twin.counters.bad_dlc == 2 and twin.counters.unknown_id == 2
 
 
 def test_heartbeats_follow_simulated_time(buses):

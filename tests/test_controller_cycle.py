@@ -66,27 +66,40 @@ def ins_bytes(encoder: InsEncoder, t: float) -> bytes:
     return encoder.encode(InsSample(t, np.array([1.0, 0.0, 0.0, 0.0]), zero, zero, zero, zero))
 
 
-def run_cycle(service: ControllerService, encoder: InsEncoder, k: int) -> None:
-    """Cycle k as the real-time loop runs it: opened at its SYNC, closed by its last TPDO."""
+def run_cycle(
+    service: ControllerService, encoder: InsEncoder, k: int, bursts: bool = False
+) -> None:
+    """Cycle k as the real-time loop runs it: opened at its SYNC, closed by its last
+    TPDO. ``bursts``: each drive's TPDOs come as one ``can_data`` event (a Zenoh
+    burst's frames as pairs), else each as a message."""
     t = k * service.h
     service.open(k, t, 0.0)
     service.on_realtime_event("mavlink", "", ins_bytes(encoder, t))
-    for frame in tpdos(service):
-        service.on_realtime_event("can", "", frame)
+    frames = tpdos(service)
+    if bursts:
+        by_drive = sorted(frames, key=lambda m: m.arbitration_id & 0x7F)  # node id
+        pairs = [(m.arbitration_id, bytes(m.data)) for m in by_drive]
+        for start in range(0, len(pairs), 2):
+            assert service.open_cycle is not None, "closed before its last TPDO"
+            service.on_realtime_event("can_data", "", pairs[start : start + 2])
+    else:
+        for frame in frames:
+            service.on_realtime_event("can", "", frame)
     assert service.open_cycle is None, "the cycle's last TPDO closes it"
 
 
-def test_after_a_stall_the_tpdos_answering_the_open_sync_are_fresh(controller):
+@pytest.mark.parametrize("bursts", [False, True], ids=["messages", "bursts"])
+def test_after_a_stall_the_tpdos_answering_the_open_sync_are_fresh(controller, bursts):
     """A process stalled for longer than the joints' staleness limit skips cycles;
     the TPDOs that answer the next SYNC are that cycle's data, not stale ones: the
     law runs on, with no hold and no restart."""
     encoder = InsEncoder()
     for k in range(1000, 1005):
-        run_cycle(controller, encoder, k)
+        run_cycle(controller, encoder, k, bursts)
     supervisor = controller.supervisor
     assert supervisor.active_since == pytest.approx(1.0)
     law = supervisor.law
-    run_cycle(controller, encoder, 1100)  # 95 cycles skipped: a 95 ms stall
+    run_cycle(controller, encoder, 1100, bursts)  # 95 cycles skipped: a 95 ms stall
     assert supervisor.holds == 0
     assert supervisor.law is law, "the law was restarted"
     k, t, active, _, _ = controller._to_record

@@ -251,24 +251,40 @@ class CanopenMaster(FrameTime):
             frame = screen(msg, c)
             if frame is None:
                 return False
-            cob_id, data = frame
-            rx = self._rx.get(cob_id)
-            if rx is None:
-                count_unconsumed(cob_id, c)
-                return False
-            dlcs, handler = rx
-            if len(data) not in dlcs:
-                c.bad_dlc += 1
-                log.debug("master: rejected 0x%03X with %d bytes", cob_id, len(data))
-                return False
-            try:
-                handler(cob_id, data, t)
-            except Exception:  # a handler bug must not stop the bus
-                log.exception("master: error handling 0x%03X", cob_id)
-                c.errors += 1
-                return False
-            c.handled += 1
-            return True
+            return self._consume(*frame, t)
+
+    def handle_data(self, frames: Iterable[tuple[int, bytes]], t: float | None = None) -> None:
+        """``handle`` of classic data frames with 11-bit identifiers, given as
+        ``(COB-ID, data)`` pairs (a Zenoh burst's, with no ``can.Message`` made): the
+        same handlers, checks and counts, under one hold of the lock."""
+        with self._lock:
+            t = self._time(t)
+            c = self.counters
+            consume = self._consume
+            for cob_id, data in frames:
+                c.received += 1
+                consume(cob_id, data, t)
+
+    def _consume(self, cob_id: int, data: bytes, t: float) -> bool:
+        """A received data frame to its handler; True if it was consumed."""
+        c = self.counters
+        rx = self._rx.get(cob_id)
+        if rx is None:
+            count_unconsumed(cob_id, c)
+            return False
+        dlcs, handler = rx
+        if len(data) not in dlcs:
+            c.bad_dlc += 1
+            log.debug("master: rejected 0x%03X with %d bytes", cob_id, len(data))
+            return False
+        try:
+            handler(cob_id, data, t)
+        except Exception:  # a handler bug must not stop the bus
+            log.exception("master: error handling 0x%03X", cob_id)
+            c.errors += 1
+            return False
+        c.handled += 1
+        return True
 
     def _notify(self, cob_id: int, data: bytes, t: float) -> None:
         self.network.notify(cob_id, bytearray(data), t)  # canopen's SDO client, PDO maps

@@ -123,6 +123,9 @@ class ControllerService:
             runtime,
             [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.cyclic_sync else []),
             receive_own=self.cyclic_sync,
+            # A Zenoh burst's frames as one event, no can.Message made; a cyclic SYNC
+            # comes on its own and wants its message (its timestamp).
+            data_events=not self.cyclic_sync,
         )
         self.injector = FaultInjector(
             load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"
@@ -278,6 +281,14 @@ class ControllerService:
             if node is not None:
                 self.frames[node] += 1
             self.on_frame(payload, b.k * self.h)
+            b.advance()
+        elif kind == "can_data":
+            frames = self.frames
+            for cob_id, _ in payload:
+                node = DRIVE_OF_COB_ID.get(cob_id)
+                if node is not None:
+                    frames[node] += 1
+            self.master.handle_data(payload, b.k * self.h)
             b.advance()
         elif kind in ("torque", "rack_torque"):
             for node, torque in drive_torques(self.runtime, kind, key, payload):
@@ -454,6 +465,11 @@ class ControllerService:
         s.step, s.t = k, t
         s.health()
 
+    def close_cycle_if_complete(self) -> None:
+        """Close the open cycle once every TPDO it waits for is in."""
+        if not self.awaited and self.open_cycle is not None:
+            self.close_cycle()
+
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.runtime
         if kind == "can":
@@ -468,8 +484,15 @@ class ControllerService:
             self.on_frame(payload, s.t if cycle is None else cycle[1])
             if self.awaited:
                 self.awaited.discard(payload.arbitration_id)
-                if not self.awaited and self.open_cycle is not None:
-                    self.close_cycle()
+                self.close_cycle_if_complete()
+        elif kind == "can_data":  # a burst's frames, as (COB-ID, data)
+            cycle = self.open_cycle
+            self.master.handle_data(payload, s.t if cycle is None else cycle[1])
+            awaited = self.awaited
+            if awaited:
+                for cob_id, _ in payload:
+                    awaited.discard(cob_id)
+                self.close_cycle_if_complete()
         elif kind == "mavlink":
             self.on_mavlink(payload)
         elif kind == "tick":

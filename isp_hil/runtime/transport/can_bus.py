@@ -13,13 +13,20 @@ from isp_hil.runtime.service import Runtime, ServiceError
 from isp_hil.runtime.transport.socket_reader import bus_fileno, read_can_bus, unread
 
 
-def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) -> can.BusABC:
+def open_can_bus(
+    runtime: Runtime, ids: list[int], receive_own: bool = False, data_events: bool = False
+) -> can.BusABC:
     """The CAN bus of the run config, receiving only the frames with these ids into
     the runtime's event queue (and, with ``receive_own``, the ones it sends itself
     that pass them): any python-can interface; the Zenoh one shares the runtime's
     session and filters in its callback, a kernel socket one (SocketCAN,
     udp_multicast) is read by the process's socket reader
-    (``isp_hil.runtime.transport.socket_reader``), others get a reader thread."""
+    (``isp_hil.runtime.transport.socket_reader``), others get a reader thread.
+
+    Each frame is a ``("can", "", can.Message)`` event. With ``data_events`` (for
+    a service that handles them) a Zenoh burst of classic data frames comes as one
+    ``("can_data", "", [(identifier, data), ...])`` event instead, with no
+    ``can.Message`` made (``ZenohCanBus``'s ``on_receive_data``)."""
     c = runtime.config.can
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
     kwargs = {"receive_own_messages": True} if receive_own else {}
@@ -31,6 +38,9 @@ def open_can_bus(runtime: Runtime, ids: list[int], receive_own: bool = False) ->
             "co_located": runtime.shares_session,
             # A burst's frames under one hold of the runtime's lock.
             "on_receive_many": lambda msgs: runtime.post_many([("can", "", m) for m in msgs]),
+            "on_receive_data": (
+                (lambda frames: runtime.post(("can_data", "", frames))) if data_events else None
+            ),
             # A secured run's routers allow each service the keys of its own CAN
             # identifiers (isp_hil.runtime.transport.security) and cannot see inside a
             # burst, which carries any: one frame per sample there (the burst key has

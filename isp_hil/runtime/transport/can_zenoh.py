@@ -48,7 +48,11 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   for ``recv`` (as a python-can Listener would be, minus the Notifier thread),
   for services that merge CAN frames into an event loop of their own;
   ``on_receive_many``: with it, a callable given the frames of a burst that pass
-  the filters as one list, in order (one call a burst instead of one a frame).
+  the filters as one list, in order (one call a burst instead of one a frame);
+  ``on_receive_data``: with it and exact filters, a callable given such a burst as
+  ``(identifier, data)`` pairs when it holds classic data frames with 11-bit
+  identifiers only (nearly every burst: PDOs, SYNC, heartbeats), with no
+  ``can.Message`` made; other bursts still come as messages.
 - ``co_located`` (default True; with ``session`` only): whether other
   subscribers on the shared session may listen on the channel (a group's other
   services). False: the bus publishes to remote sessions only and loops its own
@@ -208,12 +212,14 @@ class ZenohCanBus(can.BusABC):
         rx_queue_size: int = DEFAULT_RX_QUEUE_SIZE,
         on_receive: Callable[[can.Message], None] | None = None,
         on_receive_many: Callable[[list[can.Message]], None] | None = None,
+        on_receive_data: Callable[[list[tuple[int, bytes]]], None] | None = None,
         bursts: bool = True,
         co_located: bool = True,
         **kwargs: Any,
     ) -> None:
         self._on_receive = on_receive
         self._on_receive_many = on_receive_many if on_receive is not None else None
+        self._on_receive_data = on_receive_data if on_receive is not None else None
         #: The last burst this bus sent, to drop it whole when it comes back (a shared
         #: session delivers it to this bus's own subscriber) rather than split it.
         self._last_burst: bytes | None = None
@@ -581,6 +587,11 @@ class ZenohCanBus(can.BusABC):
         frames: they are checked here, on their headers, before any is decoded."""
         if payload == self._last_burst and not self.receive_own_messages:
             return  # this bus's own burst, back from its session: only its own frames
+        if self._on_receive_data is not None and self._exact_keys:
+            data_frames = can_frame.split_burst_data(payload)
+            if data_frames is not None:
+                self._deliver_data(data_frames)
+                return
         try:
             frames = can_frame.split_burst(payload)
         except can_frame.CanFrameError as exc:
@@ -605,6 +616,15 @@ class ZenohCanBus(can.BusABC):
         msgs = [msg for msg in map(accept, frames) if msg is not None]
         if msgs:
             many(msgs)
+
+    def _deliver_data(self, frames: list[tuple[int, int, bytes]]) -> None:
+        """A burst's classic data frames to ``on_receive_data``, as ``(identifier, data)``:
+        those the exact filters pass, this bus's own left out unless asked for."""
+        ids = self._exact_ids
+        own = None if self.receive_own_messages else self._sender
+        pairs = [(i, data) for i, sender, data in frames if i in ids and sender != own]
+        if pairs:
+            self._on_receive_data(pairs)
 
     def _accept(self, payload: bytes) -> can.Message | None:
         """The frame of a payload if this bus takes it (decoded, not its own unless
