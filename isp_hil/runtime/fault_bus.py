@@ -34,14 +34,27 @@ class FaultyBus:
         #: ``send_frame(can_id, data)`` of the wrapped bus, if it has one (no
         #: ``can.Message`` made on the way: ``ZenohCanBus.send_frame``).
         self._bus_send_frame = getattr(bus, "send_frame", None)
+        self._bus_send_frames = getattr(bus, "send_frames", None)
         if injector is None or not injector.touches_can:
             self.send = self._put
             if self._bus_send_frame is not None and on_sent is None:
                 self.send_frame = self._put_frame
+                if self._bus_send_frames is not None:
+                    self.send_frames = self._put_frames
 
     def _put_frame(self, can_id: int, data: bytes) -> None:
         self._bus_send_frame(can_id, data)
         self.sent += 1
+
+    def _put_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        self._bus_send_frames(frames)
+        self.sent += len(frames)
+
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """``send_frame`` of each ``(identifier, data)``, in order (in one call to the
+        bus's ``send_frames`` when ``send_frame`` goes straight to the bus)."""
+        for can_id, data in frames:
+            self.send_frame(can_id, data)
 
     def send_frame(self, can_id: int, data: bytes) -> None:
         """``send`` of a classic data frame with an 11-bit identifier, given as its

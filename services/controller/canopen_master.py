@@ -373,7 +373,8 @@ class CanopenMaster(FrameTime):
         """RPDO1 to every started node: next controlword and the target torque."""
         with self._lock:
             self._time(t)
-            send, rated = self.network.send_frame, self.rated_torque_nm
+            rated = self.rated_torque_nm
+            frames = []
             for st, cob_id, pack in self._rpdo_codecs:
                 if not st.started:
                     continue
@@ -381,9 +382,11 @@ class CanopenMaster(FrameTime):
                 torque = 0
                 if st.target == ENABLED and st.state is S.OPERATION_ENABLED:
                     torque = drive_profile.torque_nm_to_permille(st.torque_command_nm, rated)
-                send(cob_id, pack(cw, torque))
+                frames.append((cob_id, pack(cw, torque)))
                 st.controlword = cw
                 st.target_torque = torque
+            if frames:
+                self.network.send_frames(frames)
 
     def send_nmt(self, command: int, node_id: int = 0) -> None:
         """An NMT command (drive_profile.NMT_START, ...) to one node, or to all with node_id 0."""
@@ -426,7 +429,9 @@ class CanopenMaster(FrameTime):
         """Torques by node id, or a sequence in the order of ``node_ids``; a NaN raises
         ValueError, and the torques before it in the order given are set."""
         items = (
-            torques.items()
+            zip(self.node_ids, torques, strict=True)
+            if type(torques) in (list, tuple)  # a cycle's: no ABC check
+            else torques.items()
             if isinstance(torques, Mapping)
             else zip(self.node_ids, torques, strict=True)
         )

@@ -344,6 +344,19 @@ class ZenohCanBus(can.BusABC):
         payload = can_frame.encode_standard(can_id, data, self._sender, timestamp)
         self._put(can_id, False, payload)
 
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """``send_frame`` of each ``(identifier, data)``, in order, stamped with one time
+        (a cycle's RPDOs)."""
+        self._check_open()
+        timestamp = 0.0 if self._preserve_timestamps else time.time()
+        encode, sender = can_frame.encode_standard, self._sender
+        held = getattr(self._local, "held", None)
+        if held is not None:  # in a burst: they go out at its end
+            held.extend((i, False, encode(i, data, sender, timestamp)) for i, data in frames)
+            return
+        for can_id, data in frames:
+            self._put(can_id, False, encode(can_id, data, sender, timestamp))
+
     def _put(self, can_id: int, extended: bool, payload: bytes) -> None:
         held = getattr(self._local, "held", None)
         if held is not None:  # in a burst: it goes out at the burst's end

@@ -34,6 +34,9 @@ class CountingNetwork(canopen.Network):
         send_frame = getattr(bus, "send_frame", None)
         if send_frame is not None:  # a FaultyBus, a ZenohCanBus: no can.Message made here
             self._send_frame = send_frame
+        send_frames = getattr(bus, "send_frames", None)
+        if send_frames is not None:
+            self._send_frames = send_frames
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
         super().send_message(can_id, data, remote)
@@ -46,6 +49,16 @@ class CountingNetwork(canopen.Network):
         threads), and its check for a Notifier's error, left to the next SDO or NMT."""
         self._send_frame(can_id, data)
         self._counters.sent += 1
+
+    def send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """``send_frame`` of each ``(identifier, data)``, in order, in one call to the
+        bus when it takes several (a cycle's RPDOs)."""
+        self._send_frames(frames)
+        self._counters.sent += len(frames)
+
+    def _send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        for can_id, data in frames:
+            self._send_frame(can_id, data)
 
     def _send_frame(self, can_id: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
