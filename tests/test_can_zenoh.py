@@ -839,6 +839,39 @@ def test_a_burst_of_data_frames_comes_to_on_receive_data_as_pairs(zenv, buses):
     assert pairs == [[(0x201, b"other")]]
 
 
+def test_send_frames_puts_what_send_frame_puts_one_by_one(zenv, buses):
+    """``send_frames`` (a cycle's RPDOs): each frame as ``send_frame`` would put it,
+    in order, through a FaultyBus and CountingNetwork too; inside a burst, in it."""
+    from bus_schemas.drive_profile import FrameCounters
+    from isp_hil.runtime.fault_bus import FaultyBus
+    from isp_hil.runtime.transport.canopen_glue import CountingNetwork
+
+    ch = "sendframes"
+    sender = buses(channel=ch)
+    rx = buses(channel=ch)
+    settle_bursts(sender, rx)
+    drain(rx, 0.1)
+    counters = FrameCounters()
+    network = CountingNetwork(FaultyBus(sender, None), counters)
+    frames = [(0x201, b"\x0f\x00\x10\x00"), (0x202, b""), (0x203, bytes(8))]
+    sent = sender.sent_frames
+    network.send_frames(frames)  # outside a burst: one sample each
+    assert [(m.arbitration_id, bytes(m.data)) for m in drain(rx, 0.2)] == frames
+    with zs.open_session() as raw:
+        tap = Tap(raw, ch)
+        settle_bursts(sender, rx, taps=[tap])
+        drain(rx, 0.1)
+        tap.drain(0.1)
+        with sender.burst():
+            network.send_frames(frames)
+        got = tap.drain()
+    assert [k for k, _ in got] == [keys.can_burst(ch)]
+    assert [can_frame.unpack(f)[2:6:3] for f in can_frame.split_burst(got[0][1])] == frames
+    assert counters.sent == 6 and sender.sent_frames >= sent + 6
+    with pytest.raises(can_frame.CanFrameError):
+        sender.send_frames([(0x800, b"")])
+
+
 def test_a_burst_of_one_frame_goes_on_its_identifiers_key(zenv, buses):
     ch = "bst1"
     sender, drive = buses(channel=ch), buses(channel=ch, can_filters=exact(0x201, 0x7F0))
