@@ -17,7 +17,9 @@ The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
   the Zenoh MAVLink link ``zenoh:ins``, through the router: what an emulated run
   pays. The feeder sends the frames each drive sent in a cycle as one burst (one
   Zenoh sample: ``ZenohCanBus.burst``), as the drive rack will; ``--no-bursts``
-  sends one sample per frame, to compare.
+  sends one sample per frame, to compare; ``--feed rack`` sends a cycle's frames
+  of all three drives as one burst, as one process for the three drives
+  (``--drives rack``) sends them.
 - ``udp_multicast``: python-can's kernel socket bus (one UDP datagram per frame),
   the stand-in for SocketCAN ``can0``, which this kernel lacks. The controller's
   run config says only ``[can] interface = "udp_multicast", channel =
@@ -57,7 +59,7 @@ the estimate errs high.
 
 Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
     [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
-    [--no-bursts]
+    [--no-bursts | --feed drives|rack]
 """
 
 from __future__ import annotations
@@ -155,11 +157,17 @@ def context_switches(pid: int) -> int:
 
 
 def run_once(
-    mcap: Path, duration: float, workdir: Path, carrier: str = "zenoh", bursts: bool = True
+    mcap: Path,
+    duration: float,
+    workdir: Path,
+    carrier: str = "zenoh",
+    bursts: bool = True,
+    feed: str = "drives",
 ) -> dict:
     cycles = recorded_cycles(mcap)
     bursts = bursts and carrier == "zenoh"
-    groups = [by_node(frames) for frames, _, _ in cycles]  # one burst each
+    # One burst each: a drive's frames of a cycle, or (a rack) all of them.
+    groups = [by_node(frames) if feed == "drives" else [frames] for frames, _, _ in cycles]
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     isp = [sys.executable, "-m", "isp_hil.cli"]
@@ -271,6 +279,7 @@ def run_once(
         result = {
             "carrier": carrier,
             "bursts": bursts,
+            "feed": feed,
             "cpu_us_per_cycle": cpu / n * 1e6,
             "kernel_us_per_cycle": sys_cpu / n * 1e6,
             "cycles": n,
@@ -432,8 +441,10 @@ def carriers(text: str) -> list[str]:
     return names
 
 
-def feeding(bursts: bool) -> str:
-    return "one burst per drive per cycle" if bursts else "one sample per frame"
+def feeding(bursts: bool, feed: str = "drives") -> str:
+    if not bursts:
+        return "one sample per frame"
+    return "one burst per drive per cycle" if feed == "drives" else "one burst per cycle (a rack)"
 
 
 def report(carrier: str, runs: list[dict]) -> str:
@@ -445,7 +456,7 @@ def report(carrier: str, runs: list[dict]) -> str:
     kernel = [r["kernel_us_per_cycle"] for r in runs]
     return (
         f"controller alone, fed at 1 kHz, CAN on {carrier} "
-        f"(drive frames fed {feeding(runs[0]['bursts'])}): CPU per cycle median "
+        f"(drive frames fed {feeding(runs[0]['bursts'], runs[0]['feed'])}): CPU per cycle median "
         f"{statistics.median(per_cycle):.0f} us "
         f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us), "
         f"of it in the kernel {', '.join(f'{x:.0f}' for x in kernel)} us; "
@@ -472,6 +483,13 @@ def main() -> None:
         help="zenoh carrier: feed one Zenoh sample per drive frame (default: each drive's "
         "frames of a cycle as one burst)",
     )
+    parser.add_argument(
+        "--feed",
+        choices=("drives", "rack"),
+        default="drives",
+        help="zenoh carrier with bursts: a burst per drive per cycle, as a process per "
+        "drive sends them (default), or one per cycle, as a rack of the three sends them",
+    )
     # One udp_multicast run, in the namespace run_in_namespace made: its JSON on stdout.
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
@@ -483,7 +501,9 @@ def main() -> None:
         return
     runs: dict[str, list[dict]] = {c: [] for c in args.can_carrier}
     if "zenoh" in runs:
-        print(f"zenoh carrier: drive frames fed {feeding(not args.no_bursts)}", flush=True)
+        print(
+            f"zenoh carrier: drive frames fed {feeding(not args.no_bursts, args.feed)}", flush=True
+        )
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         mcap = args.recording or tmp / "lockstep.mcap"
@@ -497,7 +517,9 @@ def main() -> None:
                 workdir = tmp / f"ctl{i}-{carrier}"
                 workdir.mkdir()
                 if carrier == "zenoh":
-                    run = run_once(mcap, args.duration, workdir, bursts=not args.no_bursts)
+                    run = run_once(
+                        mcap, args.duration, workdir, bursts=not args.no_bursts, feed=args.feed
+                    )
                 else:
                     run = run_in_namespace(mcap, args.duration, workdir, i)
                 print(json.dumps(run), flush=True)
