@@ -162,6 +162,23 @@ def test_outputs_of_successive_steps_are_separate_arrays():
     np.testing.assert_array_equal(a.w_int, w_int_a)
 
 
+@pytest.mark.parametrize("kind", ["stc", "stc-hosmo", "ppi", "ctpid"])
+def test_a_laws_output_vector_is_its_telemetry_record(kind):
+    """The services publish a step's output vector as its telemetry values: they must
+    be what ``ControllerTelemetry.output_values`` makes of the output's fields (NaN
+    where the law has no such quantity, roll, pitch and yaw of the error)."""
+    from bus_schemas.messages import ControllerTelemetry
+
+    law = make_controller(ControllerConfig(kind=kind))
+    rng = np.random.default_rng(3)
+    for k in range(5):
+        q, dq = rng.normal(0, 0.2, 3), rng.normal(0, 0.5, 3)
+        out = law.step(k * 1e-3, q, None if kind == "stc-hosmo" else dq, ins_at_rest(k * 1e-3))
+        want = ControllerTelemetry.output_values(out.tau, out, quat.to_rpy)
+        np.testing.assert_array_equal(out.vector, want)  # NaN where NaN
+    assert np.isfinite(out.vector[K.OUT_RPY_ERR : K.OUT_RPY_ERR + 3]).all()
+
+
 def test_joint_hold_pulls_back_to_the_held_angles():
     sup = ControlSupervisor(lambda: make_controller(ControllerConfig(kind="stc")), False)
     q = np.array([0.3, -0.2, 0.1])

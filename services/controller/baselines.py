@@ -27,7 +27,7 @@ class PpiController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ppi_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], e=v[E])
+        return ControlOutput(v[TAU], e=v[E], vector=v)
 
 
 class CtpidController(ControllerBase):
@@ -37,4 +37,4 @@ class CtpidController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ctpid_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], e=v[E])
+        return ControlOutput(v[TAU], e=v[E], vector=v)

@@ -60,8 +60,11 @@ ST_PENDING = 25  # 3: torque commanded but not yet applied (actuation delay 1)
 ST_INTEGRAL = 28  # 3: the baselines' integral
 ST_SIZE = 31
 
-# A step's output vector.
-OUT_TAU, OUT_S_X, OUT_S_Y, OUT_DQ_HAT, OUT_E, OUT_W_INT, OUT_SIZE = 0, 3, 6, 9, 12, 16, 19
+# A step's output vector, in the order of a ControllerTelemetry record's values
+# (bus_schemas.messages): a cycle's telemetry is the vector as it is. NaN where a
+# law has no such quantity.
+OUT_TAU, OUT_S_X, OUT_S_Y, OUT_DQ_HAT = 0, 3, 6, 9
+OUT_W_INT, OUT_RPY_ERR, OUT_E, OUT_SIZE = 12, 15, 18, 22
 
 # A body of the nominal chain: joint placement in the parent (translation,
 # rotation row-major), joint axis, mass, centre of mass and inertia about it (row-major).
@@ -581,6 +584,13 @@ def _tracking(t, q, dq, ins, cfg, state):
 
 
 @njit(cache=True)
+def _error_into(out, e):
+    """The quaternion error into the output vector, with its roll, pitch and yaw."""
+    out[OUT_E : OUT_E + 4] = e
+    out[OUT_RPY_ERR : OUT_RPY_ERR + 3] = quat.to_rpy(e)
+
+
+@njit(cache=True)
 def _stc_outer(t, q, dq, ins, cfg, state, out):
     """Eqs. (29)-(30): the joint acceleration w the outer loop asks for; writes s_y, e."""
     g = cfg[CFG_GAINS : CFG_GAINS + 8]
@@ -592,7 +602,7 @@ def _stc_outer(t, q, dq, ins, cfg, state, out):
     w = _solve3(J_hat, rhs)
     z_y += cfg[CFG_H] * np.sign(s_y)
     out[OUT_S_Y : OUT_S_Y + 3] = s_y
-    out[OUT_E : OUT_E + 4] = e
+    _error_into(out, e)
     return w, R0, a0, w0
 
 
@@ -682,7 +692,7 @@ def ppi_step(t, q, dq, ins, cfg, body, state):
     u = _mv(mass_matrix(q, body), kv * joint_rate_error + ki * integral)
     if _clip_into(out, u, cfg[CFG_LIMIT]):
         integral += cfg[CFG_H] * joint_rate_error
-    out[OUT_E : OUT_E + 4] = e
+    _error_into(out, e)
     return out
 
 
@@ -703,7 +713,7 @@ def ctpid_step(t, q, dq, ins, cfg, body, state):
     u = _mv(mass_matrix(q, body), ddq) + tau_d
     if _clip_into(out, u, cfg[CFG_LIMIT]):
         integral += cfg[CFG_H] * rot_error
-    out[OUT_E : OUT_E + 4] = e
+    _error_into(out, e)
     return out
 
 

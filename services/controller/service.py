@@ -227,7 +227,10 @@ class ControllerService:
         before the next SYNC, so a recording has it in the cycle it belongs to.
         cycle_us: real time, from the cycle's start to its RPDOs sent."""
         k, t, active, tau, out = self._to_record
-        values = messages.ControllerTelemetry.output_values(tau, out, quat.to_rpy)
+        if out is None or out.vector is None:
+            values = messages.ControllerTelemetry.output_values(tau, out, quat.to_rpy)
+        else:  # the law's output vector is in the record's order
+            values = out.vector.tolist()
         self.runtime.publish(
             self.telemetry_key, messages.ControllerTelemetry.pack(k, t, active, values)
         )

@@ -27,17 +27,19 @@ W_INT = slice(K.OUT_W_INT, K.OUT_W_INT + 3)
 
 class ControlOutput:
     """One step of a law. ``tau`` is within the torque limit; the other fields are
-    None where a law has no such quantity."""
+    None where a law has no such quantity. ``vector``: the kernel's output vector
+    they are views of, in telemetry order (``K.OUT_*``)."""
 
-    __slots__ = ("tau", "s_x", "s_y", "dq_hat", "e", "w_int")
+    __slots__ = ("tau", "s_x", "s_y", "dq_hat", "e", "w_int", "vector")
 
-    def __init__(self, tau, s_x=None, s_y=None, dq_hat=None, e=None, w_int=None):
+    def __init__(self, tau, s_x=None, s_y=None, dq_hat=None, e=None, w_int=None, vector=None):
         self.tau = tau  # commanded joint torque, N m
         self.s_x = s_x
         self.s_y = s_y
         self.dq_hat = dq_hat  # observer's joint-rate estimate
         self.e = e  # quaternion error as the controller sees it
         self.w_int = w_int  # int w dt (the inner surface's reference rate)
+        self.vector = vector
 
 
 class ControllerBase:
@@ -101,7 +103,7 @@ class StcController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.stc_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], v[S_X], v[S_Y], None, v[E], v[W_INT])
+        return ControlOutput(v[TAU], v[S_X], v[S_Y], None, v[E], v[W_INT], v)
 
 
 class StcHosmoController(StcController):
@@ -114,4 +116,4 @@ class StcHosmoController(StcController):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray | None, ins: InsSample) -> ControlOutput:
         v = K.stc_hosmo_step(float(t), q, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], v[S_X], v[S_Y], v[DQ_HAT], v[E], v[W_INT])
+        return ControlOutput(v[TAU], v[S_X], v[S_Y], v[DQ_HAT], v[E], v[W_INT], v)
