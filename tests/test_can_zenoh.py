@@ -872,6 +872,29 @@ def test_send_frames_puts_what_send_frame_puts_one_by_one(zenv, buses):
         sender.send_frames([(0x800, b"")])
 
 
+def test_a_burst_holding_a_stamped_identifier_comes_as_messages(zenv, buses):
+    """With ``stamped_ids`` a burst holding a frame with one of them comes to
+    ``on_receive_many`` as messages, with the sender's timestamps (a drive reads
+    SYNC's in real time), which pairs do not carry; any other burst still as pairs."""
+    many, pairs = [], []
+    receiver = buses(
+        channel="stamped",
+        can_filters=exact(0x080, 0x201),
+        on_receive=lambda msg: None,
+        on_receive_many=many.append,
+        on_receive_data=pairs.append,
+        stamped_ids=[0x080],
+    )
+    encode = can_frame.encode_standard
+    rpdos = [encode(0x201, b"\x01", 5, 1.5), encode(0x201, b"\x02", 5, 2.5)]
+    receiver._deliver_burst(can_frame.encode_burst(rpdos))
+    receiver._deliver_burst(can_frame.encode_burst([rpdos[0], encode(0x080, b"", 5, 4.5)]))
+    assert pairs == [[(0x201, b"\x01"), (0x201, b"\x02")]]
+    assert [[(m.arbitration_id, bytes(m.data), m.timestamp) for m in b] for b in many] == [
+        [(0x201, b"\x01", 1.5), (0x080, b"", 4.5)]
+    ]
+
+
 def test_a_burst_of_one_frame_goes_on_its_identifiers_key(zenv, buses):
     ch = "bst1"
     sender, drive = buses(channel=ch), buses(channel=ch, can_filters=exact(0x201, 0x7F0))

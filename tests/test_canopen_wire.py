@@ -614,6 +614,82 @@ def test_frames_given_as_pairs_are_handled_as_messages_are(buses, other_buses):
     assert twin.counters.bad_dlc == 2 and twin.counters.unknown_id == 2
 
 
+def test_drive_frames_given_as_pairs_are_handled_as_messages_are(buses, other_buses):
+    """``DriveNode.handle_data`` (a Zenoh burst's frames as (COB-ID, data)) leaves a
+    drive where ``handle`` leaves it: twin drives, on a channel of their own, fed
+    each frame the rig's drives get, good and bad, as pairs, send the same frames,
+    tell the same torques and count the same, through boot, enable, torque, an RPDO
+    timeout's fault and its reset, an SDO read and an NMT stop."""
+    rig = LockstepRig(buses)
+    twin_torques: dict[int, list[tuple[float, float]]] = {n: [] for n in NODES}
+    twins = {
+        n: DriveNode(
+            other_buses(),
+            n,
+            CiA402Drive(),
+            on_torque=lambda t, tau, n=n: twin_torques[n].append((t, tau)),
+        )
+        for n in NODES
+    }
+    twin_sniffer = other_buses()
+    for n, drive in rig.drives.items():
+        twin, handle, advance_to = twins[n], drive.handle, drive.advance_to
+
+        def both(msg, t=None, twin=twin, handle=handle):
+            if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+                twin.handle_data([(msg.arbitration_id, bytes(msg.data))], t)
+            else:  # not a classic 11-bit data frame: never a pair
+                twin.handle(msg, t)
+            return handle(msg, t)
+
+        def advance_both(t, twin=twin, advance_to=advance_to):
+            twin.advance_to(t)
+            advance_to(t)
+
+        drive.handle, drive.advance_to = both, advance_both
+        twin.start(rig.t)
+    rig.boot()
+    run_to_enabled(rig)
+    for k in range(12):
+        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5 * k}, rpdos=not 3 <= k < 8)
+    rig.master.fault_reset()
+    for _ in range(8):
+        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+    injector = buses()
+    for msg in (
+        can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10", is_extended_id=False),  # short
+        can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False),  # unknown id
+        can.Message(arbitration_id=0x201, data=bytes(4), is_extended_id=True),  # 29-bit
+        can.Message(arbitration_id=0x201, is_remote_frame=True, dlc=4, is_extended_id=False),
+        can.Message(arbitration_id=0x000, data=b"\x81", is_extended_id=False),  # NMT, 1 byte
+        can.Message(
+            arbitration_id=0x602, data=b"\x40\x41\x60\x00" + bytes(4), is_extended_id=False
+        ),
+    ):
+        injector.send(msg)
+    rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+    rig.master.send_nmt(drive_profile.NMT_STOP, 3)
+    for _ in range(3):
+        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+
+    def sent_by_drives(cob_id: int) -> bool:
+        what = drive_profile.describe_cob_id(cob_id)
+        return what is not None and what[1] in NODES and (cob_id >> 7) in (1, 3, 5, 11, 14)
+
+    twin_frames = []
+    while (msg := twin_sniffer.recv(0)) is not None:
+        twin_frames.append((msg.arbitration_id, bytes(msg.data)))
+    assert twin_frames == [(cob, data) for _, cob, data in rig.frames if sent_by_drives(cob)]
+    assert {0x81, 0x82, 0x83, 0x582} <= {cob for cob, _ in twin_frames}  # EMCYs, SDO answer
+    for n, drive in rig.drives.items():
+        twin = twins[n]
+        assert twin_torques[n] == rig.torques[n]
+        assert twin.counters == drive.counters
+        assert (twin.nmt_state, twin.outputs) == (drive.nmt_state, drive.outputs)
+    c = twins[1].counters  # its RPDO short, the NMT short; 0x123, the 29-bit frame
+    assert c.bad_dlc == 2 and c.unknown_id == 2 and c.ignored and c.foreign and c.handled
+
+
 def test_heartbeats_follow_simulated_time(buses):
     rig = LockstepRig(buses)
     rig.boot()

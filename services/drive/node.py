@@ -9,8 +9,9 @@ pre-operational, reset node, reset communication), the heartbeat producer
 and the EMCYs the model reports.
 
 Time is handed in, never read: ``advance_to(t)`` produces heartbeats and runs the
-drive's monitors; ``handle(msg, t)`` processes one received frame; ``sync(msg, t)``
-is the two for a SYNC at t, with one step of the model. Two ways to feed frames:
+drive's monitors; ``handle(msg, t)`` processes one received frame (``handle_data``
+frames given as (COB-ID, data) pairs); ``sync(msg, t)`` is the two for a SYNC at t,
+with one step of the model. Two ways to feed frames:
 
 - lockstep (default, ``notifier=False``): the service reads the bus itself and
   calls ``handle(msg, t)`` for every frame in arrival order, then
@@ -39,7 +40,7 @@ import logging
 import operator
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 
 import can
@@ -208,6 +209,23 @@ class DriveNode(FrameTime):
         self._deliver(events)
         return ok
 
+    def handle_data(self, frames: Iterable[tuple[int, bytes]], t: float | None = None) -> None:
+        """``handle`` of classic data frames with 11-bit identifiers, given as
+        ``(COB-ID, data)`` pairs (a Zenoh burst's, with no ``can.Message`` made): the
+        same handlers, checks, counts and torque events, in order, under one hold of
+        the lock and at one time."""
+        with self._lock:
+            t = self._time(t)
+            c = self.counters
+            consume = self._consume
+            for cob_id, data in frames:
+                c.received += 1  # what screen counts of a data frame
+                consume(cob_id, data, t)
+            if not self._events:  # no torque callback, or nothing to tell it
+                return
+            events = self._take_events()
+        self._deliver(events)
+
     def advance_to(self, t: float) -> None:
         """Advance simulated time: heartbeat when due, the drive's monitors and stops."""
         with self._lock:
@@ -304,11 +322,12 @@ class DriveNode(FrameTime):
     # --- frame handling ------------------------------------------------------------------------
 
     def _handle(self, msg: can.Message, t: float) -> bool:
+        frame = screen(msg, self.counters)
+        return frame is not None and self._consume(*frame, t)
+
+    def _consume(self, cob_id: int, data: bytes, t: float) -> bool:
+        """A received data frame to its handler; True if it was consumed."""
         c = self.counters
-        frame = screen(msg, c)
-        if frame is None:
-            return False
-        cob_id, data = frame
         if self._pdo_dirty:
             self._load_pdo_config()
         rx = self._rx.get(cob_id)

@@ -19,7 +19,8 @@ its one message of the step (its torque and the frames it sent in the cycle,
 a SYNC wait until that SYNC has been handled. Real time: frames are handled as
 they come; each drive counts the cycles it missed (no RPDO between two SYNCs,
 CiA 301) and the SYNC-to-RPDO latency. Either way every input is handled on the
-thread it arrives on (``Runtime.run_inline``).
+thread it arrives on (``Runtime.run_inline``), a Zenoh burst's frames as (COB-ID,
+data) pairs, in order, as their messages would be (``DriveNode.handle_data``).
 """
 
 from __future__ import annotations
@@ -157,7 +158,14 @@ class DriveService:
         self.n_steps = int(round(scenario.duration_s / self.h))
         self.lockstep = cfg.run.clock == "lockstep"
         ids = sorted({i for n in node_ids for i in consumed_ids(n)})
-        self.bus = open_can_bus(runtime, ids)
+        # A Zenoh burst's frames as one event, no can.Message made; in real time a
+        # burst holding SYNC comes as messages: on_sync_realtime reads its timestamp.
+        self.bus = open_can_bus(
+            runtime,
+            ids,
+            data_events=True,
+            stamped_ids=() if self.lockstep else (drive_profile.SYNC_ID,),
+        )
         plan = load_fault_plan(cfg.run.faults)  # read once for the process's drives
         self.axes = [DriveAxis(runtime, n, self.bus, scenario, plan) for n in node_ids]
         #: The drives a received frame is for: all of them for NMT, SYNC and the
@@ -199,6 +207,12 @@ class DriveService:
         for axis in self.consumers.get(msg.arbitration_id, ()):
             axis.node.handle(msg, t)
 
+    def handle_pair(self, frame: tuple[int, bytes], t: float) -> None:
+        """``handle`` of a frame given as (COB-ID, data), a Zenoh burst's."""
+        frames = (frame,)
+        for axis in self.consumers.get(frame[0], ()):
+            axis.node.handle_data(frames, t)
+
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
         s = self.runtime
@@ -218,17 +232,31 @@ class DriveService:
         if kind == "truth":
             self.barrier.arrive("truth", payload.step, payload)
         elif kind == "can":
-            if payload.arbitration_id == drive_profile.SYNC_ID:
-                if self.on_reception and self.syncs and not self.held:
-                    k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
-                    self.publish_torques(k, k * self.h)
-                self.held.append(payload)
-                self.syncs += 1
-                self.barrier.arrive("sync", self.syncs - 1)
-            elif self.held:  # after a SYNC that waits for its truth: after it
-                self.held.append(payload)
-            else:
-                self.handle(payload, self.cycle_t)
+            self.on_lockstep_frame(payload)
+        elif kind == "can_data":  # a burst's frames, as (COB-ID, data)
+            for frame in payload:
+                cob_id, data = frame
+                if cob_id == drive_profile.SYNC_ID or self.held:
+                    # Into held as the message on_step takes (lockstep reads no stamp).
+                    msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+                    self.on_lockstep_frame(msg)
+                else:
+                    self.handle_pair(frame, self.cycle_t)
+
+    def on_lockstep_frame(self, msg: can.Message) -> None:
+        """A frame as it comes: a SYNC waits for its truth, and so does what comes
+        after it; any other frame is handled at once."""
+        if msg.arbitration_id == drive_profile.SYNC_ID:
+            if self.on_reception and self.syncs and not self.held:
+                k = self.syncs - 1  # SYNC k+1 ends cycle k: its torque is the step's
+                self.publish_torques(k, k * self.h)
+            self.held.append(msg)
+            self.syncs += 1
+            self.barrier.arrive("sync", self.syncs - 1)
+        elif self.held:  # after a SYNC that waits for its truth: after it
+            self.held.append(msg)
+        else:
+            self.handle(msg, self.cycle_t)
 
     def on_step(self, k: int, inputs: dict) -> None:
         """SYNC k with the truth of step k: each drive samples, applies, answers; then
@@ -310,6 +338,15 @@ class DriveService:
                     axis.node.handle(msg, t)
                     if cob_id == axis.rpdo_id:
                         axis.on_rpdo_realtime()
+        elif kind == "can_data":  # a burst's frames as (COB-ID, data); no SYNC (stamped_ids)
+            for frame in payload:  # each as the "can" event of its message would be
+                cob_id, frames = frame[0], (frame,)
+                with can_burst(self.bus):
+                    for axis in self.consumers.get(cob_id, ()):
+                        axis.node.handle_data(frames, t)
+                        if cob_id == axis.rpdo_id:
+                            axis.on_rpdo_realtime()
+                self.publish_if_changed(s.step, t)
         self.publish_if_changed(s.step, t)
         s.health()
 

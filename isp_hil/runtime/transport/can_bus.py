@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from collections.abc import Collection
 
 import can
 
@@ -14,7 +15,11 @@ from isp_hil.runtime.transport.socket_reader import bus_fileno, read_can_bus, un
 
 
 def open_can_bus(
-    runtime: Runtime, ids: list[int], receive_own: bool = False, data_events: bool = False
+    runtime: Runtime,
+    ids: list[int],
+    receive_own: bool = False,
+    data_events: bool = False,
+    stamped_ids: Collection[int] = (),
 ) -> can.BusABC:
     """The CAN bus of the run config, receiving only the frames with these ids into
     the runtime's event queue (and, with ``receive_own``, the ones it sends itself
@@ -26,7 +31,10 @@ def open_can_bus(
     Each frame is a ``("can", "", can.Message)`` event. With ``data_events`` (for
     a service that handles them) a Zenoh burst of classic data frames comes as one
     ``("can_data", "", [(identifier, data), ...])`` event instead, with no
-    ``can.Message`` made (``ZenohCanBus``'s ``on_receive_data``)."""
+    ``can.Message`` made (``ZenohCanBus``'s ``on_receive_data``), unless it holds a
+    frame with one of ``stamped_ids``: a service that reads those frames' timestamps
+    (the sender's clock, which pairs do not carry) still gets such a burst's frames
+    as messages."""
     c = runtime.config.can
     filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
     kwargs = {"receive_own_messages": True} if receive_own else {}
@@ -41,6 +49,7 @@ def open_can_bus(
             "on_receive_data": (
                 (lambda frames: runtime.post(("can_data", "", frames))) if data_events else None
             ),
+            "stamped_ids": stamped_ids,
             # A secured run's routers allow each service the keys of its own CAN
             # identifiers (isp_hil.runtime.transport.security) and cannot see inside a
             # burst, which carries any: one frame per sample there (the burst key has

@@ -52,7 +52,9 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   ``on_receive_data``: with it and exact filters, a callable given such a burst as
   ``(identifier, data)`` pairs when it holds classic data frames with 11-bit
   identifiers only (nearly every burst: PDOs, SYNC, heartbeats), with no
-  ``can.Message`` made; other bursts still come as messages.
+  ``can.Message`` made; other bursts still come as messages, and so does a burst
+  holding a frame whose identifier is in ``stamped_ids`` (a receiver that reads
+  those frames' timestamps, which pairs do not carry).
 - ``co_located`` (default True; with ``session`` only): whether other
   subscribers on the shared session may listen on the channel (a group's other
   services). False: the bus publishes to remote sessions only and loops its own
@@ -90,7 +92,7 @@ import struct
 import threading
 import time
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import can
@@ -213,6 +215,7 @@ class ZenohCanBus(can.BusABC):
         on_receive: Callable[[can.Message], None] | None = None,
         on_receive_many: Callable[[list[can.Message]], None] | None = None,
         on_receive_data: Callable[[list[tuple[int, bytes]]], None] | None = None,
+        stamped_ids: Iterable[int] = (),
         bursts: bool = True,
         co_located: bool = True,
         **kwargs: Any,
@@ -220,6 +223,7 @@ class ZenohCanBus(can.BusABC):
         self._on_receive = on_receive
         self._on_receive_many = on_receive_many if on_receive is not None else None
         self._on_receive_data = on_receive_data if on_receive is not None else None
+        self._stamped_ids = frozenset(stamped_ids)
         #: The last burst this bus sent, to drop it whole when it comes back (a shared
         #: session delivers it to this bus's own subscriber) rather than split it.
         self._last_burst: bytes | None = None
@@ -602,7 +606,10 @@ class ZenohCanBus(can.BusABC):
             return  # this bus's own burst, back from its session: only its own frames
         if self._on_receive_data is not None and self._exact_keys:
             data_frames = can_frame.split_burst_data(payload)
-            if data_frames is not None:
+            stamped = self._stamped_ids
+            if data_frames is not None and (
+                not stamped or stamped.isdisjoint([i for i, _, _ in data_frames])
+            ):
                 self._deliver_data(data_frames)
                 return
         try:
