@@ -123,9 +123,10 @@ class ControllerService:
             runtime,
             [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.cyclic_sync else []),
             receive_own=self.cyclic_sync,
-            # A Zenoh burst's frames as one event, no can.Message made; a cyclic SYNC
-            # comes on its own and wants its message (its timestamp).
-            data_events=not self.cyclic_sync,
+            # A Zenoh burst's frames as one event, no can.Message made; but a cyclic
+            # SYNC as its message: its timestamp is when it came.
+            data_events=True,
+            stamped_ids=(drive_profile.SYNC_ID,) if self.cyclic_sync else (),
         )
         self.injector = FaultInjector(
             load_fault_plan(cfg.run.faults), self.scenario.seed, "controller"

@@ -339,14 +339,14 @@ class DriveService:
                     if cob_id == axis.rpdo_id:
                         axis.on_rpdo_realtime()
         elif kind == "can_data":  # a burst's frames as (COB-ID, data); no SYNC (stamped_ids)
-            for frame in payload:  # each as the "can" event of its message would be
-                cob_id, frames = frame[0], (frame,)
-                with can_burst(self.bus):
+            with can_burst(self.bus):  # what the drives answer: one Zenoh sample
+                for frame in payload:  # in order, each as its message would be
+                    cob_id = frame[0]
                     for axis in self.consumers.get(cob_id, ()):
-                        axis.node.handle_data(frames, t)
+                        axis.node.handle_data((frame,), t)
                         if cob_id == axis.rpdo_id:
                             axis.on_rpdo_realtime()
-                self.publish_if_changed(s.step, t)
+        # Once an event: the torques a burst's RPDOs set (on reception) in one message.
         self.publish_if_changed(s.step, t)
         s.health()
 
