@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import sys
 import time
 from array import array
@@ -296,6 +297,7 @@ class DriveService:
         for axis in self.axes:
             axis.node.start(0.0)
         self.last_torques = None
+        self.last_sync_t = -math.inf  # when the last SYNC was handled (t)
         s.ready()
         self.finished = False
 
@@ -321,14 +323,20 @@ class DriveService:
                 self.finished = True
                 s.wake.set()
                 return
-            # The monitors run on the plant's steps too: a drive whose master has
-            # gone quiet (no SYNC, no RPDO) must still see its watchdog expire.
+            # The monitors run on the plant's steps too once SYNCs stop: a drive whose
+            # master has gone quiet (no SYNC, no RPDO) must still see its watchdog
+            # expire. While SYNCs come, each SYNC steps the drive, as in lockstep.
+            if t - self.last_sync_t <= self.h:
+                s.health()
+                return
             for axis in self.axes:
                 axis.node.advance_to(t)
         elif kind == "can":
             msg = payload
             cob_id = msg.arbitration_id
             with can_burst(self.bus):  # the TPDOs a SYNC brings: one Zenoh sample
+                if cob_id == drive_profile.SYNC_ID:
+                    self.last_sync_t = t
                 for axis in self.consumers.get(cob_id, ()):
                     if cob_id == drive_profile.SYNC_ID:
                         axis.on_sync_realtime(msg)
