@@ -192,17 +192,15 @@ class ControllerService:
     def control(self, k: int, t: float) -> None:
         """One control step, through the supervisor: torques from the latest measurements,
         or zero while data are missing or stale."""
-        states = self.node_states
-        enabled = all(st.state == Cia402State.OPERATION_ENABLED for st in states)
-        times = [
-            None
-            if st.last_tpdo1_t is None or st.last_tpdo2_t is None
-            else min(st.last_tpdo1_t, st.last_tpdo2_t)
-            for st in states
-        ]
+        enabled, times, q, dq = True, [], [], []  # one pass over the drives
+        for st in self.node_states:
+            enabled = enabled and st.state is Cia402State.OPERATION_ENABLED
+            t1, t2 = st.last_tpdo1_t, st.last_tpdo2_t
+            times.append(None if t1 is None or t2 is None else min(t1, t2))
+            q.append(st.position_rad)
+            dq.append(st.velocity_rad_s)
         ok, joints_ok = self.supervisor.fresh(t, enabled, times, self.ins)
-        q = np.array([st.position_rad for st in states])
-        dq = np.array([st.velocity_rad_s for st in states])
+        q, dq = np.array(q), np.array(dq)
         result = self.supervisor.step(t, ok, q, dq, self.ins, joints_ok)
         if result.event == "on":
             self.runtime.info("drives enabled: control on", t=t)
@@ -393,9 +391,11 @@ class ControllerService:
                     break
                 k = int(round(t / self.h))
                 self.faulty.advance(k, t)
-                self.supervise()
                 self.open(k, t, cycle_start)
                 self.master.sync(t)
+                # After SYNC, which is on the critical path: what this asks of the
+                # drives (NMT start, fault reset, targets) goes with the next frames.
+                self.supervise()
             if deadline_s:
                 time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
                 with s.exclusive():

@@ -473,7 +473,7 @@ class DriveNode(FrameTime):
             out.error_register,
             0,
         )
-        send = self.network.send_frame
+        frames = []
         sync_count = self._sync_count
         for number, cob_id, tt, pack, pick in self._tpdo_codecs:
             if tt >= 1 and sync_count % tt:
@@ -483,7 +483,9 @@ class DriveNode(FrameTime):
                 if self._tpdo_last.get(number) == data:
                     continue  # acyclic synchronous: only when changed
                 self._tpdo_last[number] = data
-            send(cob_id, data)
+            frames.append((cob_id, data))
+        if frames:
+            self.network.send_frames(frames)
 
     # --- NMT state and configuration -----------------------------------------------------------
 
