@@ -186,9 +186,14 @@ class PlantTruth:
     rpy_err: np.ndarray  # true camera orientation error (roll, pitch, yaw), rad
 
     def encode(self) -> bytes:
-        return _TRUTH.pack(
-            LAYOUT_VERSION, self.step, self.t, *self.q, *self.dq, *self.tau, *self.rpy_err
-        )
+        return PlantTruth.pack(self.step, self.t, self.q, self.dq, self.tau, self.rpy_err)
+
+    @staticmethod
+    def pack(step: int, t: float, q, dq, tau, rpy_err) -> bytes:
+        """The wire bytes of a truth from its fields, with no PlantTruth made (the
+        plant's step): its twelve values as floats in one go."""
+        values = np.concatenate((q, dq, tau, rpy_err), dtype=float).tolist()
+        return _TRUTH.pack(LAYOUT_VERSION, step, t, *values)
 
     @staticmethod
     def decode(payload: bytes) -> PlantTruth:

@@ -201,6 +201,21 @@ def test_the_drives_read_of_the_truth_has_its_joints_and_refuses_what_decode_ref
                 decode(payload)
 
 
+def test_a_truth_packed_from_its_fields_is_its_layout():
+    """``PlantTruth.pack`` (the plant's step, no PlantTruth made) writes the layout:
+    version, step, t and the twelve values in order, from arrays or sequences."""
+    import struct
+
+    q, dq, tau, rpy = [0.1, -0.2, 0.3], [1.0, 2.0, -3.0], [4.5, 0.0, -1e-9], [1e-5, 2e-5, 3e-5]
+    want = struct.pack("<BQd12d", messages.LAYOUT_VERSION, 42, 0.042, *q, *dq, *tau, *rpy)
+    arrays = [np.array(v) for v in (q, dq, tau, rpy)]
+    assert messages.PlantTruth.pack(42, 0.042, *arrays) == want
+    assert messages.PlantTruth.pack(42, 0.042, q, dq, tau, rpy) == want
+    assert messages.PlantTruth(42, 0.042, *arrays).encode() == want
+    with pytest.raises(struct.error):
+        messages.PlantTruth.pack(42, 0.042, q[:2], dq, tau, rpy)
+
+
 def test_a_schedule_behind_by_whole_periods_skips_back_to_the_grid():
     schedule = RealTimeSchedule(1.0, t0=time.monotonic() - 5.5)  # now in cycle 5
     assert schedule.next_cycle(6) == (7, 0)  # ahead of the clock: the next one

@@ -107,7 +107,7 @@ class PlantRun:
         rpy_err, s_y = self.truth_errors.evaluate_row(t, s.q, s.dq, self.feed.rows(k, 1)[0])
         self.runtime.step, self.runtime.t = k, t
         self.runtime.publish(
-            keys.plant_truth(), messages.PlantTruth(k, t, s.q, s.dq, self.tau, rpy_err).encode()
+            keys.plant_truth(), messages.PlantTruth.pack(k, t, s.q, s.dq, self.tau, rpy_err)
         )
         if k % messages.TICK_EVERY_STEPS == 0:
             self.runtime.publish(keys.clock_tick(), messages.ClockTick(k, t).encode())
