@@ -18,6 +18,7 @@ vessel's motion is fetched off Zenoh's thread, whose reply it needs.
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 from collections.abc import Callable
@@ -75,6 +76,11 @@ def run(runtime: Runtime) -> int:
         return 1  # one datagram: the sample's packets in one write
 
     lockstep = cfg.run.clock == "lockstep"
+    # A first sample on a copy of the model, before it says it is ready: loading its
+    # compiled kernels and the vessel's first motion took 0.3-0.5 s in the first
+    # sample of a real-time run, while the plant's clock ran and the controller,
+    # which waits for a fresh INS, held the torque at zero.
+    copy.deepcopy(model).sample_now(feed.at(0, 0))
     # Its clock, subscribed before it says it is ready: the plant starts then.
     if lockstep:
         runtime.subscribe(keys.clock_open("ins"), "open", messages.ClockTick.decode)
