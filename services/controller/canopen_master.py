@@ -428,13 +428,11 @@ class CanopenMaster(FrameTime):
     def set_torques(self, torques: Mapping[int, float] | Sequence[float]) -> None:
         """Torques by node id, or a sequence in the order of ``node_ids``; a NaN raises
         ValueError, and the torques before it in the order given are set."""
-        items = (
-            zip(self.node_ids, torques, strict=True)
-            if type(torques) in (list, tuple)  # a cycle's: no ABC check
-            else torques.items()
-            if isinstance(torques, Mapping)
-            else zip(self.node_ids, torques, strict=True)
-        )
+        # A cycle's list skips the ABC check.
+        if type(torques) not in (list, tuple) and isinstance(torques, Mapping):
+            items = torques.items()
+        else:
+            items = zip(self.node_ids, torques, strict=True)
         nodes = self._nodes
         with self._lock:
             for n, tau in items:

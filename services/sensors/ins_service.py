@@ -76,10 +76,10 @@ def run(runtime: Runtime) -> int:
         return 1  # one datagram: the sample's packets in one write
 
     lockstep = cfg.run.clock == "lockstep"
-    # A first sample on a copy of the model, before it says it is ready: loading its
-    # compiled kernels and the vessel's first motion took 0.3-0.5 s in the first
-    # sample of a real-time run, while the plant's clock ran and the controller,
-    # which waits for a fresh INS, held the torque at zero.
+    # A first sample on a copy of the model, before it says it is ready: else loading
+    # its compiled kernels and the vessel's first motion make a real-time run's first
+    # sample late, while the plant's clock runs and the controller, which waits for a
+    # fresh INS, holds the torque at zero (README, Known limits, session 17).
     copy.deepcopy(model).sample_now(feed.at(0, 0))
     # Its clock, subscribed before it says it is ready: the plant starts then.
     if lockstep:
