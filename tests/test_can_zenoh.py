@@ -705,6 +705,19 @@ def settle_bursts(sender, *receivers, taps=(), timeout: float = 5.0) -> None:
         tap.drain(0.02)
 
 
+def settle_callback(sender, got: list, timeout: float = 5.0) -> None:
+    """Send bursts of ``sender`` until a callback has put something in ``got``: its
+    bus's burst subscription has reached the router. Then a pause for stragglers."""
+    deadline = time.monotonic() + timeout
+    while not got:
+        assert time.monotonic() < deadline, "the burst key's subscription never arrived"
+        with sender.burst():
+            sender.send_frame(0x7F0, b"settle")
+            sender.send_frame(0x7F0, b"settle")
+        time.sleep(0.05)
+    time.sleep(0.1)
+
+
 def exact(*ids: int) -> list[dict]:
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
@@ -765,14 +778,7 @@ def test_send_frame_puts_what_send_puts_and_a_burst_comes_to_on_receive_many_who
     )
     plain = buses(channel=ch, can_filters=exact(0x080, 0x201, 0x7F0))
     settle_bursts(sender, plain)
-    deadline = time.monotonic() + 5.0
-    while not many:  # the drive's burst subscription has reached the router
-        assert time.monotonic() < deadline
-        with sender.burst():
-            sender.send_frame(0x7F0, b"settle")
-            sender.send_frame(0x7F0, b"settle")
-        time.sleep(0.05)
-    time.sleep(0.1)
+    settle_callback(sender, many)  # the drive's burst subscription has reached the router
     drain(plain, 0.05)
     single.clear()
     many.clear()
@@ -809,14 +815,7 @@ def test_a_burst_of_data_frames_comes_to_on_receive_data_as_pairs(zenv, buses):
         on_receive_many=many.append,
         on_receive_data=pairs.append,
     )
-    deadline = time.monotonic() + 5.0
-    while not pairs:  # the burst subscription has reached the router
-        assert time.monotonic() < deadline
-        with sender.burst():
-            sender.send_frame(0x7F0, b"settle")
-            sender.send_frame(0x7F0, b"settle")
-        time.sleep(0.05)
-    time.sleep(0.1)
+    settle_callback(sender, pairs)  # the burst subscription has reached the router
     single.clear(), many.clear(), pairs.clear()
     with sender.burst():
         sender.send_frame(0x201, b"\x0f\x00\x10\x00")
