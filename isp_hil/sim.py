@@ -26,7 +26,6 @@ from numba import njit
 from bus_schemas.drive_profile import SYNC_ID
 from bus_schemas.mavlink_ins import QUATERNION_NORM_TOLERANCE, InsDecoder, InsEncoder
 from bus_schemas.pdo import RPDO1, TPDO1, TPDO2
-from isp_hil.core import quaternion as quat
 from isp_hil.core.base_motion import (
     MOTION_A,
     MOTION_COLUMNS,
@@ -46,6 +45,7 @@ from isp_hil.runtime.scenario import Scenario
 from isp_hil.runtime.startup import startup_done
 from services.controller import kernels as K
 from services.controller.controllers import make_controller
+from services.controller.stc import telemetry_values
 from services.controller.supervisor import INS_STALE_S, ControlSupervisor
 from services.plant import chain
 from services.plant.model import Plant, PlantState
@@ -264,7 +264,7 @@ class Recording:
     _tau = np.zeros(3)
 
     def telemetry_values(self, result) -> list[float]:
-        return self.messages.ControllerTelemetry.output_values(result.tau, result.out, quat.to_rpy)
+        return telemetry_values(result.tau, result.out)
 
 
 class _CanMessage:
@@ -450,7 +450,8 @@ def _fused_steps(
         )  # fmt: skip
         stepped = _record_and_step(
             table, k, out[K.OUT_TAU : K.OUT_TAU + 3] if finite else zero, True, rated,
-            drive_limit, held, delay, rpy_err, s_y_true, finite, out[K.OUT_E : K.OUT_E + 4],
+            drive_limit, held, delay, rpy_err, s_y_true, finite,
+            out[K.OUT_RPY_ERR : K.OUT_RPY_ERR + 3],
             out[K.OUT_S_X : K.OUT_S_X + 3], out[K.OUT_S_Y : K.OUT_S_Y + 3],
             out[K.OUT_W_INT : K.OUT_W_INT + 3], out[K.OUT_DQ_HAT : K.OUT_DQ_HAT + 3],
             sliding, observer, body, friction, use_friction, plant_limit, h, base_rows, i, x,
@@ -465,7 +466,7 @@ def _fused_steps(
 @njit(cache=True)
 def _record_and_step(
     table, k, tau_in, quantize, rated, drive_limit, held, delay, rpy_err, s_y_true, has_out,
-    e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
+    rpy_meas, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
     body, friction, use_friction, plant_limit, h, base_rows, i, x,
 ) -> bool:  # fmt: skip
     """The torque the drives apply, the step's row of the series, then the plant's step.
@@ -495,7 +496,7 @@ def _record_and_step(
         row[COL_TAU + j] = tau
         row[COL_RPY_ERR + j] = rpy_err[j]
     if has_out:
-        row[COL_RPY_ERR_MEAS : COL_RPY_ERR_MEAS + 3] = quat.to_rpy(e)
+        row[COL_RPY_ERR_MEAS : COL_RPY_ERR_MEAS + 3] = rpy_meas  # the law's, of its error
         if sliding:
             for j in range(3):
                 row[COL_S_X + j] = x[3 + j] - w_int[j]
@@ -541,7 +542,7 @@ def _warm_up(scenario: Scenario, plant: Plant, feed: VesselFeed, truth_errors) -
     rpy_err, s_y = truth_errors.evaluate(0.0, q, dq, base)
     _record_and_step(
         np.empty((1, SERIES_WIDTH)), 0, np.zeros(3), True, 1.0, 1.0, np.zeros(3), 1, rpy_err,
-        s_y, True, quat.IDENTITY, _NO_VALUE, _NO_VALUE, _NO_VALUE, _NO_VALUE, True, True,
+        s_y, True, _NO_VALUE, _NO_VALUE, _NO_VALUE, _NO_VALUE, _NO_VALUE, True, True,
         plant.body, plant.friction_params, plant.enable_friction, plant.torque_limit, 1e-3,
         feed.base_rows, i, x,
     )  # fmt: skip
@@ -720,16 +721,16 @@ def run(
         rpy_err, s_y_true = evaluate(t, q_true, dq_true, vessel.bases[i // 2])
         tau_in = result.tau if fast else buses.command(k, t, result.tau)
         if out is None:
-            e, s_x_meas, s_y_meas, w_int, dq_hat = (quat.IDENTITY,) + (_NO_VALUE,) * 4
+            rpy_meas, s_x_meas, s_y_meas, w_int, dq_hat = (_NO_VALUE,) * 5
         else:
-            e = out.e
+            rpy_meas = out.vector[K.OUT_RPY_ERR : K.OUT_RPY_ERR + 3]
             s_x_meas = _NO_VALUE if out.s_x is None else out.s_x
             s_y_meas = _NO_VALUE if out.s_y is None else out.s_y
             w_int = _NO_VALUE if out.w_int is None else out.w_int
             dq_hat = _NO_VALUE if out.dq_hat is None else out.dq_hat
         stepped = _record_and_step(
             table, k, tau_in, fast, rated, drive_limit, held, delay, rpy_err, s_y_true,
-            out is not None, e, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
+            out is not None, rpy_meas, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,
             body, friction, use_friction, plant_limit, h, vessel.base_rows, i, x,
         )  # fmt: skip
         if not stepped:

@@ -46,6 +46,7 @@ from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink
 from isp_hil.runtime.transport.socket_reader import read_udp_link
 from services.controller.canopen_master import CanopenMaster
 from services.controller.controllers import make_controller
+from services.controller.stc import telemetry_values
 from services.controller.supervisor import ControlSupervisor
 
 NODES = drive_profile.DRIVE_NODE_IDS
@@ -226,10 +227,7 @@ class ControllerService:
         before the next SYNC, so a recording has it in the cycle it belongs to.
         cycle_us: real time, from the cycle's start to its RPDOs sent."""
         k, t, active, tau, out = self._to_record
-        if out is None or out.vector is None:
-            values = messages.ControllerTelemetry.output_values(tau, out, quat.to_rpy)
-        else:  # the law's output vector is in the record's order
-            values = out.vector.tolist()
+        values = telemetry_values(tau, out)
         self.runtime.publish(
             self.telemetry_key, messages.ControllerTelemetry.pack(k, t, active, values)
         )

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bus_schemas.messages import ControllerTelemetry
+from isp_hil.core import quaternion as quat
 from isp_hil.core.ins_sample import InsSample
 from services.controller import kernels as K
 from services.controller.config import ControllerConfig
@@ -40,6 +42,14 @@ class ControlOutput:
         self.e = e  # quaternion error as the controller sees it
         self.w_int = w_int  # int w dt (the inner surface's reference rate)
         self.vector = vector
+
+
+def telemetry_values(tau: np.ndarray, out: ControlOutput | None) -> list[float]:
+    """A step's 22 telemetry values in ControllerTelemetry's order: the law's output
+    vector as it is, or, while the supervisor holds (no output), the torque and NaN."""
+    if out is None or out.vector is None:
+        return ControllerTelemetry.output_values(tau, out, quat.to_rpy)
+    return out.vector.tolist()
 
 
 class ControllerBase:
