@@ -43,6 +43,17 @@ from bus_schemas import drive_profile
 from bus_schemas.drive_profile import Cia402State as S
 from services.checks import require_finite_non_negative
 
+# The states as module globals: the cycle reads them many times, and Python 3.11
+# finds an enum member on its class much more slowly than a global.
+NOT_READY_TO_SWITCH_ON = S.NOT_READY_TO_SWITCH_ON
+SWITCH_ON_DISABLED = S.SWITCH_ON_DISABLED
+READY_TO_SWITCH_ON = S.READY_TO_SWITCH_ON
+SWITCHED_ON = S.SWITCHED_ON
+OPERATION_ENABLED = S.OPERATION_ENABLED
+QUICK_STOP_ACTIVE = S.QUICK_STOP_ACTIVE
+FAULT_REACTION_ACTIVE = S.FAULT_REACTION_ACTIVE
+FAULT = S.FAULT
+
 _EPS = 1e-9
 
 
@@ -144,29 +155,29 @@ class _Pending:
 
 
 _STATE_BITS = {
-    S.NOT_READY_TO_SWITCH_ON: 0x0000,
-    S.SWITCH_ON_DISABLED: drive_profile.SW_SWITCH_ON_DISABLED,
-    S.READY_TO_SWITCH_ON: drive_profile.SW_READY_TO_SWITCH_ON
+    NOT_READY_TO_SWITCH_ON: 0x0000,
+    SWITCH_ON_DISABLED: drive_profile.SW_SWITCH_ON_DISABLED,
+    READY_TO_SWITCH_ON: drive_profile.SW_READY_TO_SWITCH_ON
     | drive_profile.SW_QUICK_STOP
     | drive_profile.SW_VOLTAGE_ENABLED,
-    S.SWITCHED_ON: drive_profile.SW_READY_TO_SWITCH_ON
+    SWITCHED_ON: drive_profile.SW_READY_TO_SWITCH_ON
     | drive_profile.SW_SWITCHED_ON
     | drive_profile.SW_QUICK_STOP
     | drive_profile.SW_VOLTAGE_ENABLED,
-    S.OPERATION_ENABLED: drive_profile.SW_READY_TO_SWITCH_ON
-    | drive_profile.SW_SWITCHED_ON
-    | drive_profile.SW_OPERATION_ENABLED
-    | drive_profile.SW_QUICK_STOP
-    | drive_profile.SW_VOLTAGE_ENABLED,
-    S.QUICK_STOP_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
+    OPERATION_ENABLED: drive_profile.SW_READY_TO_SWITCH_ON
     | drive_profile.SW_SWITCHED_ON
     | drive_profile.SW_OPERATION_ENABLED
+    | drive_profile.SW_QUICK_STOP
     | drive_profile.SW_VOLTAGE_ENABLED,
-    S.FAULT_REACTION_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
+    QUICK_STOP_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
+    | drive_profile.SW_SWITCHED_ON
+    | drive_profile.SW_OPERATION_ENABLED
+    | drive_profile.SW_VOLTAGE_ENABLED,
+    FAULT_REACTION_ACTIVE: drive_profile.SW_READY_TO_SWITCH_ON
     | drive_profile.SW_SWITCHED_ON
     | drive_profile.SW_OPERATION_ENABLED
     | drive_profile.SW_FAULT,
-    S.FAULT: drive_profile.SW_FAULT,
+    FAULT: drive_profile.SW_FAULT,
 }
 
 # Controlword commands, decoded from bits 0..3 (bit 7 handled separately).
@@ -203,7 +214,7 @@ class CiA402Drive:
 
     def reset(self) -> None:
         """Power on / NMT reset node: Not ready to switch on, no error, history cleared."""
-        self.state = S.NOT_READY_TO_SWITCH_ON
+        self.state = NOT_READY_TO_SWITCH_ON
         self.error_code = 0
         self.error_register = 0
         self.error_history: list[int] = []  # newest first: code | info << 16
@@ -250,8 +261,8 @@ class CiA402Drive:
         emcy: list[Emcy] = []
         velocity_rad_s = drive_profile.counts_s_to_rad_s(inputs.velocity, p.counts_per_rev)
 
-        if self.state == S.NOT_READY_TO_SWITCH_ON:
-            self.state = S.SWITCH_ON_DISABLED  # transition 1: initialisation done
+        if self.state == NOT_READY_TO_SWITCH_ON:
+            self.state = SWITCH_ON_DISABLED  # transition 1: initialisation done
 
         self._monitor(t, inputs)
         pending = self._pending
@@ -265,12 +276,12 @@ class CiA402Drive:
             self._prev_controlword & drive_profile.CW_FAULT_RESET
         )
         self._prev_controlword = cw
-        if self.state == S.FAULT and rising_reset:
-            self.state = S.SWITCH_ON_DISABLED  # transition 15
+        if self.state == FAULT and rising_reset:
+            self.state = SWITCH_ON_DISABLED  # transition 15
             self.error_code = 0
             self.error_register = 0
             emcy.append(Emcy(drive_profile.EMCY_ERROR_RESET, 0, bytes(5)))
-        elif self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+        elif self.state not in (FAULT, FAULT_REACTION_ACTIVE):
             command = decode_command(cw)
             if pending.disable_voltage:
                 command = _DISABLE_VOLTAGE
@@ -281,7 +292,7 @@ class CiA402Drive:
         torque, limited, target_reached = self._torque(t, inputs, velocity_rad_s)
         mode = inputs.modes_of_operation
         sw = statusword_for(self.state)
-        if self.state == S.OPERATION_ENABLED and mode == drive_profile.MODE_CST:
+        if self.state == OPERATION_ENABLED and mode == drive_profile.MODE_CST:
             sw |= drive_profile.SW_CST_FOLLOWS_COMMAND
         if limited:
             sw |= drive_profile.SW_INTERNAL_LIMIT
@@ -306,7 +317,7 @@ class CiA402Drive:
 
     def _monitor(self, t: float, inputs: DriveInputs) -> None:
         p = self.params
-        watching = self.state not in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE, S.FAULT)
+        watching = self.state not in (NOT_READY_TO_SWITCH_ON, FAULT_REACTION_ACTIVE, FAULT)
         stamp = inputs.last_rpdo_t
         if (
             watching
@@ -333,8 +344,8 @@ class CiA402Drive:
         register = drive_profile.error_register_for(fault.code)
         self.error_history.insert(0, (fault.code & 0xFFFF) | ((fault.info & 0xFFFF) << 16))
         del self.error_history[self.HISTORY_LENGTH :]
-        if self.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
-            self.state = S.FAULT_REACTION_ACTIVE  # transition 13
+        if self.state not in (FAULT, FAULT_REACTION_ACTIVE):
+            self.state = FAULT_REACTION_ACTIVE  # transition 13
             self.error_code = fault.code
             self._brake_start = t
         self.error_register |= register
@@ -343,39 +354,39 @@ class CiA402Drive:
 
     def _transition(self, t: float, command: int) -> None:
         state = self.state
-        if state == S.SWITCH_ON_DISABLED:
+        if state == SWITCH_ON_DISABLED:
             if command == _SHUTDOWN:
-                self.state = S.READY_TO_SWITCH_ON  # 2
-        elif state == S.READY_TO_SWITCH_ON:
+                self.state = READY_TO_SWITCH_ON  # 2
+        elif state == READY_TO_SWITCH_ON:
             if command == _SWITCH_ON:
-                self.state = S.SWITCHED_ON  # 3
+                self.state = SWITCHED_ON  # 3
             elif command == _ENABLE:
-                self.state = S.OPERATION_ENABLED  # 3 + 4
+                self.state = OPERATION_ENABLED  # 3 + 4
             elif command in (_DISABLE_VOLTAGE, _QUICK_STOP):
-                self.state = S.SWITCH_ON_DISABLED  # 7
-        elif state == S.SWITCHED_ON:
+                self.state = SWITCH_ON_DISABLED  # 7
+        elif state == SWITCHED_ON:
             if command == _ENABLE:
-                self.state = S.OPERATION_ENABLED  # 4
+                self.state = OPERATION_ENABLED  # 4
             elif command == _SHUTDOWN:
-                self.state = S.READY_TO_SWITCH_ON  # 6
+                self.state = READY_TO_SWITCH_ON  # 6
             elif command in (_DISABLE_VOLTAGE, _QUICK_STOP):
-                self.state = S.SWITCH_ON_DISABLED  # 10
-        elif state == S.OPERATION_ENABLED:
+                self.state = SWITCH_ON_DISABLED  # 10
+        elif state == OPERATION_ENABLED:
             if command == _SWITCH_ON:
-                self.state = S.SWITCHED_ON  # 5
+                self.state = SWITCHED_ON  # 5
             elif command == _SHUTDOWN:
-                self.state = S.READY_TO_SWITCH_ON  # 8
+                self.state = READY_TO_SWITCH_ON  # 8
             elif command == _DISABLE_VOLTAGE:
-                self.state = S.SWITCH_ON_DISABLED  # 9
+                self.state = SWITCH_ON_DISABLED  # 9
             elif command == _QUICK_STOP:
-                self.state = S.QUICK_STOP_ACTIVE  # 11
+                self.state = QUICK_STOP_ACTIVE  # 11
                 self._brake_start = t
                 self._stopped = False
-        elif state == S.QUICK_STOP_ACTIVE:
+        elif state == QUICK_STOP_ACTIVE:
             if command == _DISABLE_VOLTAGE:
-                self.state = S.SWITCH_ON_DISABLED  # 12
+                self.state = SWITCH_ON_DISABLED  # 12
             elif command == _ENABLE and self.params.quick_stop_option >= 5:
-                self.state = S.OPERATION_ENABLED  # 16
+                self.state = OPERATION_ENABLED  # 16
 
     def _brake(self, option: int, velocity_rad_s: float) -> int:
         """Braking torque (per mille) of a stop option: 1, 2, 5, 6 damping; 3, 4, 7, 8 max."""
@@ -398,7 +409,7 @@ class CiA402Drive:
         """(torque per mille, limited, target reached) for the state after the transitions."""
         p = self.params
         standstill = abs(velocity_rad_s) <= p.standstill_rad_s
-        if self.state == S.OPERATION_ENABLED:
+        if self.state == OPERATION_ENABLED:
             if inputs.modes_of_operation != drive_profile.MODE_CST:
                 return 0, False, False
             target = drive_profile.saturate(
@@ -407,21 +418,21 @@ class CiA402Drive:
             limit = p.max_torque_permille
             torque = drive_profile.saturate(target, -limit, limit)
             return torque, torque != target, torque == target
-        if self.state == S.QUICK_STOP_ACTIVE:
+        if self.state == QUICK_STOP_ACTIVE:
             option = p.quick_stop_option
             timed_out = self._brake_start is not None and t - self._brake_start >= p.brake_timeout_s
             if option == 0 or self._stopped or standstill or timed_out:
                 self._stopped = True
                 if option <= 4:
-                    self.state = S.SWITCH_ON_DISABLED  # 12: quick stop completed
+                    self.state = SWITCH_ON_DISABLED  # 12: quick stop completed
                     return 0, False, False
                 return 0, False, True
             return self._brake(option, velocity_rad_s), False, False
-        if self.state == S.FAULT_REACTION_ACTIVE:
+        if self.state == FAULT_REACTION_ACTIVE:
             option = p.fault_reaction_option
             timed_out = self._brake_start is not None and t - self._brake_start >= p.brake_timeout_s
             if option == 0 or standstill or timed_out:
-                self.state = S.FAULT  # 14: fault reaction completed
+                self.state = FAULT  # 14: fault reaction completed
                 return 0, False, False
             return self._brake(option, velocity_rad_s), False, False
         return 0, False, False
