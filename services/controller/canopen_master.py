@@ -67,6 +67,15 @@ ENABLED = "enabled"
 DISABLED = "disabled"
 QUICK_STOP = "quick_stop"
 
+# The states the cycle's code compares with, as module constants: in Python 3.11 a
+# member looked up on its Enum class costs ~150 ns, several times a cycle.
+OPERATION_ENABLED = S.OPERATION_ENABLED
+FAULT = S.FAULT
+#: The fault states: a fault reset asked for is not done while a drive is in one.
+_FAULT_STATES = frozenset((S.FAULT, S.FAULT_REACTION_ACTIVE))
+#: The states where a drive takes no command but Disable voltage (None: not heard yet).
+_VOLTAGE_OFF_STATES = frozenset((None, S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE))
+
 
 @dataclass(frozen=True)
 class Emergency:
@@ -113,7 +122,7 @@ class NodeState:
 
     @property
     def enabled(self) -> bool:
-        return self.state == S.OPERATION_ENABLED
+        return self.state == OPERATION_ENABLED
 
     def fresh(self, t: float, max_age_s: float) -> bool:
         """Both TPDOs received within max_age_s before t."""
@@ -154,11 +163,11 @@ def next_controlword(state: S | None, target: str, fault_reset: bool, previous: 
     A fault is left only when ``fault_reset`` is asked for: bit 7 is sent on a
     rising edge (0x00 first if the previous controlword had it set).
     """
-    if state == S.FAULT:
+    if state == FAULT:
         if fault_reset and not previous & drive_profile.CW_FAULT_RESET:
             return drive_profile.CMD_FAULT_RESET
         return drive_profile.CMD_DISABLE_VOLTAGE
-    if state is None or state in (S.NOT_READY_TO_SWITCH_ON, S.FAULT_REACTION_ACTIVE):
+    if state in _VOLTAGE_OFF_STATES:
         return drive_profile.CMD_DISABLE_VOLTAGE
     if target == QUICK_STOP:
         return drive_profile.CMD_QUICK_STOP
@@ -295,7 +304,7 @@ class CanopenMaster(FrameTime):
         if sw is not None:
             st.statusword = value = values[sw]
             st.state = drive_profile.state_from_statusword(value)
-            if st.state not in (S.FAULT, S.FAULT_REACTION_ACTIVE):
+            if st.state not in _FAULT_STATES:
                 st.fault_reset = False  # done (or never needed)
         if pos is not None:
             st.position_counts = value = values[pos]
@@ -380,7 +389,7 @@ class CanopenMaster(FrameTime):
                     continue
                 cw = next_controlword(st.state, st.target, st.fault_reset, st.controlword)
                 torque = 0
-                if st.target == ENABLED and st.state is S.OPERATION_ENABLED:
+                if st.target == ENABLED and st.state is OPERATION_ENABLED:
                     torque = drive_profile.torque_nm_to_permille(st.torque_command_nm, rated)
                 frames.append((cob_id, pack(cw, torque)))
                 st.controlword = cw

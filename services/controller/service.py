@@ -31,7 +31,6 @@ from array import array
 import numpy as np
 
 from bus_schemas import drive_profile, keys, messages
-from bus_schemas.drive_profile import Cia402State
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil.core import quaternion as quat
 from isp_hil.core.ins_sample import InsSample
@@ -44,7 +43,7 @@ from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, servic
 from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
 from isp_hil.runtime.transport.socket_reader import read_udp_link
-from services.controller.canopen_master import CanopenMaster
+from services.controller.canopen_master import FAULT, OPERATION_ENABLED, CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.stc import telemetry_values
 from services.controller.supervisor import ControlSupervisor
@@ -195,7 +194,7 @@ class ControllerService:
         or zero while data are missing or stale."""
         enabled, times, q, dq = True, [], [], []  # one pass over the drives
         for st in self.node_states:
-            enabled = enabled and st.state is Cia402State.OPERATION_ENABLED
+            enabled = enabled and st.state is OPERATION_ENABLED
             t1, t2 = st.last_tpdo1_t, st.last_tpdo2_t
             times.append(None if t1 is None or t2 is None else min(t1, t2))
             q.append(st.position_rad)
@@ -240,7 +239,7 @@ class ControllerService:
         for n, st in zip(NODES, self.node_states, strict=True):
             if not st.started and (st.bootups > 0 or st.nmt_state is not None):
                 self.master.start_nodes([n])
-            if st.state == Cia402State.FAULT and not st.fault_reset:
+            if st.state == FAULT and not st.fault_reset:
                 # Leave Fault only through the state machine: reset, then enable again.
                 self.faults += 1
                 self.runtime.warn(
