@@ -16,7 +16,7 @@ import numpy as np
 
 from isp_hil.core.ins_sample import InsSample
 from services.controller import kernels as K
-from services.controller.stc import TAU, ControllerBase, ControlOutput, E
+from services.controller.stc import BASELINE_FIELDS, ControllerBase, ControlOutput
 
 
 class PpiController(ControllerBase):
@@ -27,7 +27,7 @@ class PpiController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ppi_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], e=v[E], vector=v)
+        return ControlOutput(vector=v, has=BASELINE_FIELDS)
 
 
 class CtpidController(ControllerBase):
@@ -37,4 +37,4 @@ class CtpidController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.ctpid_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], e=v[E], vector=v)
+        return ControlOutput(vector=v, has=BASELINE_FIELDS)

@@ -29,19 +29,48 @@ W_INT = slice(K.OUT_W_INT, K.OUT_W_INT + 3)
 
 class ControlOutput:
     """One step of a law. ``tau`` is within the torque limit; the other fields are
-    None where a law has no such quantity. ``vector``: the kernel's output vector
-    they are views of, in telemetry order (``K.OUT_*``)."""
+    None where a law has no such quantity. ``vector``: the kernel's output vector in
+    telemetry order (``K.OUT_*``); ``has``, the fields of it the law has, which are
+    views of it made when read (a cycle reads only ``tau`` and the vector)."""
 
-    __slots__ = ("tau", "s_x", "s_y", "dq_hat", "e", "w_int", "vector")
+    __slots__ = ("tau", "vector", "has")
 
-    def __init__(self, tau, s_x=None, s_y=None, dq_hat=None, e=None, w_int=None, vector=None):
-        self.tau = tau  # commanded joint torque, N m
-        self.s_x = s_x
-        self.s_y = s_y
-        self.dq_hat = dq_hat  # observer's joint-rate estimate
-        self.e = e  # quaternion error as the controller sees it
-        self.w_int = w_int  # int w dt (the inner surface's reference rate)
+    def __init__(self, tau=None, vector=None, has: frozenset[str] = frozenset()):
+        self.tau = vector[TAU] if tau is None else tau  # commanded joint torque, N m
         self.vector = vector
+        self.has = has
+
+    def _field(self, name: str, where: slice) -> np.ndarray | None:
+        return self.vector[where] if name in self.has else None
+
+    @property
+    def s_x(self) -> np.ndarray | None:
+        return self._field("s_x", S_X)
+
+    @property
+    def s_y(self) -> np.ndarray | None:
+        return self._field("s_y", S_Y)
+
+    @property
+    def dq_hat(self) -> np.ndarray | None:
+        """The observer's joint-rate estimate."""
+        return self._field("dq_hat", DQ_HAT)
+
+    @property
+    def e(self) -> np.ndarray | None:
+        """The quaternion error as the controller sees it."""
+        return self._field("e", E)
+
+    @property
+    def w_int(self) -> np.ndarray | None:
+        """int w dt (the inner surface's reference rate)."""
+        return self._field("w_int", W_INT)
+
+
+#: The fields of each kind of law's output vector (ControlOutput.has).
+STC_FIELDS = frozenset(("s_x", "s_y", "e", "w_int"))
+STC_HOSMO_FIELDS = STC_FIELDS | {"dq_hat"}
+BASELINE_FIELDS = frozenset(("e",))
 
 
 def telemetry_values(tau: np.ndarray, out: ControlOutput | None) -> list[float]:
@@ -113,7 +142,7 @@ class StcController(ControllerBase):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, ins: InsSample) -> ControlOutput:
         v = K.stc_step(float(t), q, dq, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], v[S_X], v[S_Y], None, v[E], v[W_INT], v)
+        return ControlOutput(vector=v, has=STC_FIELDS)
 
 
 class StcHosmoController(StcController):
@@ -126,4 +155,4 @@ class StcHosmoController(StcController):
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray | None, ins: InsSample) -> ControlOutput:
         v = K.stc_hosmo_step(float(t), q, self.ins_vector(ins), self.cfg, self.body, self.state)
-        return ControlOutput(v[TAU], v[S_X], v[S_Y], v[DQ_HAT], v[E], v[W_INT], v)
+        return ControlOutput(vector=v, has=STC_HOSMO_FIELDS)
