@@ -43,7 +43,7 @@ from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, servic
 from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
 from isp_hil.runtime.transport.socket_reader import read_udp_link
-from services.controller.canopen_master import FAULT, OPERATION_ENABLED, CanopenMaster
+from services.controller.canopen_master import ENABLED, FAULT, OPERATION_ENABLED, CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.stc import telemetry_values
 from services.controller.supervisor import ControlSupervisor
@@ -236,6 +236,7 @@ class ControllerService:
         """Boot the drives: NMT start any drive heard from (boot-up or heartbeat) that
         is not started, and ask every drive for Operation enabled. A drive that
         reboots (a boot-up frame) is started again."""
+        enable = False
         for n, st in zip(NODES, self.node_states, strict=True):
             if not st.started and (st.bootups > 0 or st.nmt_state is not None):
                 self.master.start_nodes([n])
@@ -248,7 +249,9 @@ class ControllerService:
                     emcy=hex(st.last_emcy.code) if st.last_emcy else None,
                 )
                 self.master.fault_reset([n])
-        self.master.enable()
+            enable = enable or st.target != ENABLED
+        if enable:  # else every drive's target is Operation enabled already
+            self.master.enable()
 
     # -- lockstep -----------------------------------------------------------------
     def run_lockstep(self) -> None:
