@@ -50,7 +50,11 @@ class ControlSupervisor:
     def joints_ok(self, t: float, enabled: bool, joint_times: list[float | None]) -> bool:
         if not enabled:
             return False
-        return all(not (jt is None or t - jt > JOINT_STALE_S) for jt in joint_times)
+        # A loop, not all() of a generator: half the time, once a cycle.
+        for jt in joint_times:  # noqa: SIM110
+            if jt is None or t - jt > JOINT_STALE_S:
+                return False
+        return True
 
     def fresh(
         self, t: float, enabled: bool, joint_times: list[float | None], ins: InsSample | None
