@@ -37,10 +37,17 @@ class FaultyBus:
         self._bus_send_frames = getattr(bus, "send_frames", None)
         if injector is None or not injector.touches_can:
             self.send = self._put
-            if self._bus_send_frame is not None and on_sent is None:
-                self.send_frame = self._put_frame
-                if self._bus_send_frames is not None:
-                    self.send_frames = self._put_frames
+            if on_sent is None:
+                if self._bus_send_frame is not None:
+                    self.send_frame = self._put_frame
+                    if self._bus_send_frames is not None:
+                        self.send_frames = self._put_frames
+                else:  # a python-can bus: the frame's can.Message straight to it
+                    self.send_frame = self._put_message
+
+    def _put_message(self, can_id: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self.sent += 1
 
     def _put_frame(self, can_id: int, data: bytes) -> None:
         self._bus_send_frame(can_id, data)
@@ -58,8 +65,8 @@ class FaultyBus:
 
     def send_frame(self, can_id: int, data: bytes) -> None:
         """``send`` of a classic data frame with an 11-bit identifier, given as its
-        identifier and data (straight to the bus's ``send_frame`` when no CAN fault
-        is in the plan and nobody watches the frames sent)."""
+        identifier and data (straight to the bus, by its ``send_frame`` if it has one,
+        when no CAN fault is in the plan and nobody watches the frames sent)."""
         self.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
     def _put(self, msg: can.Message, timeout: float | None = None) -> None:
