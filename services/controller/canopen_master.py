@@ -67,8 +67,8 @@ ENABLED = "enabled"
 DISABLED = "disabled"
 QUICK_STOP = "quick_stop"
 
-# The states the cycle's code compares with, as module constants: in Python 3.11 a
-# member looked up on its Enum class costs ~150 ns, several times a cycle.
+# The states the cycle's code compares with, as module constants: Python 3.11 finds
+# a member on its Enum class much more slowly than a global, several times a cycle.
 OPERATION_ENABLED = S.OPERATION_ENABLED
 FAULT = S.FAULT
 #: The fault states: a fault reset asked for is not done while a drive is in one.
