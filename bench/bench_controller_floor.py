@@ -6,7 +6,7 @@ router``): a feeder answers each SYNC with six 29-byte samples (the TPDOs) and
 one MAVLink-sized sample every fifth cycle; the measured process sends SYNC on
 an absolute 1 ms schedule, takes the six samples in a callback on Zenoh's
 thread, and sends three RPDO-sized samples and a telemetry-sized one. Its CPU
-time from /proc over the cycles is the figure, for three ways of running it:
+time from /proc over the cycles is the figure, for four ways of running it:
 
 - ``handover``: the callback wakes the main thread, which sends (the
   controller's loop before this session's change);
@@ -14,6 +14,10 @@ time from /proc over the cycles is the figure, for three ways of running it:
   controller's loop now);
 - ``inline, new thread states``: the same without keeping a Python thread state
   for Zenoh's thread (``isp_hil.runtime.transport.zenoh_session.keep_thread_states``).
+- ``inline, bursts``: as ``inline``, with a cycle's frames as one sample each way
+  (the six TPDOs in, the three RPDOs out), as the drive rack and the controller
+  send them (``ZenohCanBus.burst``): the floor under ``bench_controller.py
+  --feed rack``.
 
 The figures the runtime first chose inline handling and kept thread states on
 (an echo and a single stream of samples) are in bench/README.md.
@@ -44,16 +48,29 @@ from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread, open_sessio
 TPDOS = 6
 
 
-def feed(endpoint: str) -> None:
+RPDOS = 3
+FRAME = 29  # bytes of a frame on the bus's key (bus_schemas.can_frame)
+
+
+def samples(way: str, frames: int) -> list[int]:
+    """The frames each sample of a cycle's ``frames`` carries: all in one (a burst),
+    or one each."""
+    return [frames] if way.endswith("bursts") else [1] * frames
+
+
+def feed(endpoint: str, way: str) -> None:
     zenoh_session.keep_thread_states()
     session = open_session("client", [endpoint], wait=5.0)
-    tpdos = [session.declare_publisher(f"floor/tpdo/{i}") for i in range(TPDOS)]
+    tpdos = [
+        (session.declare_publisher(f"floor/tpdo/{i}"), bytes(FRAME * n))
+        for i, n in enumerate(samples(way, TPDOS))
+    ]
     mavlink = session.declare_publisher("floor/mavlink")
     cycles = [0]
 
     def on_sync(sample) -> None:
-        for pub in tpdos:
-            pub.put(bytes(29))
+        for pub, payload in tpdos:
+            pub.put(payload)
         cycles[0] += 1
         if cycles[0] % 5 == 0:
             mavlink.put(bytes(60))
@@ -68,22 +85,26 @@ def controller(endpoint: str, way: str, cycles: int) -> None:
         zenoh_session.keep_thread_states()
     session = open_session("client", [endpoint], wait=5.0)
     sync = session.declare_publisher("floor/sync")
-    rpdos = [session.declare_publisher(f"floor/rpdo/{i}") for i in range(3)]
+    rpdos = [
+        (session.declare_publisher(f"floor/rpdo/{i}"), bytes(FRAME * n))
+        for i, n in enumerate(samples(way, RPDOS))
+    ]
+    tpdo_samples = len(samples(way, TPDOS))
     telemetry = session.declare_publisher("floor/telemetry")
     lock, done = threading.Lock(), threading.Event()
     got = [0]
     inline = way != "handover"
 
     def send() -> None:
-        for pub in rpdos:
-            pub.put(bytes(29))
+        for pub, payload in rpdos:
+            pub.put(payload)
         telemetry.put(bytes(200))
 
     def on_tpdo(sample) -> None:
         sample.payload.to_bytes()
         with lock:
             got[0] += 1
-            if got[0] == TPDOS:
+            if got[0] == tpdo_samples:
                 send() if inline else done.set()
 
     session.declare_subscriber("floor/tpdo/*", on_zenoh_thread(on_tpdo))
@@ -118,7 +139,9 @@ def measure(way: str, cycles: int) -> tuple[float, float]:
                               stdout=subprocess.DEVNULL)]  # fmt: skip
     try:
         wait_for_port(endpoint, [], 20.0)
-        procs.append(subprocess.Popen([*me, "--role", "feed", "--endpoint", endpoint]))
+        procs.append(
+            subprocess.Popen([*me, "--role", "feed", "--endpoint", endpoint, "--way", way])
+        )
         out = subprocess.run(
             [*me, "--role", "controller", "--endpoint", endpoint, "--way", way,
              "--cycles", str(cycles)],
@@ -140,11 +163,11 @@ def main() -> None:
     parser.add_argument("--way", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == "feed":
-        feed(args.endpoint)
+        feed(args.endpoint, args.way)
     elif args.role == "controller":
         controller(args.endpoint, args.way, args.cycles)
     else:
-        ways = ("handover", "inline", "inline, new thread states")
+        ways = ("handover", "inline", "inline, new thread states", "inline, bursts")
         print("| way | CPU per cycle, median | runs | cycles/s |")
         print("| --- | --- | --- | --- |")
         for way in ways:
