@@ -8,6 +8,9 @@ would hand them, with the cycles opened as its schedule opens them.
 from __future__ import annotations
 
 import itertools
+import subprocess
+import sys
+from pathlib import Path
 
 import can
 import numpy as np
@@ -23,6 +26,7 @@ from services.controller.canopen_master import _TPDO_FIELDS
 from services.controller.service import ControllerService
 
 _channels = itertools.count()
+ROOT = Path(__file__).resolve().parents[1]
 OPERATION_ENABLED = 0x0027  # statusword
 
 
@@ -117,3 +121,44 @@ def test_a_cycle_whose_tpdos_do_not_come_runs_on_the_old_data_and_holds(controll
     assert controller.supervisor.holds == 1
     assert controller.deadline_misses == 1
     assert controller._to_record[2] is False
+
+
+WARM_UP_CHECK = """
+import sys, tempfile
+from isp_hil.launcher import free_port
+from isp_hil.runtime.runconfig import RunConfig
+from isp_hil.runtime.service import Runtime
+from isp_hil.core import quaternion
+from services.controller import kernels
+from services.controller.service import ControllerService
+
+config = RunConfig()
+config.run.clock = "realtime"
+config.run.controller = sys.argv[1]
+config.run.run_dir = tempfile.mkdtemp()
+config.can.interface = "virtual"
+config.can.channel = "test-controller-warm-up"
+config.mavlink.url = f"udpin:127.0.0.1:{free_port()}"
+service = ControllerService(Runtime("controller", config, session=None))
+law = kernels.stc_hosmo_step if sys.argv[1] == "stc-hosmo" else kernels.stc_step
+cycle = {"law": law, "joint hold": kernels.joint_hold, "to_rpy": quaternion.to_rpy}
+before = sorted(name for name, kernel in cycle.items() if kernel.signatures)
+service.warm_up()
+after = sorted(name for name, kernel in cycle.items() if not kernel.signatures)
+print(before, after)
+service.bus.shutdown()
+service.link.close()
+"""
+
+
+@pytest.mark.parametrize("kind", ["stc", "stc-hosmo"])
+def test_warm_up_loads_every_kernel_a_cycle_can_call(kind):
+    """In a fresh process (numba loads a cached kernel at its first call): after
+    ``warm_up`` no kernel is left for a cycle to load, neither the law's nor the
+    joint hold's, which the first cycle with stale data calls, when a wait of a
+    few ms for numba's cache would fault the drives by their RPDO watchdogs."""
+    out = subprocess.run(
+        [sys.executable, "-c", WARM_UP_CHECK, kind],
+        capture_output=True, text=True, timeout=120, cwd=ROOT, check=True,
+    ).stdout  # fmt: skip
+    assert out.split("\n")[-2] == "[] []"  # none loaded before, none left after

@@ -169,13 +169,16 @@ class ControllerService:
         )
 
     def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the law's kernels now, on a scratch
-        supervisor, not in the cycle where the drives come on."""
+        """Compile (or load from numba's cache) the kernels of a cycle now, on a scratch
+        supervisor: the law's, not in the cycle where the drives come on, and the joint
+        hold's, not in the first cycle whose data are stale (loading it then would make
+        that cycle's RPDOs late enough for the drives' watchdogs to fault them)."""
         c = self.scenario.controller
         law = ControlSupervisor(lambda: make_controller(c), c.kind == "stc-hosmo")
         zero = np.zeros(3)
         sample = InsSample(0.0, np.array([1.0, 0.0, 0.0, 0.0]), zero, zero, zero, zero)
         law.step(0.0, True, zero, zero, sample, True)
+        law.step(self.h, False, zero, zero, sample, True)  # holding
         quat.to_rpy(np.array([1.0, 0.0, 0.0, 0.0]))
 
     def on_frame(self, msg, t: float) -> None:
