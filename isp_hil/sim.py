@@ -724,10 +724,12 @@ def run(
             rpy_meas, s_x_meas, s_y_meas, w_int, dq_hat = (_NO_VALUE,) * 5
         else:
             rpy_meas = out.vector[K.OUT_RPY_ERR : K.OUT_RPY_ERR + 3]
-            s_x_meas = _NO_VALUE if out.s_x is None else out.s_x
-            s_y_meas = _NO_VALUE if out.s_y is None else out.s_y
-            w_int = _NO_VALUE if out.w_int is None else out.w_int
-            dq_hat = _NO_VALUE if out.dq_hat is None else out.dq_hat
+            # Each field read once: a view of the output vector, made as it is read.
+            s_x_meas, s_y_meas, w_int, dq_hat = out.s_x, out.s_y, out.w_int, out.dq_hat
+            s_x_meas = _NO_VALUE if s_x_meas is None else s_x_meas
+            s_y_meas = _NO_VALUE if s_y_meas is None else s_y_meas
+            w_int = _NO_VALUE if w_int is None else w_int
+            dq_hat = _NO_VALUE if dq_hat is None else dq_hat
         stepped = _record_and_step(
             table, k, tau_in, fast, rated, drive_limit, held, delay, rpy_err, s_y_true,
             out is not None, rpy_meas, s_x_meas, s_y_meas, w_int, dq_hat, sliding, observer,

@@ -27,6 +27,12 @@ E = slice(K.OUT_E, K.OUT_E + 4)
 W_INT = slice(K.OUT_W_INT, K.OUT_W_INT + 3)
 
 
+def _view(name: str, where: slice, doc: str) -> property:
+    """A ControlOutput field: a view of its vector made when read, None where the
+    law has no such field."""
+    return property(lambda out: out.vector[where] if name in out.has else None, doc=doc)
+
+
 class ControlOutput:
     """One step of a law. ``tau`` is within the torque limit; the other fields are
     None where a law has no such quantity. ``vector``: the kernel's output vector in
@@ -40,31 +46,11 @@ class ControlOutput:
         self.vector = vector
         self.has = has
 
-    def _field(self, name: str, where: slice) -> np.ndarray | None:
-        return self.vector[where] if name in self.has else None
-
-    @property
-    def s_x(self) -> np.ndarray | None:
-        return self._field("s_x", S_X)
-
-    @property
-    def s_y(self) -> np.ndarray | None:
-        return self._field("s_y", S_Y)
-
-    @property
-    def dq_hat(self) -> np.ndarray | None:
-        """The observer's joint-rate estimate."""
-        return self._field("dq_hat", DQ_HAT)
-
-    @property
-    def e(self) -> np.ndarray | None:
-        """The quaternion error as the controller sees it."""
-        return self._field("e", E)
-
-    @property
-    def w_int(self) -> np.ndarray | None:
-        """int w dt (the inner surface's reference rate)."""
-        return self._field("w_int", W_INT)
+    s_x = _view("s_x", S_X, "The inner sliding surface, dq - int w dt (eq. 31).")
+    s_y = _view("s_y", S_Y, "The outer sliding surface (eqs. 29-30).")
+    dq_hat = _view("dq_hat", DQ_HAT, "The observer's joint-rate estimate.")
+    e = _view("e", E, "The quaternion error as the controller sees it.")
+    w_int = _view("w_int", W_INT, "int w dt (the inner surface's reference rate).")
 
 
 #: The fields of each kind of law's output vector (ControlOutput.has).
