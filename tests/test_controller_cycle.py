@@ -155,8 +155,8 @@ service.link.close()
 def test_warm_up_loads_every_kernel_a_cycle_can_call(kind):
     """In a fresh process (numba loads a cached kernel at its first call): after
     ``warm_up`` no kernel is left for a cycle to load, neither the law's nor the
-    joint hold's, which the first cycle with stale data calls, when a wait of a
-    few ms for numba's cache would fault the drives by their RPDO watchdogs."""
+    joint hold's, which the first cycle with stale data calls: waiting for numba's
+    cache there would hold that cycle's RPDOs up past the EDS's RPDO watchdog."""
     out = subprocess.run(
         [sys.executable, "-c", WARM_UP_CHECK, kind],
         capture_output=True, text=True, timeout=120, cwd=ROOT, check=True,

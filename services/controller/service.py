@@ -171,8 +171,8 @@ class ControllerService:
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels of a cycle now, on a scratch
         supervisor: the law's, not in the cycle where the drives come on, and the joint
-        hold's, not in the first cycle whose data are stale (loading it then would make
-        that cycle's RPDOs late enough for the drives' watchdogs to fault them)."""
+        hold's, not in the first cycle whose data are stale (loading it then would hold
+        that cycle's RPDOs up for longer than the EDS's RPDO watchdog)."""
         c = self.scenario.controller
         law = ControlSupervisor(lambda: make_controller(c), c.kind == "stc-hosmo")
         zero = np.zeros(3)
