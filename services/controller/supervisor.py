@@ -50,7 +50,7 @@ class ControlSupervisor:
     def joints_ok(self, t: float, enabled: bool, joint_times: list[float | None]) -> bool:
         if not enabled:
             return False
-        # A loop, not all() of a generator: half the time, once a cycle.
+        # A loop, not all() over a generator, which costs more: this runs every cycle.
         for jt in joint_times:  # noqa: SIM110
             if jt is None or t - jt > JOINT_STALE_S:
                 return False
