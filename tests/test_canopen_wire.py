@@ -493,6 +493,18 @@ def other_buses():
         bus.shutdown()
 
 
+def through_a_watchdog_fault(rig: LockstepRig, cycles: int, missed: range, after: int) -> None:
+    """Boot, enable and ``cycles`` cycles of torque, with no RPDOs in those of ``missed``
+    (the drives' RPDO watchdog faults them), then a fault reset and ``after`` cycles."""
+    rig.boot()
+    run_to_enabled(rig)
+    for k in range(cycles):
+        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5 * k}, rpdos=k not in missed)
+    rig.master.fault_reset()
+    for _ in range(after):
+        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+
+
 def test_a_sync_steps_the_drive_once_and_puts_the_same_frames_on_the_bus(buses, other_buses):
     """DriveNode.sync(msg, t) is advance_to(t) then handle(msg, t) with one step of
     the drive model, not two: boot, enable, torque, RPDOs stopped (the watchdog's
@@ -510,13 +522,7 @@ def test_a_sync_steps_the_drive_once_and_puts_the_same_frames_on_the_bus(buses, 
                 return _step(*args)
 
             drive.drive.step = counted
-        rig.boot()
-        run_to_enabled(rig)
-        for k in range(20):
-            rig.cycle({1: 2.0, 2: -1.0, 3: 0.5 * k}, rpdos=not 5 <= k < 10)
-        rig.master.fault_reset()
-        for _ in range(10):
-            rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+        through_a_watchdog_fault(rig, 20, range(5, 10), 10)
         rig.master.send_nmt(drive_profile.NMT_STOP, 3)
         for _ in range(5):
             rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
@@ -648,13 +654,7 @@ def test_drive_frames_given_as_pairs_are_handled_as_messages_are(buses, other_bu
 
         drive.handle, drive.advance_to = both, advance_both
         twin.start(rig.t)
-    rig.boot()
-    run_to_enabled(rig)
-    for k in range(12):
-        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5 * k}, rpdos=not 3 <= k < 8)
-    rig.master.fault_reset()
-    for _ in range(8):
-        rig.cycle({1: 2.0, 2: -1.0, 3: 0.5})
+    through_a_watchdog_fault(rig, 12, range(3, 8), 8)
     injector = buses()
     for msg in (
         can.Message(arbitration_id=0x201, data=b"\x0f\x00\x10", is_extended_id=False),  # short
