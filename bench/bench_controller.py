@@ -35,6 +35,13 @@ The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
   script again under ``ip netns exec`` (``--inside``): multicast stays off the
   host's own namespace.
 
+Who times SYNC (``--sync``, a comma list alternates run by run): ``controller``
+(its own absolute schedule, the default) or ``drive``: the controller a SYNC
+consumer (``[can] sync = "drive"``) and this script the bus's SYNC producer, on
+an absolute 1 kHz schedule from the moment the controller is ready, with each
+SYNC sent in one burst with the cycle's frames (of node 1, fed per drive), as the
+drive that produces SYNC sends them.
+
 Besides the figure: its kernel part (stime), the controller's context switches
 per cycle (all its threads, /proc), the cycles fed per second (fewer than 1000
 when the controller skipped SYNCs, being late) and the cycles closed at their
@@ -59,7 +66,7 @@ the estimate errs high.
 
 Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
     [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
-    [--no-bursts | --feed drives|rack]
+    [--no-bursts | --feed drives|rack] [--sync controller|drive|controller,drive]
 """
 
 from __future__ import annotations
@@ -97,6 +104,7 @@ from isp_hil.runtime.transport.zenoh_session import open_session  # noqa: E402
 
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
 CARRIERS = ("zenoh", "udp_multicast")
+SYNCS = ("controller", "drive")  # who times SYNC: [can] sync
 #: python-can's default IPv4 group (port 43113), in the bench's own namespace.
 UDP_GROUP = "239.74.163.2"
 INS_PORT = 14550
@@ -163,6 +171,7 @@ def run_once(
     carrier: str = "zenoh",
     bursts: bool = True,
     feed: str = "drives",
+    sync: str = "controller",
 ) -> dict:
     cycles = recorded_cycles(mcap)
     bursts = bursts and carrier == "zenoh"
@@ -181,9 +190,10 @@ def run_once(
             f'[run]\nclock = "realtime"\nduration_s = {duration}\nrun_dir = "{workdir}"\n'
             f'rpdo_timeout_ms = 50\n[zenoh]\nconnect = ["{endpoint}"]\nmode = "client"\n'
         )
+        text += f'[can]\nsync = "{sync}"\n'
         if carrier == "udp_multicast":
             text += (
-                f'[can]\ninterface = "udp_multicast"\nchannel = "{UDP_GROUP}"\n'
+                f'interface = "udp_multicast"\nchannel = "{UDP_GROUP}"\n'
                 f'[mavlink]\nurl = "udpin:127.0.0.1:{INS_PORT}"\n'
             )
         config.write_text(text)
@@ -202,9 +212,13 @@ def run_once(
         fed = {"cycles": 0, "cpu0": None}
         lock = threading.Lock()
 
+        sync_msg = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+
         def on_frame(msg: can.Message) -> None:
-            if msg.arbitration_id != 0x080:
-                return
+            if msg.arbitration_id == 0x080:
+                feed_cycle(with_sync=False)
+
+        def feed_cycle(with_sync: bool) -> None:
             with lock:
                 k = fed["cycles"]
                 if k >= len(cycles):
@@ -216,8 +230,10 @@ def run_once(
                 _, mavlink, _ = cycles[k]
                 if k % 10 == 0:  # the plant's clock: the recorded time of this cycle
                     tick.put(messages.ClockTick(k, k * 1e-3).encode())
-                for group in groups[k]:  # with bursts=False, one sample per frame
+                for j, group in enumerate(groups[k]):  # bursts=False: a sample per frame
                     with can_burst(bus):
+                        if with_sync and j == 0:  # the producing drive's, SYNC first
+                            bus.send(sync_msg)
                         for frame in group:
                             bus.send(frame)
                 for data in mavlink:
@@ -225,7 +241,26 @@ def run_once(
                 fed["cycles"] = k + 1
 
         stop = threading.Event()
-        if carrier == "zenoh":
+        if sync == "drive":
+
+            def produce_sync() -> None:
+                """SYNC at 1 kHz on an absolute schedule once the controller is ready."""
+                ready = session.liveliness().get(keys.ready("controller"))
+                while not stop.is_set() and not any(r.ok for r in ready):
+                    time.sleep(0.05)
+                    ready = session.liveliness().get(keys.ready("controller"))
+                k, t0 = 0, time.monotonic()
+                while not stop.is_set() and fed["cycles"] < len(cycles):
+                    delay = t0 + k * 1e-3 - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    feed_cycle(with_sync=True)
+                    k += 1
+
+            producer = threading.Thread(target=produce_sync, name="sync", daemon=True)
+            producer.start()
+            closers.insert(0, lambda: (stop.set(), producer.join(5)))
+        elif carrier == "zenoh":
             bus_rx = can.Bus(
                 interface="zenoh",
                 channel="can0",
@@ -289,7 +324,9 @@ def run_once(
             "deadline_misses": ctl["deadline_misses"],
             "skipped_cycles": ctl["skipped_cycles"],
             "rx_frames_per_cycle": sum(len(c[0]) for c in window) / len(window),
-            "tx_frames_per_cycle": sum(c[2] for c in window) / len(window),
+            # The recording's controller sent SYNC: this one does not with sync = drive.
+            "tx_frames_per_cycle": sum(c[2] for c in window) / len(window) - (sync == "drive"),
+            "sync": sync,
         }
         if carrier == "udp_multicast":
             result["own_rx_us_per_frame"] = dropped_frame_cost_us()
@@ -383,7 +420,9 @@ def socketcan_estimate_us(run: dict, codec: dict[str, float]) -> float:
 # -- the udp_multicast carrier's network namespace ---------------------------------------
 
 
-def run_in_namespace(mcap: Path, duration: float, workdir: Path, n: int) -> dict:
+def run_in_namespace(
+    mcap: Path, duration: float, workdir: Path, n: int, sync: str = "controller"
+) -> dict:
     """One udp_multicast run in a network namespace made for it and removed after:
     this script again, ``--inside``, under ``ip netns exec``; its JSON comes back."""
     ns = f"isphil-bc-{os.getpid()}-{n}"
@@ -398,6 +437,7 @@ def run_in_namespace(mcap: Path, duration: float, workdir: Path, n: int) -> dict
             subprocess.run(["ip", "netns", "exec", ns, *cmd], check=True)
         argv = [sys.executable, str(Path(__file__).resolve()), "--inside", "--recording"]
         argv += [str(mcap), "--duration", str(duration), "--workdir", str(workdir)]
+        argv += ["--sync", sync]
         proc = subprocess.Popen(
             ["ip", "netns", "exec", ns, *argv],
             stdout=subprocess.PIPE,
@@ -441,6 +481,14 @@ def carriers(text: str) -> list[str]:
     return names
 
 
+def syncs(text: str) -> list[str]:
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in SYNCS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"SYNC producers are {', '.join(SYNCS)}, got {text!r}")
+    return names
+
+
 def feeding(bursts: bool, feed: str = "drives") -> str:
     if not bursts:
         return "one sample per frame"
@@ -455,7 +503,7 @@ def report(carrier: str, runs: list[dict]) -> str:
     switches = [r["context_switches_per_cycle"] for r in runs]
     kernel = [r["kernel_us_per_cycle"] for r in runs]
     return (
-        f"controller alone, fed at 1 kHz, CAN on {carrier} "
+        f"controller alone, fed at 1 kHz, CAN on {carrier}, SYNC from the {runs[0]['sync']} "
         f"(drive frames fed {feeding(runs[0]['bursts'], runs[0]['feed'])}): CPU per cycle median "
         f"{statistics.median(per_cycle):.0f} us "
         f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us), "
@@ -490,6 +538,14 @@ def main() -> None:
         help="zenoh carrier with bursts: a burst per drive per cycle, as a process per "
         "drive sends them (default), or one per cycle, as a rack of the three sends them",
     )
+    parser.add_argument(
+        "--sync",
+        type=syncs,
+        default=["controller"],
+        metavar="S[,S]",
+        help="who times SYNC: controller (its schedule, default) or drive (this script, "
+        "as the drive that produces SYNC); a comma list alternates run by run",
+    )
     # One udp_multicast run, in the namespace run_in_namespace made: its JSON on stdout.
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
@@ -497,9 +553,13 @@ def main() -> None:
     # SIGTERM unwinds (finally: processes stopped, namespace removed), as Ctrl-C does.
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(f"{Path(__file__).name}: terminated"))
     if args.inside:
-        print(json.dumps(run_once(args.recording, args.duration, args.workdir, "udp_multicast")))
+        run = run_once(
+            args.recording, args.duration, args.workdir, "udp_multicast", sync=args.sync[0]
+        )
+        print(json.dumps(run))
         return
-    runs: dict[str, list[dict]] = {c: [] for c in args.can_carrier}
+    ways = [(c, y) for c in args.can_carrier for y in args.sync]
+    runs: dict[tuple[str, str], list[dict]] = {w: [] for w in ways}
     if "zenoh" in runs:
         print(
             f"zenoh carrier: drive frames fed {feeding(not args.no_bursts, args.feed)}", flush=True
@@ -513,30 +573,37 @@ def main() -> None:
         if args.repeat < 1:
             return
         for i in range(args.repeat):
-            for carrier in args.can_carrier:  # alternating, run by run
-                workdir = tmp / f"ctl{i}-{carrier}"
+            for carrier, sync in ways:  # alternating, run by run
+                workdir = tmp / f"ctl{i}-{carrier}-{sync}"
                 workdir.mkdir()
                 if carrier == "zenoh":
                     run = run_once(
-                        mcap, args.duration, workdir, bursts=not args.no_bursts, feed=args.feed
+                        mcap,
+                        args.duration,
+                        workdir,
+                        bursts=not args.no_bursts,
+                        feed=args.feed,
+                        sync=sync,
                     )
                 else:
-                    run = run_in_namespace(mcap, args.duration, workdir, i)
+                    run = run_in_namespace(mcap, args.duration, workdir, i, sync)
                 print(json.dumps(run), flush=True)
-                runs[carrier].append(run)
-    for carrier, done in runs.items():
+                runs[carrier, sync].append(run)
+    for (carrier, _), done in runs.items():
         print(report(carrier, done))
     if len(runs) > 1:
         print(
             "side by side, median us per cycle: "
             + " | ".join(
-                f"{c} {statistics.median(r['cpu_us_per_cycle'] for r in done):.0f}"
-                for c, done in runs.items()
+                f"{c}, SYNC from the {y} "
+                f"{statistics.median(r['cpu_us_per_cycle'] for r in done):.0f}"
+                for (c, y), done in runs.items()
             )
         )
-    if "udp_multicast" in runs:
+    for (carrier, sync), done in runs.items():
+        if carrier != "udp_multicast":
+            continue
         codec = codec_costs_us()
-        done = runs["udp_multicast"]
         est = [socketcan_estimate_us(r, codec) for r in done]
         r0 = done[0]
         print(
@@ -548,7 +615,8 @@ def main() -> None:
             f" and receives {r0['rx_frames_per_cycle']:.2f}"
         )
         print(
-            f"SocketCAN estimate (udp_multicast less msgpack and its own frames): median "
+            f"SocketCAN estimate, SYNC from the {sync} (udp_multicast less msgpack and its "
+            f"own frames): median "
             f"{statistics.median(est):.0f} us (runs {', '.join(f'{x:.0f}' for x in est)})"
         )
 

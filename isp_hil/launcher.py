@@ -358,7 +358,8 @@ def argument_parser() -> argparse.ArgumentParser:
         choices=SYNC_PRODUCERS,
         default="controller",
         help="real time: who times SYNC; cyclic: the bus's cyclic send task, on SocketCAN "
-        "the kernel's broadcast manager (CAN_BCM) (default: the controller's schedule)",
+        "the kernel's broadcast manager (CAN_BCM); drive: drive node 1, the SYNC producer, "
+        "which sends each SYNC with its TPDOs (default: the controller's schedule)",
     )
     p.add_argument(
         "--rpdo-timeout-ms",
@@ -440,12 +441,13 @@ def main(argv=None) -> int:
             f"{', '.join(sorted(set(sync_faults)))} of SYNC frames need --clock realtime: "
             "in lockstep SYNC is the clock of every step (give the fault objects without SYNC)"
         )
-    if args.sync == "cyclic" and args.clock != "realtime":
-        p.error("--sync cyclic needs --clock realtime: in lockstep SYNC is the step")
-    if args.sync == "cyclic" and sync_faults:
+    if args.sync != "controller" and args.clock != "realtime":
+        p.error(f"--sync {args.sync} needs --clock realtime: in lockstep SYNC is the step")
+    if args.sync != "controller" and sync_faults:
         p.error(
-            "CAN faults on SYNC need --sync controller: a cyclic SYNC is the bus's own "
-            "(the kernel's, on SocketCAN) and never passes the fault injector"
+            "CAN faults on SYNC need --sync controller, the one SYNC producer whose "
+            "frames pass the fault injector (a cyclic SYNC is the bus's own, the "
+            "kernel's on SocketCAN)"
         )
     if args.rpdo_timeout_ms is None:
         args.rpdo_timeout_ms = 50 if args.clock == "realtime" else 0

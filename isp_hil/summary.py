@@ -84,4 +84,9 @@ def summarize(run_dir: str | Path, torque_limit: float = 12.2) -> dict:
     for key in ("sync_jitter_p50_us", "sync_jitter_p99_us", "skipped_cycles"):
         if key in info["controller"]:
             metrics[key] = info["controller"][key]
+    # A producing drive's SYNC jitter is its schedule's, not as SYNC came to the controller.
+    for d in lat:
+        if d.get("sync_producer"):
+            metrics["sync_jitter_p50_us"] = d["sync_jitter_p50_us"]
+            metrics["sync_jitter_p99_us"] = d["sync_jitter_p99_us"]
     return metrics

@@ -160,6 +160,7 @@ def test_a_wrong_config_value_is_a_clear_error_naming_the_key(tmp_path):
         ("vessel", [], "[run\n", "not valid TOML"),
         ("controller", [], '[can]\nsync = "bcm"\n', "can.sync"),
         ("controller", [], '[can]\nsync = "cyclic"\n', "can.sync = cyclic needs run.clock"),
+        ("drive", ["--node-id", "1"], '[can]\nsync = "drive"\n', "can.sync = drive needs run."),
     ]
     for name, extra, text, needle in cases:
         config = tmp_path / f"{name}.toml"
@@ -206,19 +207,20 @@ def test_a_kill_fault_must_name_a_service_of_the_run(tmp_path, capsys):
     assert "vessel, plant, drives, ins, controller" in err
 
 
-def test_a_cyclic_sync_is_refused_where_it_cannot_be_the_bus_clock(tmp_path, capsys):
-    """start_all --sync cyclic: real time only (in lockstep SYNC is the step), and
-    never with CAN faults on SYNC, which a kernel-sent SYNC never passes."""
+@pytest.mark.parametrize("sync", ["cyclic", "drive"])
+def test_a_sync_the_controller_does_not_time_is_refused_where_it_cannot_be(tmp_path, capsys, sync):
+    """start_all --sync cyclic or drive: real time only (in lockstep SYNC is the step),
+    and never with CAN faults on SYNC, which only the controller's SYNC passes."""
     from isp_hil import launcher
 
     plan = tmp_path / "sync_drop.toml"
     plan.write_text('[[fault]]\nkind = "can_drop"\nobjects = ["SYNC"]\nfraction = 0.1\n')
     for extra, reason in (
-        ([], "--sync cyclic needs --clock realtime"),
+        ([], f"--sync {sync} needs --clock realtime"),
         (["--clock", "realtime", "--faults", str(plan)], "CAN faults on SYNC need --sync"),
     ):
         with pytest.raises(SystemExit) as exc:
-            launcher.main(["--sync", "cyclic", *extra])
+            launcher.main(["--sync", sync, *extra])
         assert exc.value.code == 2
         assert reason in " ".join(capsys.readouterr().err.split())
 

@@ -227,6 +227,37 @@ def test_a_cyclic_sync_opens_the_controllers_cycles_in_real_time(tmp_path):
     assert np.any(plant["tau"] != 0)
 
 
+@pytest.mark.parametrize("drives", ["separate", "rack"])
+def test_a_drive_that_produces_sync_times_the_loop_in_real_time(tmp_path, drives):
+    """--sync drive: drive node 1 is the bus's SYNC producer (CiA 301 0x1005) and sends
+    each SYNC with the TPDOs it samples at it. Every SYNC on the recorded bus is its
+    process's; the controller and the other drives run a cycle per SYNC, and the loop
+    closes."""
+    run_dir = tmp_path / "rt"
+    metrics, _ = start_all(
+        "--duration", "4", "--clock", "realtime", "--rate", "100", "--sync", "drive",
+        "--drives", drives, "--run-dir", str(run_dir), "--record", str(tmp_path / "rt.mcap"),
+    )  # fmt: skip
+    assert 'sync = "drive"' in (run_dir / "run-local.toml").read_text()
+    assert metrics["control_on_at_s"] is not None
+    senders: dict[int, set[int]] = {}
+    for sample in read_samples(tmp_path / "rt.mcap", include_rejected=False):
+        if sample.key == keys.can_frames("can0"):
+            msg, sender = can_frame.decode_with_sender(sample.payload)
+            senders.setdefault(msg.arbitration_id, set()).add(sender)
+    assert senders[0x080] == senders[0x181]  # SYNC: node 1's process, and nobody else
+    assert not senders[0x080] & senders[0x201]  # not the controller's
+    report = json.loads((run_dir / "controller_report.json").read_text())
+    assert report["cycles"] >= 300  # of 400 SYNCs, one cycle each
+    drive_reports = [json.loads((run_dir / f"drive{n}_report.json").read_text()) for n in (1, 2, 3)]
+    assert all(d["cycles"] >= 300 for d in drive_reports)
+    assert drive_reports[0]["sync_producer"] and not drive_reports[1].get("sync_producer")
+    assert metrics["sync_jitter_p50_us"] == drive_reports[0]["sync_jitter_p50_us"]
+    assert metrics["deadline_miss_rate"] < 0.2
+    plant = np.load(run_dir / "plant_series.npz")
+    assert np.any(plant["tau"] != 0)
+
+
 def assert_replays_through_stc(mcap: Path) -> None:
     """``isp-hil replay --controller stc``: a fresh controller gives the recorded torques."""
     p = subprocess.run(

@@ -84,7 +84,7 @@ class ZenohSettings:
     certs: str = ""
 
 
-SYNC_PRODUCERS = ("controller", "cyclic")
+SYNC_PRODUCERS = ("controller", "cyclic", "drive")
 
 
 @dataclass
@@ -94,7 +94,10 @@ class CanSettings:
     #: Real time: who times SYNC. controller: the controller's absolute schedule.
     #: cyclic: the bus's cyclic send task (python-can's send_periodic), which on
     #: SocketCAN is the kernel's broadcast manager (CAN_BCM), as Linux masters use;
-    #: the controller opens each cycle as the SYNC comes.
+    #: the controller opens each cycle as the SYNC comes. drive: drive node 1 is the
+    #: SYNC producer (CiA 301 allows any node to be: object 0x1005 bit 30) on its own
+    #: absolute schedule, and sends SYNC with the TPDOs it samples at it; the
+    #: controller, a SYNC consumer, opens each cycle as the SYNC comes.
     sync: str = "controller"
 
 
@@ -143,14 +146,14 @@ class RunConfig:
             raise ConfigError(
                 f"can.sync must be one of {', '.join(SYNC_PRODUCERS)}, got {self.can.sync!r}"
             )
-        if self.can.sync == "cyclic" and r.clock != "realtime":
+        if self.can.sync != "controller" and r.clock != "realtime":
             raise ConfigError(
-                "can.sync = cyclic needs run.clock realtime: in lockstep SYNC is the step"
+                f"can.sync = {self.can.sync} needs run.clock realtime: in lockstep SYNC is the step"
             )
-        if self.can.sync == "cyclic" and r.cycle_deadline_ms:
+        if self.can.sync != "controller" and r.cycle_deadline_ms:
             raise ConfigError(
-                "run.cycle_deadline_ms needs can.sync controller: with a cyclic SYNC a "
-                "cycle closes at the next SYNC"
+                "run.cycle_deadline_ms needs can.sync controller: with a SYNC the "
+                "controller does not time, a cycle closes at the next SYNC"
             )
         if self.zenoh.mode not in ("client", "peer"):
             raise ConfigError(f"zenoh.mode must be client or peer, got {self.zenoh.mode!r}")

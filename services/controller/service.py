@@ -14,8 +14,10 @@ samples, the INS's are in, and those frames and bytes have arrived: control,
 RPDOs, telemetry, then SYNC k+1 and, if the INS samples at k+1, its word that
 step k+1 is open (``keys.clock_open``: the INS is on no CAN bus). Real time:
 SYNC on the absolute 1 kHz schedule (``RealTimeSchedule``), or from the bus's
-cyclic task (``[can] sync = "cyclic"``: the kernel's CAN_BCM on SocketCAN); the
-RPDOs go out once the TPDOs are in or at the cycle deadline with the last data.
+cyclic task (``[can] sync = "cyclic"``: the kernel's CAN_BCM on SocketCAN), or
+from a drive that produces it (``sync = "drive"``), the controller then a SYNC
+consumer whose cycles open as SYNC comes; the RPDOs go out once the TPDOs are
+in or at the cycle deadline with the last data.
 Either way every input is handled on the thread it arrives on
 (``Runtime.run_inline``).
 """
@@ -117,14 +119,17 @@ class ControllerService:
         self.n_steps = int(round(self.scenario.duration_s / self.h))
         #: Real time: SYNC from the bus's cyclic task (CAN_BCM on SocketCAN), not the schedule.
         self.cyclic_sync = cfg.can.sync == "cyclic"
-        # What the master consumes: the drives' frames; and a cyclic SYNC, which
-        # opens the cycle (the Zenoh bus's task is this bus).
+        #: Real time: SYNC comes on the bus (the cyclic task's, or a producing drive's).
+        self.bus_sync = cfg.can.sync != "controller"
+        # What the master consumes: the drives' frames; and a SYNC it does not time,
+        # which opens the cycle (the Zenoh bus's cyclic task is this bus).
         self.bus = open_can_bus(
             runtime,
-            [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.cyclic_sync else []),
+            [*DRIVE_OF_COB_ID] + ([drive_profile.SYNC_ID] if self.bus_sync else []),
             receive_own=self.cyclic_sync,
             # A Zenoh burst's frames as one event, no can.Message made; but a cyclic
-            # SYNC as its message: its timestamp is when it came.
+            # SYNC as its message: its timestamp is when it came. A producing drive's
+            # SYNC comes first in its burst with its TPDOs, stamped as it is taken.
             data_events=True,
             stamped_ids=(drive_profile.SYNC_ID,) if self.cyclic_sync else (),
         )
@@ -370,8 +375,8 @@ class ControllerService:
             s.wake.wait(1.0)
             s.health()
         try:
-            if self.cyclic_sync:
-                self.cycle_on_cyclic_sync()
+            if self.bus_sync:
+                self.cycle_on_bus_sync()
             else:
                 self.schedule = RealTimeSchedule(self.h)
                 deadline_s = s.config.run.cycle_deadline_ms / 1000.0
@@ -406,13 +411,15 @@ class ControllerService:
             cycle, skipped = schedule.next_cycle(cycle)
             self.skipped_cycles += skipped
 
-    def cycle_on_cyclic_sync(self) -> None:
-        """The bus's cyclic task sends SYNC (the kernel's CAN_BCM on SocketCAN): each
-        SYNC that comes opens a cycle on the thread it comes on (``open_cycle_at_sync``);
-        this thread only starts and stops the task."""
+    def cycle_on_bus_sync(self) -> None:
+        """SYNC comes on the bus: from its cyclic task (the kernel's CAN_BCM on
+        SocketCAN), which this thread starts and stops, or from a producing drive.
+        Each SYNC that comes opens a cycle on the thread it comes on
+        (``open_cycle_at_sync``)."""
         s = self.runtime
-        with s.exclusive():
-            self.master.start_sync(self.h)
+        if self.cyclic_sync:
+            with s.exclusive():
+                self.master.start_sync(self.h)
         try:
             while not s.stop.wait(0.05):
                 with s.exclusive():
@@ -423,10 +430,10 @@ class ControllerService:
         finally:
             self.master.stop_sync()
 
-    def open_cycle_at_sync(self, msg) -> None:
-        """A cyclic SYNC came: a cycle still open missed its deadline, and the next one
-        opens, with the master's heartbeat when due."""
-        self.sync_stamps.append(msg.timestamp)
+    def open_cycle_at_sync(self, stamp: float) -> None:
+        """A SYNC came (at wall time ``stamp``): a cycle still open missed its deadline,
+        and the next one opens, with the master's heartbeat when due."""
+        self.sync_stamps.append(stamp)
         self.close_late_cycle()
         now = time.monotonic()
         t = now + self.offset
@@ -444,7 +451,7 @@ class ControllerService:
         self.open_cycle = (k, t, start)
 
     def cyclic_jitter_us(self) -> dict[str, float | None]:
-        """p50 and p99 of the cyclic SYNCs' period error as they came, us."""
+        """p50 and p99 of the bus's SYNCs' period error as they came, us."""
         if len(self.sync_stamps) < 2:
             return {"sync_jitter_p50_us": None, "sync_jitter_p99_us": None}
         e = np.abs(np.diff(self.sync_stamps) - self.h) * 1e6
@@ -480,9 +487,9 @@ class ControllerService:
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.runtime
         if kind == "can":
-            if self.cyclic_sync and payload.arbitration_id == drive_profile.SYNC_ID:
+            if self.bus_sync and payload.arbitration_id == drive_profile.SYNC_ID:
                 if self.offset is not None:
-                    self.open_cycle_at_sync(payload)
+                    self.open_cycle_at_sync(payload.timestamp)
                 return
             # A frame that comes while a cycle is open answers its SYNC: stamped with
             # its time, not the last closed cycle's, which after a stall (cycles
@@ -493,6 +500,13 @@ class ControllerService:
                 self.awaited.discard(payload.arbitration_id)
                 self.close_cycle_if_complete()
         elif kind == "can_data":  # a burst's frames, as (COB-ID, data)
+            if self.bus_sync and payload[0][0] == drive_profile.SYNC_ID:
+                # A producing drive's burst: its SYNC, then what it sampled at it.
+                if self.offset is not None:
+                    self.open_cycle_at_sync(time.time())
+                payload = payload[1:]
+                if not payload:
+                    return
             cycle = self.open_cycle
             self.master.handle_data(payload, s.t if cycle is None else cycle[1])
             awaited = self.awaited
@@ -525,7 +539,7 @@ class ControllerService:
             "cycle_p50_us": float(np.percentile(cyc, 50)) if cyc.size else None,
             "cycle_p99_us": float(np.percentile(cyc, 99)) if cyc.size else None,
             "skipped_cycles": self.skipped_cycles,
-            **(self.cyclic_jitter_us() if self.cyclic_sync else {}),
+            **(self.cyclic_jitter_us() if self.bus_sync else {}),
             **(self.schedule.jitter_us() if self.schedule else {}),
             "mavlink": self.decoder.counters(),
             "can": self.master.counters.as_dict(),

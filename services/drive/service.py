@@ -18,7 +18,10 @@ its one message of the step (its torque and the frames it sent in the cycle,
 ``DriveTorque``; a rack's drives' in one ``RackTorque``). Frames that come after
 a SYNC wait until that SYNC has been handled. Real time: frames are handled as
 they come; each drive counts the cycles it missed (no RPDO between two SYNCs,
-CiA 301) and the SYNC-to-RPDO latency. Either way every input is handled on the
+CiA 301) and the SYNC-to-RPDO latency. With ``[can] sync = "drive"`` (real time)
+the process of node 1 is the bus's SYNC producer (CiA 301 lets any node be one:
+object 0x1005 bit 30): SYNC on its absolute schedule (``RealTimeSchedule``), sent
+in one burst with the TPDOs its drives sample at it. Either way every input is handled on the
 thread it arrives on (``Runtime.run_inline``), a Zenoh burst's frames as (COB-ID,
 data) pairs, in order, as their messages would be (``DriveNode.handle_data``).
 """
@@ -38,7 +41,7 @@ import numpy as np
 
 from bus_schemas import drive_profile, keys, messages
 from isp_hil.core.random_streams import rng_streams
-from isp_hil.runtime.clock import StepBarrier
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runtime.fault_bus import FaultyBus
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import FaultPlan, load_fault_plan
@@ -49,6 +52,9 @@ from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
 from services.sensors.encoder import EncoderModel
+
+#: The node that produces SYNC with ``[can] sync = "drive"``.
+SYNC_PRODUCER_NODE = 1
 
 
 def consumed_ids(node_id: int) -> tuple[int, ...]:
@@ -181,6 +187,16 @@ class DriveService:
         #: A rack's drives tell their torques in one message a step (``RackTorque``).
         self.rack_key = keys.rack_torque(runtime.name) if len(self.axes) > 1 else None
         self.encode_rack = messages.RackTorque.encoder(len(self.axes)) if self.rack_key else None
+        #: Real time, ``[can] sync = "drive"``: the axis that sends SYNC, on its schedule.
+        self.sync_producer = next(
+            (
+                a
+                for a in self.axes
+                if not self.lockstep and cfg.can.sync == "drive" and a.node_id == SYNC_PRODUCER_NODE
+            ),
+            None,
+        )
+        self.schedule: RealTimeSchedule | None = None
 
     def publish_torques(self, step: int, t: float, frames=None) -> None:
         """The torque of step k of each drive, and the frames each sent in the cycle
@@ -310,7 +326,58 @@ class DriveService:
                     axis.node.advance_to(t)
                 self.publish_if_changed(s.step, t)
 
-        s.run_inline(self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog)
+        if self.sync_producer is None:
+            s.run_inline(
+                self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog
+            )
+        else:
+            self.produce_sync(watchdog)
+
+    def produce_sync(self, watchdog) -> None:
+        """SYNC on an absolute schedule while the inputs are handled inline; the
+        watchdog every 50 ms, as ``run_inline`` would."""
+        s = self.runtime
+        self.schedule = schedule = RealTimeSchedule(self.h)
+        s.handle_inline(self.on_realtime_event)
+        cycle, next_watch = 0, 0.0
+        try:
+            while True:
+                schedule.wait(cycle)
+                with s.exclusive():
+                    if s.failure is not None:  # raised by a handler on a receiving thread
+                        raise s.failure
+                    if s.stop.is_set() or self.finished:
+                        return
+                    self.send_sync()
+                now = time.monotonic()
+                if now >= next_watch:
+                    watchdog()
+                    next_watch = now + 0.05
+                cycle, _ = schedule.next_cycle(cycle)
+        finally:
+            s.end_inline()
+
+    def send_sync(self) -> None:
+        """SYNC on the bus and at once to this process's drives: its TPDOs go out in
+        the same burst, right after it."""
+        t = time.monotonic() - self.wall0
+        sync = can.Message(
+            arbitration_id=drive_profile.SYNC_ID, is_extended_id=False, timestamp=time.time()
+        )
+        with can_burst(self.bus):
+            self.sync_producer.faulty.send_frame(drive_profile.SYNC_ID, b"")
+            self.on_sync(sync, t)
+        self.publish_if_changed(self.runtime.step, t)
+        self.runtime.health()
+
+    def on_sync(self, msg: can.Message, t: float) -> None:
+        """SYNC at t to every drive of the process: each samples, applies, answers."""
+        s = self.runtime
+        self.last_sync_t = t
+        for axis in self.axes:
+            axis.on_sync_realtime(msg)
+            axis.faulty.advance(s.step, s.t)
+            axis.node.sync(msg, t)
 
     def on_realtime_event(self, kind: str, key: str, payload) -> None:
         s = self.runtime
@@ -336,16 +403,12 @@ class DriveService:
             cob_id = msg.arbitration_id
             with can_burst(self.bus):  # the TPDOs a SYNC brings: one Zenoh sample
                 if cob_id == drive_profile.SYNC_ID:
-                    self.last_sync_t = t
-                for axis in self.consumers.get(cob_id, ()):
-                    if cob_id == drive_profile.SYNC_ID:
-                        axis.on_sync_realtime(msg)
-                        axis.faulty.advance(s.step, s.t)
-                        axis.node.sync(msg, t)
-                        continue
-                    axis.node.handle(msg, t)
-                    if cob_id == axis.rpdo_id:
-                        axis.on_rpdo_realtime()
+                    self.on_sync(msg, t)
+                else:
+                    for axis in self.consumers.get(cob_id, ()):
+                        axis.node.handle(msg, t)
+                        if cob_id == axis.rpdo_id:
+                            axis.on_rpdo_realtime()
         elif kind == "can_data":  # a burst's frames as (COB-ID, data); no SYNC (stamped_ids)
             with can_burst(self.bus):  # what the drives answer: one Zenoh sample
                 for frame in payload:  # in order, each as its message would be
@@ -376,6 +439,9 @@ def run(runtime: Runtime) -> int:
         run_dir.mkdir(parents=True, exist_ok=True)
         for axis in drives.axes:
             report = axis.report()
+            if axis is drives.sync_producer and drives.schedule is not None:
+                report["sync_producer"] = True
+                report.update(drives.schedule.jitter_us())
             if axis.faults.counts:
                 runtime.info("faults injected", node=axis.node_id, **axis.faults.counts)
             (run_dir / f"{axis.name}_report.json").write_text(json.dumps(report, default=str))
