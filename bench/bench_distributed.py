@@ -9,19 +9,21 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 - real time, --rt-duration s at 1 kHz and 500 Hz: deadline misses (CiA 301: a
   drive without its RPDO at the next SYNC; target <= 5 % at 1 kHz, <= 1 % at
   500 Hz), SYNC-to-RPDO at the drive p50/p99 (target p99 <= 2 ms at 1 kHz), SYNC
-  jitter p50/p99 (the period error of the SYNC schedule).
+  jitter p50/p99 (the period error of the SYNC schedule), CPU s per s of all the
+  processes and of the controller (the whole run's, start-up included).
 - start-up: launch to control on (target <= 5 s warm).
 
 --zenoh-mode peer,client puts the two session layouts side by side (one host:
 peer to peer is start_all's default, client goes through the router); --drives
 separate,rack a process per drive against one for the three; --sync
-controller,cyclic the two SYNC producers (the controller's schedule, the bus's
-cyclic task); --rates the real-time rates; --group none,plant+drives+ins a
-process each against those three in one (start_all --group).
+controller,cyclic,drive the SYNC producers (the controller's schedule, the bus's
+cyclic task, drive node 1's schedule), alternating run by run; --rates the
+real-time rates; --group none,plant+drives+ins a process each against those
+three in one (start_all --group).
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
        [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]] [--drives separate[,rack]]
-       [--sync controller[,cyclic]] [--rates 1000,500] [--group none[,plant+drives+ins]]
+       [--sync controller[,cyclic][,drive]] [--rates 1000,500] [--group none[,plant+drives+ins]]
 """
 
 from __future__ import annotations
@@ -71,7 +73,7 @@ def main() -> None:
     parser.add_argument(
         "--sync",
         default="controller",
-        help="real time: who times SYNC, controller, cyclic or controller,cyclic",
+        help="real time: who times SYNC, controller, cyclic or drive, or a comma list",
     )
     parser.add_argument("--rates", default="1000,500", help="real-time rates, Hz")
     parser.add_argument(
@@ -152,19 +154,20 @@ def lockstep_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
 
 
 def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
-    """The real-time metrics at each SYNC producer and rate, layouts alternating."""
+    """The real-time metrics at each rate, layouts and SYNC producers alternating."""
     lines = []
-    for sync, rate in [(s, int(r)) for s in args.sync.split(",") for r in args.rates.split(",")]:
-        runs = {layout: [] for layout in layouts}
+    for rate in [int(r) for r in args.rates.split(",")]:
+        ways = [(layout, sync) for layout in layouts for sync in args.sync.split(",")]
+        runs = {way: [] for way in ways}
         for _ in range(args.repeat):
-            for layout in layouts:
-                runs[layout].append(
+            for layout, sync in ways:
+                runs[layout, sync].append(
                     start_all(
                         layout, "--duration", str(args.rt_duration), "--clock", "realtime",
                         "--rate", str(rate), "--sync", sync,
                     )
                 )  # fmt: skip
-        for layout in layouts:
+        for layout, sync in ways:
             where = f"{name(layout)}, sync {sync}, real time {rate} Hz"
             for key, unit in (
                 ("deadline_miss_rate", ""),
@@ -174,13 +177,18 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
                 ("sync_jitter_p99_us", "us"),
                 ("skipped_cycles", ""),
             ):
-                lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[layout]], unit))
+                lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[layout, sync]], unit))
+            cpu = [
+                {p: c / args.rt_duration for p, c in m["cpu_s"].items()} for m in runs[layout, sync]
+            ]
+            lines.append(row(f"{where}: CPU s per s, all", [sum(c.values()) for c in cpu]))
+            lines.append(row(f"{where}: CPU s per s, controller", [c["controller"] for c in cpu]))
             lines.append(
                 row(
                     f"{where}: max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
                     [
                         max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None
-                        for m in runs[layout]
+                        for m in runs[layout, sync]
                     ],
                 )
             )
