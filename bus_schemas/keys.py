@@ -30,29 +30,58 @@ def can_frame(channel: str, can_id: int, extended: bool = False) -> str:
 
 
 def can_frames_all(channel: str) -> str:
-    """Every frame of one CAN channel: its identifiers' keys and its burst key
+    """Every frame of one CAN channel: its identifiers' keys and its burst keys
     (:func:`can_burst`), so a subscriber to it must tell the two apart by key."""
     return f"{ROOT}/can/{channel}/*"
 
 
-#: The last chunk of a channel's burst key (no identifier's key spells it: those are hex).
+#: The last chunk of a channel's burst keys (no identifier's key spells it: those are hex).
 BURST = "burst"
+#: The ways a frame goes in CiA 301's predefined connection set: to the devices (NMT,
+#: SYNC, RPDOs, SDO requests) or from them (EMCY, TPDOs, SDO responses). A burst whose
+#: frames all go one way has that way's key, so Zenoh routes it only to the buses
+#: that take some frame going that way; any other burst (with a heartbeat, TIME, an
+#: extended frame, or frames of both ways) has the plain burst key.
+TO_DEVICES, FROM_DEVICES = "to-devices", "from-devices"
+_WAY_OF_FUNCTION = {
+    3: FROM_DEVICES, 4: TO_DEVICES, 5: FROM_DEVICES, 6: TO_DEVICES,  # TPDO1, RPDO1, ...
+    7: FROM_DEVICES, 8: TO_DEVICES, 9: FROM_DEVICES, 10: TO_DEVICES,  # ... TPDO4, RPDO4
+    11: FROM_DEVICES, 12: TO_DEVICES,  # SDO responses, requests
+}  # fmt: skip
 _CAN_HEAD = f"{ROOT}/can/"
-_BURST_TAIL = f"/{BURST}"
 _CAN_SLASHES = ROOT.count("/") + 3  # isp/v1/can/<channel>/<id or burst>
+_BURST_TAILS = (f"/{BURST}", f"/{BURST}-{TO_DEVICES}", f"/{BURST}-{FROM_DEVICES}")
 
 
-def can_burst(channel: str) -> str:
-    """The key of one channel's bursts, every sender's: ``isp/v1/can/can0/burst``.
-    A burst is several frames a sender sent in one go, in one sample (payload:
+def frame_way(can_id: int, extended: bool = False) -> str | None:
+    """The way a frame goes (``TO_DEVICES``, ``FROM_DEVICES``), by its COB-ID's function
+    code; None for one that goes every way (heartbeats, TIME) or is no CANopen one."""
+    if extended:
+        return None
+    if can_id == 0x000 or can_id == 0x080:  # NMT, SYNC
+        return TO_DEVICES
+    if 0x080 < can_id < 0x100:  # EMCY
+        return FROM_DEVICES
+    return _WAY_OF_FUNCTION.get(can_id >> 7)
+
+
+def can_burst(channel: str, way: str | None = None) -> str:
+    """The key of one channel's bursts, every sender's: ``isp/v1/can/can0/burst``, or
+    of those whose frames all go ``way``: ``isp/v1/can/can0/burst-to-devices``. A
+    burst is several frames a sender sent in one go, in one sample (payload:
     ``bus_schemas.can_frame.encode_burst``); receivers take it as those frames."""
-    return f"{ROOT}/can/{channel}/{BURST}"
+    return f"{ROOT}/can/{channel}/{BURST}" + (f"-{way}" if way else "")
+
+
+def can_bursts_all(channel: str) -> str:
+    """Every burst key of one channel (:func:`can_burst`, any way)."""
+    return f"{ROOT}/can/{channel}/{BURST}$*"
 
 
 def is_can_burst(key: str) -> bool:
-    """Whether ``key`` is a channel's burst key (:func:`can_burst`)."""
+    """Whether ``key`` is one of a channel's burst keys (:func:`can_burst`)."""
     return (
-        key.endswith(_BURST_TAIL) and key.startswith(_CAN_HEAD) and key.count("/") == _CAN_SLASHES
+        key.endswith(_BURST_TAILS) and key.startswith(_CAN_HEAD) and key.count("/") == _CAN_SLASHES
     )
 
 
@@ -70,7 +99,7 @@ def gathered(key: str) -> str:
     if (
         key.startswith(_CAN_HEAD)
         and key.count("/") == _CAN_SLASHES
-        and not key.endswith(_BURST_TAIL)
+        and not key.endswith(_BURST_TAILS)
     ):
         return can_channel_key(key)
     return key

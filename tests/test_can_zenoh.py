@@ -27,6 +27,7 @@ from pathlib import Path
 
 import can
 import pytest
+import zenoh
 
 from bus_schemas import can_frame, keys
 from isp_hil.launcher import free_port
@@ -414,7 +415,22 @@ def test_a_burst_split_burst_rejects_is_no_burst_of_data_frames(payload):
 
 def test_burst_keys():
     assert keys.can_burst("can0") == "isp/v1/can/can0/burst"
-    assert keys.is_can_burst(keys.can_burst("can0"))
+    assert keys.can_burst("can0", keys.TO_DEVICES) == "isp/v1/can/can0/burst-to-devices"
+    assert keys.can_burst("can0", keys.FROM_DEVICES) == "isp/v1/can/can0/burst-from-devices"
+    for way in (None, keys.TO_DEVICES, keys.FROM_DEVICES):
+        assert keys.is_can_burst(keys.can_burst("can0", way))
+        assert keys.gathered(keys.can_burst("can0", way)) == keys.can_burst("can0", way)
+        assert zenoh.KeyExpr(keys.can_bursts_all("can0")).intersects(
+            zenoh.KeyExpr(keys.can_burst("can0", way))
+        )
+    # CiA 301's predefined connection set: NMT, SYNC, RPDOs, SDO requests to the devices;
+    # EMCY, TPDOs, SDO responses from them; heartbeats, TIME, extended frames every way.
+    ways = {keys.TO_DEVICES: (0x000, 0x080, 0x201, 0x301, 0x47F, 0x501, 0x601, 0x67F),
+            keys.FROM_DEVICES: (0x081, 0x0FF, 0x181, 0x281, 0x3FF, 0x481, 0x581, 0x5FF),
+            None: (0x001, 0x100, 0x680, 0x701, 0x77F)}  # fmt: skip
+    for way, ids in ways.items():
+        assert [keys.frame_way(i) for i in ids] == [way] * len(ids)
+    assert keys.frame_way(0x181, extended=True) is None
     for key in (
         keys.can_frame("can0", 0x181),
         keys.can_frame("can0", 0x18FF0001, True),
@@ -422,6 +438,7 @@ def test_burst_keys():
         "isp/v1/can/burst",
         "isp/v1/health/burst",
         "isp/v1/can/can0/burst/x",
+        "isp/v1/can/can0/burst-sideways",
     ):
         assert not keys.is_can_burst(key), key
     assert keys.gathered(keys.can_frame("can0", 0x181)) == keys.can_frames("can0")
@@ -570,7 +587,8 @@ def test_exact_filters_subscribe_to_their_identifiers_only(zenv, buses):
     assert drive.subscribed_keys == [
         keys.can_frame("flt", 0x080),
         keys.can_frame("flt", 0x201),
-        keys.can_burst("flt"),  # a burst carries any identifier: checked per frame
+        keys.can_burst("flt", keys.TO_DEVICES),  # a burst of frames to the devices
+        keys.can_burst("flt"),  # and any other: checked per frame
     ]
     assert masked.subscribed_keys == [keys.can_frames_all("flt")]
     for bus in (drive, masked):  # until their subscriptions have reached the router
@@ -864,7 +882,7 @@ def test_send_frames_puts_what_send_frame_puts_one_by_one(zenv, buses):
         with sender.burst():
             network.send_frames(frames)
         got = tap.drain()
-    assert [k for k, _ in got] == [keys.can_burst(ch)]
+    assert [k for k, _ in got] == [keys.can_burst(ch, keys.TO_DEVICES)]  # RPDOs only
     assert [can_frame.unpack(f)[2:6:3] for f in can_frame.split_burst(got[0][1])] == frames
     assert counters.sent == 6 and sender.sent_frames >= sent + 6
     with pytest.raises(can_frame.CanFrameError):
@@ -929,6 +947,63 @@ def test_nested_bursts_join_the_outer_one_and_other_threads_are_not_held(zenv, b
         got = tap.drain()
     assert [k for k, _ in got] == [keys.can_burst(ch)]
     assert [bytes(m.data) for m in drain(rx, 0.1)] == [b"other", b"a", b"b", b"c", b"d"]
+
+
+def test_a_burst_of_one_way_reaches_only_the_buses_taking_frames_that_go_that_way(zenv, buses):
+    """A drive's TPDOs in a burst go to the master's bus and not to another drive's,
+    whose filters pass frames to the devices only; the master's RPDOs and SYNC the
+    other way round; a burst with a heartbeat goes to both; and a bus taking frames
+    of both ways gets each burst once, in one subscription."""
+    ch = "way"
+    drive2 = buses(channel=ch, can_filters=exact(0x000, 0x080, 0x202, 0x602, 0x77F, 0x7F0))
+    master = buses(channel=ch, can_filters=exact(0x181, 0x281, 0x581, 0x701, 0x7F0))
+    both = buses(channel=ch, can_filters=exact(0x080, 0x181, 0x7F0))  # 0x7F0: settling
+    drive1 = buses(channel=ch)
+    assert both.subscribed_keys[-1] == keys.can_bursts_all(ch)
+    with zs.open_session() as raw:
+        seen = {}  # what each bus's burst subscriptions are given, by key
+        for name, bus in (("drive2", drive2), ("master", master), ("both", both)):
+            got = seen[name] = []
+            for key in (k for k in bus.subscribed_keys if "burst" in k):  # plain key last
+                raw.declare_subscriber(key, lambda s, got=got: got.append(str(s.key_expr)))
+        settle_bursts(drive1, drive2, master, both)
+        deadline = time.monotonic() + 5.0
+        while not all(seen.values()):  # the raw subscriptions' plain keys, settled too
+            assert time.monotonic() < deadline, "the raw burst subscriptions never arrived"
+            with drive1.burst():
+                drive1.send(msg(0x7F0, b"settle"))
+                drive1.send(msg(0x7F0, b"settle"))
+            time.sleep(0.05)
+        time.sleep(0.2)
+        for bus in (drive2, master, both):
+            drain(bus, 0.02)
+        for got in seen.values():
+            got.clear()
+        with drive1.burst():  # TPDO1, TPDO2 of node 1
+            drive1.send(msg(0x181, b"\x01"))
+            drive1.send(msg(0x281, b"\x02"))
+        with drive1.burst():  # RPDO2, SYNC
+            drive1.send(msg(0x202, b"\x03"))
+            drive1.send(msg(0x080))
+        with drive1.burst():  # a TPDO and a heartbeat: every way
+            drive1.send(msg(0x181, b"\x04"))
+            drive1.send(msg(0x701, b"\x05"))
+        time.sleep(0.3)
+    # Each burst once, in order within it (Zenoh orders samples per key, not across keys).
+    from_key, to_key = keys.can_burst(ch, keys.FROM_DEVICES), keys.can_burst(ch, keys.TO_DEVICES)
+    plain = keys.can_burst(ch)
+    assert {name: sorted(got) for name, got in seen.items()} == {
+        "drive2": sorted([to_key, plain]),
+        "master": sorted([from_key, plain]),
+        "both": sorted([from_key, to_key, plain]),
+    }
+    rx = {name: [bytes(m.data) for m in drain(bus, 0.1)]
+          for name, bus in (("drive2", drive2), ("master", master), ("both", both))}  # fmt: skip
+    assert sorted(rx["drive2"]) == [b"", b"\x03"] and rx["drive2"].index(b"\x03") == 0
+    assert sorted(rx["master"]) == [b"\x01", b"\x02", b"\x04", b"\x05"]
+    assert rx["master"].index(b"\x01") + 1 == rx["master"].index(b"\x02")
+    assert rx["master"].index(b"\x04") + 1 == rx["master"].index(b"\x05")
+    assert sorted(rx["both"]) == [b"", b"\x01", b"\x04"]
 
 
 def test_what_a_burst_held_is_sent_when_it_raises(zenv, buses):
@@ -1056,7 +1131,8 @@ def test_services_burst_through_can_burst_a_faulty_bus_and_open_can_bus(zenv, bu
             for cob in (0x181, 0x281):
                 faulty.send(msg(cob, b"t"))
         got = tap.drain()
-    assert [k for k, _ in got] == [keys.can_burst(ch)] and sent == [0x181, 0x281]
+    assert [k for k, _ in got] == [keys.can_burst(ch, keys.FROM_DEVICES)]  # TPDOs only
+    assert sent == [0x181, 0x281]
     assert [m.arbitration_id for m in drain(rx, 0.1)] == [0x181, 0x281]
 
 

@@ -15,9 +15,13 @@ Every bus on a channel publishes each frame on the key of its identifier,
 ``bus_schemas.can_frame``), and receives the frames of every other bus on that
 channel that its filters pass, in the order each sender sent them. The frames a
 thread sends inside ``with bus.burst():`` go out at its end as one sample, a
-burst, on the channel's burst key ``bus_schemas.keys.can_burst(channel)``
-(``isp/v1/can/can0/burst``, every sender's; layout: ``can_frame.encode_burst``),
-as CAN-over-Ethernet gateways pack several frames per datagram: Zenoh's and the
+burst, on one of the channel's burst keys ``bus_schemas.keys.can_burst(channel,
+way)`` (every sender's; layout: ``can_frame.encode_burst``):
+``isp/v1/can/can0/burst-to-devices`` when its frames all go to the devices
+(NMT, SYNC, RPDOs, SDO requests), ``burst-from-devices`` when they all come from
+them (EMCY, TPDOs, SDO responses), else ``isp/v1/can/can0/burst``. So Zenoh
+routes a drive's TPDOs to the master and not to the other drives, as
+CAN-over-Ethernet gateways pack several frames per datagram: Zenoh's and the
 receivers' cost is per sample, not per frame. A receiver takes a burst as its
 frames, in order, each as if it had come on its own key (filters included), so
 nothing above the python-can interface sees a burst. Like python-can's ``virtual``
@@ -61,16 +65,18 @@ Keyword arguments (besides python-can's ``channel``, ``can_filters``,
   frames back itself, as on a session of its own, which spares Zenoh delivering
   each frame it sends back to it (a service alone in its process).
 - ``bursts`` (default True): ``burst()`` packs the frames sent inside it into one
-  sample, and a bus with exact filters also subscribes to the burst key. False:
-  ``burst()`` does nothing (each frame goes out at once) and a bus with exact
-  filters does not subscribe to the burst key (a secured run's routers check
+  sample, and a bus with exact filters also subscribes to the burst keys that can
+  carry its frames: the plain one, and the way's of each way its identifiers go
+  (every burst key, one subscription, when they go both). False: ``burst()`` does
+  nothing (each frame goes out at once) and a bus with exact filters does not
+  subscribe to the burst keys (a secured run's routers check
   each identifier's key, and cannot see inside a burst:
   ``isp_hil.runtime.transport.can_bus``); one on the whole channel still takes
   the bursts that come.
 
 ``can_filters`` are applied natively: a bus whose filters each name one
 identifier (full mask, ``extended`` given) subscribes to those identifiers'
-keys only, so Zenoh never delivers the other frames (and to the burst key,
+keys only, so Zenoh never delivers the other frames (and to the burst keys,
 whose frames it checks against the filters itself); with any other filter it
 subscribes to the whole channel, bursts included, and checks the filters in its
 callback.
@@ -230,7 +236,11 @@ class ZenohCanBus(can.BusABC):
         self._channel = channel_name(channel)
         self._key = keys.can_frames(self._channel)
         self._all_key = keys.can_frames_all(self._channel)
-        self._burst_key = keys.can_burst(self._channel)
+        self._burst_keys = frozenset(
+            keys.can_burst(self._channel, way) for way in (None, keys.TO_DEVICES, keys.FROM_DEVICES)
+        )
+        #: The way of each (identifier, extended) sent in a burst: its burst's key.
+        self._ways: dict[tuple[int, bool], str | None] = {}
         self._bursts = bool(bursts)
         #: Per thread: ``held``, the (id, extended, payload) a burst holds (None outside
         #: one), and ``depth``, how many bursts are open.
@@ -317,7 +327,7 @@ class ZenohCanBus(can.BusABC):
         self._solo = self._own_session or not co_located
         self._destination = zenoh.Locality.REMOTE if self._solo else zenoh.Locality.ANY
         self._publishers: dict[tuple[int, bool], zenoh.Publisher] = {}
-        self._burst_publisher: zenoh.Publisher | None = None
+        self._burst_publishers: dict[str | None, zenoh.Publisher] = {}  # by way
         self._subscribers: list[zenoh.Subscriber] = []
         try:
             super().__init__(channel=self._channel, can_filters=can_filters, **kwargs)
@@ -412,7 +422,11 @@ class ZenohCanBus(can.BusABC):
         if self._closed:
             return
         self._closed = True
-        entities = (*self._subscribers, *self._publishers.values(), self._burst_publisher)
+        entities = (
+            *self._subscribers,
+            *self._publishers.values(),
+            *self._burst_publishers.values(),
+        )
         for entity in (*entities, self._probe):
             if entity is not None:
                 # the shared session may be closed already
@@ -492,7 +506,13 @@ class ZenohCanBus(can.BusABC):
         self._exact_ids = _exact_ids(filters) if exact else frozenset()
         self._exact_keys = exact
         if exact and self._bursts:
-            wanted.append(self._burst_key)
+            ways = {keys.frame_way(i & ~_EXTENDED_BIT, bool(i & _EXTENDED_BIT))
+                    for i in self._exact_ids} - {None}  # fmt: skip
+            if len(ways) > 1:  # both ways: every burst, in one subscription
+                wanted.append(keys.can_bursts_all(self._channel))
+            else:  # one subscription per burst: the keys are disjoint (the plain key
+                # last: once a sender hears it, Zenoh has the others too)
+                wanted += [keys.can_burst(self._channel, way) for way in (*ways, None)]
         if wanted == self.subscribed_keys:
             return
         for sub in self._subscribers:
@@ -503,7 +523,7 @@ class ZenohCanBus(can.BusABC):
             for key in wanted:
                 if key == self._all_key:
                     handler = self._channel_handler
-                elif key == self._burst_key:
+                elif keys.is_can_burst(key) or key == keys.can_bursts_all(self._channel):
                     handler = self._burst_handler
                 else:
                     handler = self._handler
@@ -526,16 +546,20 @@ class ZenohCanBus(can.BusABC):
             )
         return pub
 
-    def _burst_publisher_for(self) -> zenoh.Publisher:
-        pub = self._burst_publisher
+    def _burst_publisher_for(self, way: str | None) -> zenoh.Publisher:
+        pub = self._burst_publishers.get(way)
         if pub is None:
-            pub = self._burst_publisher = self._session.declare_publisher(
-                self._burst_key,
+            pub = self._burst_publishers[way] = self._session.declare_publisher(
+                keys.can_burst(self._channel, way),
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
                 allowed_destination=self._destination,
             )
         return pub
+
+    def _way_of(self, can_id: int, extended: bool) -> str | None:
+        way = self._ways[can_id, extended] = keys.frame_way(can_id, extended)
+        return way
 
     def _send_held(self, held: list[tuple[int, bool, bytes]]) -> None:
         """Send what a burst held: one sample per up to 255 frames (a lone frame on its
@@ -552,10 +576,13 @@ class ZenohCanBus(can.BusABC):
                             publisher = self._publisher_for(can_id, extended)
                     publisher.put(payload)
                     continue
-                publisher = self._burst_publisher
+                ways, way_of = self._ways, self._way_of
+                way = {ways.get((i, x)) or way_of(i, x) for i, x, _ in part}
+                way = way.pop() if len(way) == 1 else None  # one way, or every way
+                publisher = self._burst_publishers.get(way)
                 if publisher is None:
                     with self._send_lock:
-                        publisher = self._burst_publisher_for()
+                        publisher = self._burst_publisher_for(way)
                 burst = can_frame.encode_burst([p for _, _, p in part])
                 self._last_burst = burst
                 publisher.put(burst)
@@ -583,7 +610,7 @@ class ZenohCanBus(can.BusABC):
         """Zenoh callback of the whole channel: a frame, or a burst (told by its key)."""
         try:
             if sample.kind == zenoh.SampleKind.PUT and not self._closed:
-                if str(sample.key_expr) == self._burst_key:
+                if str(sample.key_expr) in self._burst_keys:
                     self._deliver_burst(sample.payload.to_bytes())
                 else:
                     self._deliver(sample.payload.to_bytes())
