@@ -18,6 +18,10 @@ time from /proc over the cycles is the figure, for four ways of running it:
   (the six TPDOs in, the three RPDOs out), as the drive rack and the controller
   send them (``ZenohCanBus.burst``): the floor under ``bench_controller.py
   --feed rack``.
+- ``inline, bursts, SYNC from the bus``: as ``inline, bursts``, with the feeder
+  the bus's SYNC producer, on an absolute 1 ms schedule, sending SYNC and the six
+  TPDOs as one sample, and the measured process a SYNC consumer with no timer of
+  its own: the floor under ``bench_controller.py --feed rack --sync drive``.
 
 The figures the runtime first chose inline handling and kept thread states on
 (an echo and a single stream of samples) are in bench/README.md.
@@ -28,6 +32,7 @@ Usage: python bench/bench_controller_floor.py [--cycles 5000] [--repeat 3]
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import statistics
 import subprocess
@@ -55,7 +60,12 @@ FRAME = 29  # bytes of a frame on the bus's key (bus_schemas.can_frame)
 def samples(way: str, frames: int) -> list[int]:
     """The frames each sample of a cycle's ``frames`` carries: all in one (a burst),
     or one each."""
-    return [frames] if way.endswith("bursts") else [1] * frames
+    return [frames] if "bursts" in way else [1] * frames
+
+
+def bus_sync(way: str) -> bool:
+    """Whether the feeder produces SYNC (the measured process only answers)."""
+    return way.endswith("SYNC from the bus")
 
 
 def feed(endpoint: str, way: str) -> None:
@@ -75,6 +85,14 @@ def feed(endpoint: str, way: str) -> None:
         if cycles[0] % 5 == 0:
             mavlink.put(bytes(60))
 
+    if bus_sync(way):  # SYNC with the TPDOs, on the feeder's schedule
+        tpdos = [(tpdos[0][0], bytes(FRAME * (TPDOS + 1)))]
+        t0 = time.monotonic() + 0.5
+        for k in itertools.count():
+            delay = t0 + k * 1e-3 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            on_sync(None)
     session.declare_subscriber("floor/sync", on_zenoh_thread(on_sync))
     while True:
         time.sleep(1.0)
@@ -94,6 +112,7 @@ def controller(endpoint: str, way: str, cycles: int) -> None:
     lock, done = threading.Lock(), threading.Event()
     got = [0]
     inline = way != "handover"
+    from_bus = bus_sync(way)
 
     def send() -> None:
         for pub, payload in rpdos:
@@ -105,12 +124,19 @@ def controller(endpoint: str, way: str, cycles: int) -> None:
         with lock:
             got[0] += 1
             if got[0] == tpdo_samples:
+                if from_bus:  # no SYNC of this process's resets the count
+                    got[0] = 0
                 send() if inline else done.set()
 
     session.declare_subscriber("floor/tpdo/*", on_zenoh_thread(on_tpdo))
     session.declare_subscriber("floor/mavlink", on_zenoh_thread(lambda s: s.payload.to_bytes()))
     time.sleep(1.0)
     warm = cycles // 10
+    if from_bus:  # nothing to time: the cycles come with the feeder's SYNC
+        time.sleep(warm * 1e-3)
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        time.sleep((cycles - warm) * 1e-3)
+        report(cycles - warm, cpu0, wall0)
     t0 = time.monotonic() + 0.1
     for k in range(cycles):
         if k == warm:
@@ -125,7 +151,11 @@ def controller(endpoint: str, way: str, cycles: int) -> None:
         if not inline:
             done.wait(0.0009)
             send()
-    n = cycles - warm
+    report(cycles - warm, cpu0, wall0)
+
+
+def report(n: int, cpu0: float, wall0: float) -> None:
+    """CPU per cycle (us) and cycles per s over the last n cycles, then exit."""
     cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
     print(f"{cpu / n * 1e6:.1f} {n / wall:.1f}", flush=True)
     os._exit(0)  # kept thread states must not meet the interpreter's finalization
@@ -167,7 +197,13 @@ def main() -> None:
     elif args.role == "controller":
         controller(args.endpoint, args.way, args.cycles)
     else:
-        ways = ("handover", "inline", "inline, new thread states", "inline, bursts")
+        ways = (
+            "handover",
+            "inline",
+            "inline, new thread states",
+            "inline, bursts",
+            "inline, bursts, SYNC from the bus",
+        )
         print("| way | CPU per cycle, median | runs | cycles/s |")
         print("| --- | --- | --- | --- |")
         for way in ways:
