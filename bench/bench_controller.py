@@ -473,20 +473,16 @@ def record(mcap: Path, duration: float, tmp: Path) -> None:
         sys.exit(f"recording failed:\n{p.stderr[-2000:]}")
 
 
-def carriers(text: str) -> list[str]:
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in CARRIERS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"carriers are {', '.join(CARRIERS)}, got {text!r}")
-    return names
+def comma_list(what: str, choices: tuple[str, ...]):
+    """An argparse type: a comma list of some of ``choices``."""
 
+    def parse(text: str) -> list[str]:
+        names = [c.strip() for c in text.split(",") if c.strip()]
+        if not names or any(c not in choices for c in names):
+            raise argparse.ArgumentTypeError(f"{what} are {', '.join(choices)}, got {text!r}")
+        return names
 
-def syncs(text: str) -> list[str]:
-    names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in SYNCS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"SYNC producers are {', '.join(SYNCS)}, got {text!r}")
-    return names
+    return parse
 
 
 def feeding(bursts: bool, feed: str = "drives") -> str:
@@ -524,7 +520,9 @@ def main() -> None:
     parser.add_argument(
         "--recording", type=Path, help="the lockstep recording; made there if missing"
     )
-    parser.add_argument("--can-carrier", type=carriers, default=["zenoh"], metavar="C[,C]")
+    parser.add_argument(
+        "--can-carrier", type=comma_list("carriers", CARRIERS), default=["zenoh"], metavar="C[,C]"
+    )
     parser.add_argument(
         "--no-bursts",
         action="store_true",
@@ -540,7 +538,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--sync",
-        type=syncs,
+        type=comma_list("SYNC producers", SYNCS),
         default=["controller"],
         metavar="S[,S]",
         help="who times SYNC: controller (its schedule, default) or drive (this script, "
