@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import can
@@ -30,14 +31,14 @@ ROOT = Path(__file__).resolve().parents[1]
 OPERATION_ENABLED = 0x0027  # statusword
 
 
-@pytest.fixture
-def controller(tmp_path):
+def make_controller(tmp_path, sync: str = "controller"):
     config = RunConfig()
     config.run.clock = "realtime"
     config.run.run_dir = str(tmp_path)
     config.can.interface = "virtual"
     config.can.channel = f"test-controller-cycle-{next(_channels)}"
     config.mavlink.url = f"udpin:127.0.0.1:{free_port()}"
+    config.can.sync = sync
     runtime = Runtime("controller", config, session=None)
     published: list[str] = []
     runtime.publish = lambda key, payload: published.append(key)  # no session to publish on
@@ -49,6 +50,17 @@ def controller(tmp_path):
     runtime.stop.set()  # the bus's reader thread ends
     service.bus.shutdown()
     service.link.close()
+
+
+@pytest.fixture
+def controller(tmp_path):
+    yield from make_controller(tmp_path)
+
+
+@pytest.fixture
+def sync_consumer(tmp_path):
+    """The controller of ``[can] sync = "drive"``: drive node 1 produces SYNC."""
+    yield from make_controller(tmp_path, "drive")
 
 
 def tpdos(service: ControllerService) -> list[can.Message]:
@@ -121,6 +133,34 @@ def test_a_cycle_whose_tpdos_do_not_come_runs_on_the_old_data_and_holds(controll
     assert controller.supervisor.holds == 1
     assert controller.deadline_misses == 1
     assert controller._to_record[2] is False
+
+
+def test_tpdos_that_come_before_a_drives_sync_answer_it(sync_consumer):
+    """With a drive's SYNC, drive 1's process sends SYNC (with its TPDOs) and the
+    other drives' processes their TPDOs, over other Zenoh links: those can come
+    before the SYNC they answer, before or after the last cycle closed. They answer
+    that SYNC: each cycle closes with its last TPDO, none at the next SYNC."""
+    c = sync_consumer
+    c.offset = 1.0 - time.monotonic()  # the plant's clock: t = 1 s now
+    c.on_realtime_event("mavlink", "", ins_bytes(InsEncoder(), 1.0))
+    node = {n: [(m.arbitration_id, bytes(m.data)) for m in tpdos(c) if m.arbitration_id & 0x7F == n]
+            for n in (1, 2, 3)}  # fmt: skip
+    sync = (drive_profile.SYNC_ID, b"")
+    c.on_realtime_event("can_data", "", node[2])  # before SYNC k, no cycle open
+    c.on_realtime_event("can_data", "", [sync, *node[1]])
+    assert c.open_cycle is not None  # it waits for drive 3 only
+    c.on_realtime_event("can_data", "", node[3])
+    assert c.open_cycle is None
+    c.on_realtime_event("can_data", "", [sync, *node[1]])  # SYNC k+1
+    c.on_realtime_event("can_data", "", node[2])
+    c.on_realtime_event("can_data", "", node[2])  # k+2's, before drive 3's of k+1
+    c.on_realtime_event("can_data", "", node[3])
+    assert c.open_cycle is None
+    c.on_realtime_event("can_data", "", [sync, *node[1]])  # SYNC k+2
+    c.on_realtime_event("can_data", "", node[3])
+    assert c.open_cycle is None
+    assert c.deadline_misses == 0 and len(c.sync_stamps) == 3
+    assert c.series.rows == 3
 
 
 WARM_UP_CHECK = """

@@ -165,6 +165,9 @@ class ControllerService:
         self.faults = 0
         # Real time: the cycle open until its TPDOs are all in or its deadline passes.
         self.awaited: set[int] = set()  # the TPDOs it still waits for
+        #: With a drive's SYNC, the TPDOs in while no cycle is open: a process's SYNC
+        #: and another's TPDOs come over two Zenoh links, and these can come first.
+        self.early: set[int] | None = set() if cfg.can.sync == "drive" else None
         self.open_cycle: tuple[int, float, float] | None = None  # (k, t, start)
         #: The TPDOs each cycle waits for.
         self.tpdos = frozenset(
@@ -444,10 +447,14 @@ class ControllerService:
         self.supervise()
         self.master.send_heartbeat_if_due(t)
         self.open(k, t, now)
+        self.close_cycle_if_complete()  # every TPDO came before the SYNC
 
     def open(self, k: int, t: float, start: float) -> None:
         """Cycle k (plant time t, wall time start) waits for its TPDOs from now on."""
         self.awaited = set(self.tpdos)
+        if self.early:  # they answer this SYNC
+            self.awaited -= self.early
+            self.early = set()
         self.open_cycle = (k, t, start)
 
     def cyclic_jitter_us(self) -> dict[str, float | None]:
@@ -479,6 +486,17 @@ class ControllerService:
         s.step, s.t = k, t
         s.health()
 
+    def answered(self, cob_ids) -> None:
+        """Frames in: the TPDOs the open cycle waits for; with a drive's SYNC, the
+        cycle's other TPDOs (in already, or no cycle open) answer the next SYNC."""
+        awaited, early = self.awaited, self.early
+        for cob_id in cob_ids:
+            if cob_id in awaited:
+                awaited.discard(cob_id)
+            elif early is not None and cob_id in self.tpdos:
+                early.add(cob_id)
+        self.close_cycle_if_complete()
+
     def close_cycle_if_complete(self) -> None:
         """Close the open cycle once every TPDO it waits for is in."""
         if not self.awaited and self.open_cycle is not None:
@@ -496,9 +514,8 @@ class ControllerService:
             # skipped) would make fresh joint data look stale and hold the law.
             cycle = self.open_cycle
             self.on_frame(payload, s.t if cycle is None else cycle[1])
-            if self.awaited:
-                self.awaited.discard(payload.arbitration_id)
-                self.close_cycle_if_complete()
+            if self.awaited or self.early is not None:
+                self.answered((payload.arbitration_id,))
         elif kind == "can_data":  # a burst's frames, as (COB-ID, data)
             if self.bus_sync and payload[0][0] == drive_profile.SYNC_ID:
                 # A producing drive's burst: its SYNC, then what it sampled at it.
@@ -509,11 +526,8 @@ class ControllerService:
                     return
             cycle = self.open_cycle
             self.master.handle_data(payload, s.t if cycle is None else cycle[1])
-            awaited = self.awaited
-            if awaited:
-                for cob_id, _ in payload:
-                    awaited.discard(cob_id)
-                self.close_cycle_if_complete()
+            if self.awaited or self.early is not None:
+                self.answered([cob_id for cob_id, _ in payload])
         elif kind == "mavlink":
             self.on_mavlink(payload)
         elif kind == "tick":
