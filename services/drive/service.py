@@ -21,9 +21,10 @@ they come; each drive counts the cycles it missed (no RPDO between two SYNCs,
 CiA 301) and the SYNC-to-RPDO latency. With ``[can] sync = "drive"`` (real time)
 the process of node 1 is the bus's SYNC producer (CiA 301 lets any node be one:
 object 0x1005 bit 30): SYNC on its absolute schedule (``RealTimeSchedule``), sent
-in one burst with the TPDOs its drives sample at it. Either way every input is handled on the
-thread it arrives on (``Runtime.run_inline``), a Zenoh burst's frames as (COB-ID,
-data) pairs, in order, as their messages would be (``DriveNode.handle_data``).
+in one burst with the TPDOs its drives sample at it. Either way every input is
+handled on the thread it arrives on (``Runtime.run_inline``), a Zenoh burst's
+frames as (COB-ID, data) pairs, in order, as their messages would be
+(``DriveNode.handle_data``).
 """
 
 from __future__ import annotations
@@ -188,13 +189,9 @@ class DriveService:
         self.rack_key = keys.rack_torque(runtime.name) if len(self.axes) > 1 else None
         self.encode_rack = messages.RackTorque.encoder(len(self.axes)) if self.rack_key else None
         #: Real time, ``[can] sync = "drive"``: the axis that sends SYNC, on its schedule.
+        producing = not self.lockstep and cfg.can.sync == "drive"
         self.sync_producer = next(
-            (
-                a
-                for a in self.axes
-                if not self.lockstep and cfg.can.sync == "drive" and a.node_id == SYNC_PRODUCER_NODE
-            ),
-            None,
+            (a for a in self.axes if producing and a.node_id == SYNC_PRODUCER_NODE), None
         )
         self.schedule: RealTimeSchedule | None = None
 
