@@ -281,6 +281,52 @@ def test_frames_queue_for_a_loop_before_inline_handling(in_netns):
         sender.shutdown()
 
 
+def test_a_claimed_reader_reads_on_the_loop_thread_until_each_deadline(in_netns):
+    """A real-time loop that claims the sockets reads them itself, between its cycles:
+    the reader's thread ends, serve() hands each frame and datagram over on the
+    loop's thread as it comes and returns at the deadline it was given, a loop
+    that runs late still reads what waits, and the reading ends with the run."""
+    runtime = make_runtime()
+    bus = in_netns(lambda: open_can_bus(runtime, [0x181]))
+    sender = in_netns(lambda: can.Bus(interface="udp_multicast", channel=GROUP))
+    port = udp_port()
+    link = in_netns(lambda: open_link(f"udpin:127.0.0.1:{port}"))
+    ins = in_netns(lambda: open_link(f"udpout:127.0.0.1:{port}"))
+    seen: list = []
+    runtime.handle_inline(lambda kind, key, p: seen.append((kind, p, threading.current_thread())))
+    try:
+        assert start_mavlink_reader(runtime, link) is None
+        reader = sr.claim_socket_reader(runtime)
+        assert reader is not None
+        assert "socket-reader" not in {t.name for t in threading.enumerate()}
+        sender.send(frame(0x181, 1))  # came while nobody read: waits in the socket
+        ins.write(b"mav1")
+        time.sleep(0.05)
+        reader.serve(time.monotonic() - 1.0)  # late: one look, no wait
+        # (between two sockets, the order of their reads)
+        assert sorted((k, bytes(p if k == "mavlink" else p.data)) for k, p, _ in seen) == [
+            ("can", frame(0, 1).data),
+            ("mavlink", b"mav1"),
+        ]
+        assert {t for _, _, t in seen} == {threading.current_thread()}
+        threading.Timer(0.05, lambda: sender.send(frame(0x181, 2))).start()
+        until = time.monotonic() + 0.3
+        reader.serve(until)
+        assert 0.0 <= time.monotonic() - until < 0.05  # at its deadline, not at the frame
+        assert seen[-1][0] == "can" and seen[-1][1].data == frame(0, 2).data
+        runtime.stop.set()
+        start = time.monotonic()
+        reader.serve(start + 5.0)  # the run is over: returns at once, reading no more
+        assert time.monotonic() - start < 0.5
+        assert not reader.add(bus.fileno(), lambda events: None)
+    finally:
+        runtime.stop.set()
+        for closable in (link, ins):
+            closable.close()
+        sender.shutdown()
+        bus.shutdown()
+
+
 def test_a_bus_without_a_socket_keeps_a_reader_thread():
     runtime = make_runtime("virtual", f"sr-{os.getpid()}")
     bus = open_can_bus(runtime, [0x181])
@@ -307,13 +353,16 @@ def test_only_interfaces_that_read_straight_from_their_socket_are_selected():
 
 
 @pytest.mark.slow
-def test_a_lockstep_run_on_a_kernel_socket_bus(in_netns, tmp_path):
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_run_on_a_kernel_socket_bus(in_netns, tmp_path, clock):
     """Every service's CAN bus on udp_multicast, in the namespace: the drives', the
     INS's and the controller's frames all come through their socket readers, and
-    lockstep holds (the path a SocketCAN vcan0 takes in tests/test_vcan*.py)."""
+    lockstep holds (the path a SocketCAN vcan0 takes in tests/test_vcan*.py); in
+    real time the controller reads its sockets between the SYNCs it times."""
     run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "isp_hil.launcher", "--json", "--duration", "1"]
-    cmd += ["--can-interface", "udp_multicast", "--can-channel", GROUP, "--run-dir", str(run_dir)]
+    cmd = [sys.executable, "-m", "isp_hil.launcher", "--json", "--clock", clock]
+    cmd += ["--duration", "1" if clock == "lockstep" else "3", "--run-dir", str(run_dir)]
+    cmd += ["--can-interface", "udp_multicast", "--can-channel", GROUP]
     proc = subprocess.run(
         ["ip", "netns", "exec", in_netns.name, *cmd],
         capture_output=True,
@@ -323,7 +372,12 @@ def test_a_lockstep_run_on_a_kernel_socket_bus(in_netns, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert metrics["clock"] == "lockstep" and metrics["cycles"] == 1000
-    assert metrics["control_on_at_s"] is not None and metrics["control_on_at_s"] < 0.05
+    assert metrics["clock"] == clock
+    assert metrics["control_on_at_s"] is not None
     report = json.loads((run_dir / "controller_report.json").read_text())
     assert report["mavlink"]["samples"] > 0 and report["mavlink"]["rejected"] == 0
+    if clock == "lockstep":
+        assert metrics["cycles"] == 1000 and metrics["control_on_at_s"] < 0.05
+    else:  # SYNC timed on the controller's schedule, the drives' answers read and used
+        assert metrics["sync_jitter_p50_us"] is not None and report["cycles"] > 100
+        assert report["active_since_s"] is not None and report["can"]["handled"] > 0

@@ -125,11 +125,14 @@ class RealTimeSchedule:
         now, nxt = self.current(), k + 1
         return (now + 1, now - nxt) if now > nxt else (nxt, 0)
 
-    def wait(self, k: int) -> float:
-        """Sleep until the start of cycle k; the lateness (s) is kept and returned."""
+    def wait(self, k: int, idle: Callable[[float], None] | None = None) -> float:
+        """Sleep until the start of cycle k, or call ``idle(start)``, which returns at
+        that ``time.monotonic()`` (a loop that reads its sockets meanwhile); the
+        lateness (s) is kept and returned."""
         start = self.start_of(k)
-        delay = start - time.monotonic()
-        if delay > 0:
+        if idle is not None:
+            idle(start)
+        elif (delay := start - time.monotonic()) > 0:
             time.sleep(delay)
         late = time.monotonic() - start
         self.errors_s.append(late)

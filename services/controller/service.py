@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from array import array
+from collections.abc import Callable
 
 import numpy as np
 
@@ -44,7 +45,7 @@ from isp_hil.runtime.series import SeriesWriter
 from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, service_main
 from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
 from isp_hil.runtime.transport.mavlink_link import LinkError, UdpLink, ZenohLink, open_link
-from isp_hil.runtime.transport.socket_reader import read_udp_link
+from isp_hil.runtime.transport.socket_reader import claim_socket_reader, read_udp_link
 from services.controller.canopen_master import ENABLED, FAULT, OPERATION_ENABLED, CanopenMaster
 from services.controller.controllers import make_controller
 from services.controller.stc import telemetry_values
@@ -383,15 +384,25 @@ class ControllerService:
             else:
                 self.schedule = RealTimeSchedule(self.h)
                 deadline_s = s.config.run.cycle_deadline_ms / 1000.0
-                self.cycle_realtime(self.schedule, deadline_s)
+                # Kernel sockets (SocketCAN, a UDP INS) are read on this thread,
+                # between the cycles it times: one thread runs Python per cycle.
+                reader = claim_socket_reader(s)
+                self.cycle_realtime(self.schedule, deadline_s, reader and reader.serve)
         finally:
             s.end_inline()  # no cycle closes while the series is saved
 
-    def cycle_realtime(self, schedule: RealTimeSchedule, deadline_s: float):
+    def cycle_realtime(
+        self,
+        schedule: RealTimeSchedule,
+        deadline_s: float,
+        idle: Callable[[float], None] | None = None,
+    ):
+        """SYNC on the schedule; ``idle(until)`` reads the sockets until then, where
+        this thread reads them (else it sleeps)."""
         s = self.runtime
         cycle = 0
         while not s.stop.is_set():
-            schedule.wait(cycle)
+            schedule.wait(cycle, idle)
             cycle_start = schedule.start_of(cycle)
             with s.exclusive():
                 if s.failure is not None:  # raised by a cycle run on a receiving thread
@@ -408,7 +419,10 @@ class ControllerService:
                 # drives (NMT start, fault reset, targets) goes with the next frames.
                 self.supervise()
             if deadline_s:
-                time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
+                if idle is not None:
+                    idle(cycle_start + deadline_s)
+                else:
+                    time.sleep(max(0.0, cycle_start + deadline_s - time.monotonic()))
                 with s.exclusive():
                     self.close_late_cycle()
             cycle, skipped = schedule.next_cycle(cycle)

@@ -18,6 +18,13 @@ controller pays per cycle on a kernel socket bus (bench/bench_controller.py,
 came; the order between two sockets is, as it was between two threads, that of
 their reads.
 
+A real-time loop that times its own cycles (the controller's SYNC on a kernel
+socket bus) reads the sockets itself, between its cycles: :meth:`SocketReader.claim`
+ends the thread, and :meth:`SocketReader.serve` reads until the next cycle's
+start. The frames are then handled on the thread that sends SYNC and the RPDOs,
+with no second Python thread to hand the GIL and the runtime's lock to and back
+each cycle.
+
 Only buses known to read each frame straight from the socket their ``fileno()``
 is take part (``SELECTABLE_INTERFACES``): a readable socket then means a frame
 waits, and an unreadable one that none does. An interface that buffers what it
@@ -27,8 +34,10 @@ quiet; it, and any bus or link without a socket, keeps a thread of its own.
 
 from __future__ import annotations
 
+import os
 import selectors
 import threading
+import time
 import weakref
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -48,7 +57,7 @@ POLL_S = 0.2
 #: A source: reads what is ready from its socket and appends the events to the list.
 Drain = Callable[[list], None]
 
-#: The runtime's reader while its thread runs (or is yet to start).
+#: The runtime's reader while it reads (or is yet to).
 _readers: weakref.WeakKeyDictionary[Runtime, SocketReader] = weakref.WeakKeyDictionary()
 _readers_lock = threading.Lock()
 
@@ -56,26 +65,31 @@ _readers_lock = threading.Lock()
 class SocketReader:
     """The thread that reads a runtime's sockets (module docstring). Sources come and
     go with :meth:`add` and :meth:`remove`; the thread starts with the first and
-    ends once ``runtime.stop`` is set."""
+    ends once ``runtime.stop`` is set, or when a loop claims the sockets."""
 
     def __init__(self, runtime: Runtime):
         self.runtime = runtime
-        self._selector = selectors.DefaultSelector()
+        # select(2), not epoll: its timeout is in microseconds, epoll's in whole
+        # milliseconds, and serve()'s deadline is the start of the next cycle.
+        self._selector = selectors.SelectSelector()
         #: Held while sources are read: remove() waits for a read in progress.
         self._lock = threading.Lock()
         self._sources: dict[int, Drain] = {}
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._claimed = False  # a loop reads the sockets itself (serve)
+        self._wake_read, self._wake_write = os.pipe()  # claim() wakes the thread
+        self._selector.register(self._wake_read, selectors.EVENT_READ)
 
     def add(self, fd: int, drain: Drain) -> bool:
-        """Read socket ``fd`` with ``drain`` from now on; False once the thread has
+        """Read socket ``fd`` with ``drain`` from now on; False once the reading has
         ended (the runtime stopped)."""
         with self._lock:
             if self._closed:
                 return False
             self._selector.register(fd, selectors.EVENT_READ)
             self._sources[fd] = drain
-            if self._thread is None:
+            if self._thread is None and not self._claimed:
                 self._thread = threading.Thread(target=self._run, name="socket-reader", daemon=True)
                 self._thread.start()
             return True
@@ -87,31 +101,70 @@ class SocketReader:
             if self._sources.pop(fd, None) is not None:
                 self._selector.unregister(fd)
 
+    def claim(self) -> None:
+        """From now on the calling thread reads the sockets, in :meth:`serve`: the
+        reader's thread, if it runs, ends first (what came meanwhile waits in the
+        sockets)."""
+        with self._lock:
+            self._claimed = True
+            thread = self._thread
+        if thread is not None:
+            os.write(self._wake_write, b"\0")
+            thread.join()
+
+    def serve(self, until: float) -> None:
+        """Read the sockets and hand what comes to the runtime until ``time.monotonic()``
+        reaches ``until``, with at least one look at them (a loop that runs late
+        still reads); the reading ends once ``runtime.stop`` is set. After
+        :meth:`claim`."""
+        stop = self.runtime.stop
+        events: list = []
+        while not self._closed:
+            if stop.is_set():
+                self._close()
+                return
+            self._poll(max(0.0, until - time.monotonic()), events)
+            if time.monotonic() >= until:
+                return
+
     def _run(self) -> None:
         runtime = self.runtime
-        select = self._selector.select
         events: list = []
         try:
-            while not runtime.stop.is_set():
-                ready = select(POLL_S)
-                if not ready:
-                    continue
-                with self._lock:
-                    for key, _ in ready:
-                        drain = self._sources.get(key.fd)
-                        if drain is not None:
-                            self._read(key.fd, drain, events)
-                if events:
-                    runtime.post_many(events)
-                    events = []
+            while not runtime.stop.is_set() and not self._claimed:
+                self._poll(POLL_S, events)
         finally:
-            with self._lock:
-                self._closed = True
-                self._sources.clear()
-                self._selector.close()
-            with _readers_lock:
-                if _readers.get(runtime) is self:
-                    del _readers[runtime]
+            if not self._claimed:
+                self._close()
+
+    def _poll(self, timeout: float, events: list) -> None:
+        """One wait on the sockets, what it found read and handed over (``events``
+        comes back empty)."""
+        ready = self._selector.select(timeout)
+        if not ready:
+            return
+        with self._lock:
+            for key, _ in ready:
+                if key.fd == self._wake_read:
+                    os.read(self._wake_read, 64)
+                    continue
+                drain = self._sources.get(key.fd)
+                if drain is not None:
+                    self._read(key.fd, drain, events)
+        if events:
+            self.runtime.post_many(events)
+            events.clear()
+
+    def _close(self) -> None:
+        with self._lock:
+            self._closed = True
+            self._sources.clear()
+            self._selector.close()
+            os.close(self._wake_read)
+            os.close(self._wake_write)
+        with _readers_lock:
+            if _readers.get(self.runtime) is self:
+                del _readers[self.runtime]
 
     def _read(self, fd: int, drain: Drain, events: list) -> None:
         try:
@@ -131,6 +184,17 @@ def socket_reader(runtime: Runtime) -> SocketReader:
         if reader is None:
             reader = _readers[runtime] = SocketReader(runtime)
         return reader
+
+
+def claim_socket_reader(runtime: Runtime) -> SocketReader | None:
+    """The runtime's socket reader, claimed by the calling thread (``SocketReader.claim``),
+    if the process reads any socket with it; else None."""
+    with _readers_lock:
+        reader = _readers.get(runtime)
+    if reader is None:
+        return None
+    reader.claim()
+    return reader
 
 
 def unread(runtime: Runtime, fd: int) -> None:
