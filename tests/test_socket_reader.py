@@ -281,11 +281,37 @@ def test_frames_queue_for_a_loop_before_inline_handling(in_netns):
         sender.shutdown()
 
 
+def test_a_socket_closed_under_the_reader_is_read_no_more_and_the_rest_goes_on(in_netns):
+    """A UDP link closed without being taken off the reader first (select(2) refuses a
+    closed descriptor): the reader drops it and goes on reading the bus."""
+    runtime = make_runtime()
+    bus = in_netns(lambda: open_can_bus(runtime, [0x181]))
+    sender = in_netns(lambda: can.Bus(interface="udp_multicast", channel=GROUP))
+    link = in_netns(lambda: open_link(f"udpin:127.0.0.1:{udp_port()}"))
+    seen: list = []
+    runtime.handle_inline(lambda kind, key, p: seen.append(p))
+    try:
+        assert start_mavlink_reader(runtime, link) is None
+        link.close()
+        time.sleep(sr.POLL_S * 1.5)  # the reader's wait comes round to the closed socket
+        sender.send(frame(0x181, 3))
+        wait_until(lambda: seen and seen[-1].data == frame(0, 3).data)
+    finally:
+        runtime.stop.set()
+        sender.shutdown()
+        close_can_bus(runtime, bus)
+
+
+def readers() -> set[threading.Thread]:
+    return {t for t in threading.enumerate() if t.name == "socket-reader"}
+
+
 def test_a_claimed_reader_reads_on_the_loop_thread_until_each_deadline(in_netns):
     """A real-time loop that claims the sockets reads them itself, between its cycles:
     the reader's thread ends, serve() hands each frame and datagram over on the
     loop's thread as it comes and returns at the deadline it was given, a loop
     that runs late still reads what waits, and the reading ends with the run."""
+    wait_until(lambda: not readers())  # an earlier test's, ending
     runtime = make_runtime()
     bus = in_netns(lambda: open_can_bus(runtime, [0x181]))
     sender = in_netns(lambda: can.Bus(interface="udp_multicast", channel=GROUP))
@@ -297,8 +323,7 @@ def test_a_claimed_reader_reads_on_the_loop_thread_until_each_deadline(in_netns)
     try:
         assert start_mavlink_reader(runtime, link) is None
         reader = sr.claim_socket_reader(runtime)
-        assert reader is not None
-        assert "socket-reader" not in {t.name for t in threading.enumerate()}
+        assert reader is not None and not readers()
         sender.send(frame(0x181, 1))  # came while nobody read: waits in the socket
         ins.write(b"mav1")
         time.sleep(0.05)

@@ -34,6 +34,7 @@ quiet; it, and any bus or link without a socket, keeps a thread of its own.
 
 from __future__ import annotations
 
+import errno
 import os
 import selectors
 import threading
@@ -140,7 +141,13 @@ class SocketReader:
     def _poll(self, timeout: float, events: list) -> None:
         """One wait on the sockets, what it found read and handed over (``events``
         comes back empty)."""
-        ready = self._selector.select(timeout)
+        try:
+            ready = self._selector.select(timeout)
+        except OSError as exc:
+            if exc.errno != errno.EBADF:
+                raise
+            self._drop_closed()  # a socket closed without remove(): select(2) refuses it
+            return
         if not ready:
             return
         with self._lock:
@@ -154,6 +161,17 @@ class SocketReader:
         if events:
             self.runtime.post_many(events)
             events.clear()
+
+    def _drop_closed(self) -> None:
+        """Read the sources whose sockets closed no more (as a closed socket leaves an
+        epoll set by itself)."""
+        with self._lock:
+            for fd in list(self._sources):
+                try:
+                    os.fstat(fd)
+                except OSError:
+                    del self._sources[fd]
+                    self._selector.unregister(fd)
 
     def _close(self) -> None:
         with self._lock:
