@@ -7,9 +7,17 @@ ISP_HIL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export ISP_HIL_ROOT
 VENV="$ISP_HIL_ROOT/.venv"
 stamp="$VENV/.isp-hil-installed"
+python="$(bash "$ISP_HIL_ROOT/ops/python.sh")"
+# A venv made with another Python (before ops/python.sh chose, or another choice) is
+# made again with this one.
+made_with="$(sed -n 's/^executable = //p' "$VENV/pyvenv.cfg" 2>/dev/null || true)"
+if [[ -x "$VENV/bin/python" && "$(readlink -f "$made_with")" != "$(readlink -f "$(command -v "$python")")" ]]; then
+    echo "bootstrap: $VENV was made with ${made_with:-another Python}; making it again with $python" >&2
+    rm -rf "$VENV"
+fi
 if [[ ! -x "$VENV/bin/python" ]]; then
-    echo "bootstrap: creating $VENV" >&2
-    python3 -m venv "$VENV"
+    echo "bootstrap: creating $VENV with $python" >&2
+    "$python" -m venv "$VENV"
 fi
 if [[ ! -f "$stamp" || "$ISP_HIL_ROOT/pyproject.toml" -nt "$stamp" ]]; then
     echo "bootstrap: installing isp-hil and its dependencies into $VENV" >&2
