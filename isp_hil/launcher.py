@@ -29,10 +29,12 @@ import contextlib
 import json
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +67,8 @@ from isp_hil.runtime.transport.zenoh_session import (
     ENV_CERTS,
     ENV_CONNECT,
     ENV_IDENTITY,
+    SERVICE_PLACEHOLDER,
+    UNIX_STREAM,
     ZenohSessionError,
     on_zenoh_thread,
     open_session,
@@ -247,10 +251,30 @@ def wait_for_port(endpoint: str, prefix: list[str], timeout: float) -> None:
 #: A peer's listen endpoint on one host: loopback, on a port the system picks (the
 #: router's gossip tells the other peers which).
 PEER_LISTEN = ["tcp/127.0.0.1:0"]
+#: A socket address holds 107 bytes of path: a folder for the peers' Unix sockets
+#: longer than this leaves them on loopback TCP.
+MAX_SOCKET_DIR = 80
 
 
-def run_config(args, run_dir: Path, connect: list[str], certs: Path | None = None) -> RunConfig:
-    """The run config of one host's services, from start_all's arguments."""
+def peer_listen(socket_dir: Path | None) -> list[str]:
+    """Where each peer of a one-host run listens: a Unix stream socket of its own in
+    ``socket_dir``, named after its service (a sample over one costs both ends less
+    CPU, and waits less, than over loopback TCP: bench/README.md); loopback TCP
+    without a folder short enough for socket paths."""
+    if socket_dir is None or len(str(socket_dir)) > MAX_SOCKET_DIR:
+        return list(PEER_LISTEN)
+    return [f"{UNIX_STREAM}{socket_dir}/{SERVICE_PLACEHOLDER}.sock"]
+
+
+def run_config(
+    args,
+    run_dir: Path,
+    connect: list[str],
+    certs: Path | None = None,
+    listen: list[str] | None = None,
+) -> RunConfig:
+    """The run config of one host's services, from start_all's arguments; ``listen``,
+    the peers' endpoints (default ``PEER_LISTEN``)."""
 
     def absolute(path: str | None) -> str:  # the services may run in another folder
         return str(Path(path).resolve()) if path else ""
@@ -273,7 +297,7 @@ def run_config(args, run_dir: Path, connect: list[str], certs: Path | None = Non
         zenoh=ZenohSettings(
             connect=connect,
             mode=args.zenoh_mode,
-            listen=list(PEER_LISTEN) if args.zenoh_mode == "peer" else [],
+            listen=(listen or list(PEER_LISTEN)) if args.zenoh_mode == "peer" else [],
             certs=str(certs) if certs else "",
         ),
         can=CanSettings(interface=args.can_interface, channel=args.can_channel, sync=args.sync),
@@ -461,6 +485,8 @@ def main(argv=None) -> int:
     (run_dir / "pids").write_text("")
     launcher = Launcher(run_dir)
     signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
+    # The peers' Unix sockets: short paths (the run folder's may be long), gone after.
+    socket_dir = Path(tempfile.mkdtemp(prefix="isp-hil-")) if args.zenoh_mode == "peer" else None
     try:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text(), service_names(args.drives))
@@ -470,7 +496,7 @@ def main(argv=None) -> int:
         if args.secure:
             for host in hosts:  # the same address and port, over TLS
                 host.endpoint = "tls/" + host.endpoint.split("/", 1)[1]
-        return run(launcher, hosts, args, run_dir)
+        return run(launcher, hosts, args, run_dir, peer_listen(socket_dir))
     except (LaunchError, OSError) as exc:
         launcher.say(f"error: {exc}")
         return 1
@@ -482,9 +508,13 @@ def main(argv=None) -> int:
         return 143
     finally:
         launcher.stop_all()
+        if socket_dir is not None:
+            shutil.rmtree(socket_dir, ignore_errors=True)
 
 
-def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
+def run(
+    launcher: Launcher, hosts: list[Host], args, run_dir: Path, listen: list[str] | None = None
+) -> int:
     launched_at = time.time()
     isp = [sys.executable, "-m", "isp_hil.cli"]
     say = launcher.say
@@ -494,7 +524,7 @@ def run(launcher: Launcher, hosts: list[Host], args, run_dir: Path) -> int:
     certs = make_run_certs(hosts, run_dir) if args.secure else None
     configs = {host.name: run_dir / f"run-{host.name}.toml" for host in hosts}
     for host in hosts:  # all written before anything starts: a bad one stops the launch
-        run_config(args, run_dir, [host.endpoint], certs).save(configs[host.name])
+        run_config(args, run_dir, [host.endpoint], certs, listen).save(configs[host.name])
     for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]

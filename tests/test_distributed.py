@@ -6,15 +6,17 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from e2e import start_all
+from e2e import spawn_start_all, start_all, stop_start_all
 
 from bus_schemas import can_frame, keys, messages
 from isp_hil.runtime.clock import ins_due_steps
 from isp_hil.runtime.recording import read_samples
+from isp_hil.runtime.runconfig import load_run_config, service_names
 from isp_hil.runtime.scenario import Scenario
 from isp_hil.sim import run as run_embedded
 
@@ -57,6 +59,34 @@ def test_peer_to_peer_and_through_the_router_close_the_same_loop(tmp_path):
         taus.append(np.load(run_dir / "plant_series.npz")["tau"])
     assert len(taus[0]) == 1000 and np.abs(taus[0]).max() > 0
     np.testing.assert_array_equal(taus[0], taus[1])
+
+
+def test_peers_on_one_host_listen_on_unix_sockets_of_their_own(tmp_path):
+    """One host, peers (the default): each service listens on a Unix stream socket
+    named after it, in a folder made for the run and removed after it; no peer
+    listens on TCP."""
+    run_dir = tmp_path / "run"
+    proc = spawn_start_all("--json", "--duration", "3", "--run-dir", str(run_dir))
+    try:
+        config, deadline = run_dir / "run-local.toml", time.monotonic() + 120
+        while not config.exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "no run config"
+            time.sleep(0.05)
+        (listen,) = load_run_config(config).zenoh.listen
+        assert listen.startswith("unixsock-stream//") and listen.endswith("/{service}.sock")
+        folder = Path(listen.removeprefix("unixsock-stream/")).parent
+        sockets = [folder / f"{name}.sock" for name in service_names("separate")]
+        while not all(path.is_socket() for path in sockets):
+            assert proc.poll() is None and time.monotonic() < deadline, (
+                f"listening: {sorted(p.name for p in folder.glob('*.sock'))}"
+            )
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+    finally:
+        stop_start_all(proc)
+    assert json.loads(out.strip().splitlines()[-1])["cycles"] == 3000
+    assert not folder.exists()
 
 
 def bus_traffic(mcap) -> tuple[list[tuple[int, bytes]], bytes]:

@@ -17,6 +17,7 @@ from isp_hil.runtime.runconfig import (
     ZenohSettings,
     load_run_config,
 )
+from isp_hil.runtime.transport.zenoh_session import service_listen
 
 FAULTS = ROOT / "examples" / "faults" / "tpdo-drop-5pct.toml"
 
@@ -94,3 +95,13 @@ def test_the_launcher_refuses_a_config_its_services_would_refuse(tmp_path):
     args.zenoh_mode, args.rpdo_timeout_ms = "peer", 0
     with pytest.raises(launcher.LaunchError, match="rate_hz"):
         launcher.run_config(args, tmp_path, ["tcp/127.0.0.1:7450"])
+
+
+def test_one_hosts_peers_listen_each_on_a_unix_socket_named_after_its_service(tmp_path):
+    (endpoint,) = launcher.peer_listen(tmp_path)
+    assert endpoint == f"unixsock-stream/{tmp_path}/{{service}}.sock"
+    assert service_listen([endpoint], "drive2") == [f"unixsock-stream/{tmp_path}/drive2.sock"]
+    assert service_listen(["tcp/127.0.0.1:0"], "drive2") == ["tcp/127.0.0.1:0"]
+    # No folder, or one too long for a socket's address: loopback TCP.
+    assert launcher.peer_listen(None) == launcher.PEER_LISTEN
+    assert launcher.peer_listen(tmp_path / ("x" * 100)) == launcher.PEER_LISTEN

@@ -41,6 +41,7 @@ from isp_hil.runtime.transport.zenoh_session import (
     keep_thread_states,
     on_zenoh_thread,
     open_session,
+    service_listen,
 )
 
 #: Health at most this often, and at least as a service steps or waits: twice a second,
@@ -640,7 +641,7 @@ def _open_run(config_path: str, name: str, log: logging.Logger, secured_ok: bool
         session = open_session(
             config.zenoh.mode,
             config.zenoh.connect,
-            config.zenoh.listen or None,
+            service_listen(config.zenoh.listen, name) or None,
             gossip=config.zenoh.mode == "peer",  # a mesh of peers meets through gossip
             wait=ROUTER_WAIT_S,
             identity=identity,

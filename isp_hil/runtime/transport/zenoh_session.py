@@ -169,6 +169,19 @@ def on_zenoh_thread(callback: Callable) -> zenoh.handlers.Callback:
     return zenoh.handlers.Callback(callback, indirect=False)
 
 
+#: In a listen endpoint, the name of the service that opens the session: one run
+#: config serves every service of a host, each on a Unix socket of its own.
+SERVICE_PLACEHOLDER = "{service}"
+UNIX_STREAM = "unixsock-stream/"
+
+
+def service_listen(endpoints: Sequence[str], service: str) -> list[str]:
+    """A service's own listen endpoints: ``{service}`` replaced by its name. (A Unix
+    socket that an earlier process of the service left behind, one that was killed,
+    say, zenoh replaces itself: its lock file beside the socket says nobody holds it.)"""
+    return [endpoint.replace(SERVICE_PLACEHOLDER, service) for endpoint in endpoints]
+
+
 def parse_endpoints(value: EndpointsLike) -> list[str]:
     """Endpoints from a comma-separated string or a sequence of (comma-separated) strings.
 
