@@ -3,13 +3,14 @@ figure that says it can drive real hardware.
 
 A lockstep run is recorded first (``--recording FILE`` reuses FILE, or records
 it there if it does not exist yet). Then the real controller service runs in
-real time against a router, fed by this script as its drives and INS would: on
-each SYNC the controller sends, the drive frames (boot-up, heartbeats, TPDOs,
-EMCY) and the MAVLink bytes of the next recorded cycle go out, and the plant's
-clock ticks on Zenoh every 10 cycles with the recorded time of the cycle fed (so
-the INS samples stay fresh and the law runs: ``active_fraction``). The
-controller's CPU time from /proc over the fed cycles from cycle 100 on, divided
-by the cycles, is the figure; medians of --repeat runs.
+real time over Zenoh (``--zenoh-link``), fed by this script as its drives and
+INS would: on each SYNC the controller sends, the drive frames (boot-up,
+heartbeats, TPDOs, EMCY) and the MAVLink bytes of the next recorded cycle go
+out, and the plant's clock ticks on Zenoh every 10 cycles with the recorded
+time of the cycle fed (so the INS samples stay fresh and the law runs:
+``active_fraction``). The controller's CPU time from /proc over the fed cycles
+from cycle 100 on, divided by the cycles, is the figure; medians of --repeat
+runs.
 
 The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
 
@@ -34,6 +35,12 @@ The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
   with multicast on and 224.0.0.0/4 routed to it; removed after the run), this
   script again under ``ip netns exec`` (``--inside``): multicast stays off the
   host's own namespace.
+
+How the zenoh carrier's two sessions meet (``--zenoh-link``, a comma list
+alternates run by run): ``router`` (the default, the figure's historic setting),
+both clients of a router over loopback TCP, every sample two hops; or ``peer``,
+the script and the controller two peers on a Unix stream socket with no router,
+as a one-host run links its services (``isp_hil.launcher.peer_listen``).
 
 Who times SYNC (``--sync``, a comma list alternates run by run): ``controller``
 (its own absolute schedule, the default) or ``drive``: the controller a SYNC
@@ -74,6 +81,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -105,6 +113,11 @@ from isp_hil.runtime.transport.zenoh_session import open_session  # noqa: E402
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
 CARRIERS = ("zenoh", "udp_multicast")
 SYNCS = ("controller", "drive")  # who times SYNC: [can] sync
+#: How the zenoh carrier's two sessions meet (--zenoh-link).
+LINKS = {
+    "router": "clients of a router, over loopback TCP",
+    "peer": "two peers over a Unix stream socket, as a one-host run's services",
+}
 #: python-can's default IPv4 group (port 43113), in the bench's own namespace.
 UDP_GROUP = "239.74.163.2"
 INS_PORT = 14550
@@ -172,23 +185,35 @@ def run_once(
     bursts: bool = True,
     feed: str = "drives",
     sync: str = "controller",
+    zenoh_link: str = "router",
 ) -> dict:
     cycles = recorded_cycles(mcap)
     bursts = bursts and carrier == "zenoh"
     # One burst each: a drive's frames of a cycle, or (a rack) all of them.
     groups = [by_node(frames) if feed == "drives" else [frames] for frames, _, _ in cycles]
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
     isp = [sys.executable, "-m", "isp_hil.cli"]
-    router = subprocess.Popen(isp + ["router", "--listen", endpoint], stdout=subprocess.DEVNULL)
-    controller = None
+    router = controller = sockets = None
     closers = []
     try:
-        wait_for_port(endpoint, [], 20.0)
+        if zenoh_link == "router":
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            router = subprocess.Popen(
+                isp + ["router", "--listen", endpoint], stdout=subprocess.DEVNULL
+            )
+            wait_for_port(endpoint, [], 20.0)
+            zenoh = f'connect = ["{endpoint}"]\nmode = "client"\n'
+            session = open_session("client", [endpoint], wait=5.0)
+        else:  # two peers on Unix stream sockets, as a one-host run's services link
+            sockets = Path(tempfile.mkdtemp(prefix="isp-hil-"))
+            endpoint = f"unixsock-stream/{sockets}/feeder.sock"
+            session = open_session("peer", connect=[], listen=[endpoint])
+            listen = f"unixsock-stream/{sockets}/{{service}}.sock"
+            zenoh = f'connect = ["{endpoint}"]\nmode = "peer"\nlisten = ["{listen}"]\n'
+        closers.append(session.close)
         config = workdir / "controller.toml"
         text = (
             f'[run]\nclock = "realtime"\nduration_s = {duration}\nrun_dir = "{workdir}"\n'
-            f'rpdo_timeout_ms = 50\n[zenoh]\nconnect = ["{endpoint}"]\nmode = "client"\n'
+            f"rpdo_timeout_ms = 50\n[zenoh]\n{zenoh}"
         )
         text += f'[can]\nsync = "{sync}"\n'
         if carrier == "udp_multicast":
@@ -197,8 +222,6 @@ def run_once(
                 f'[mavlink]\nurl = "udpin:127.0.0.1:{INS_PORT}"\n'
             )
         config.write_text(text)
-        session = open_session("client", [endpoint], wait=5.0)
-        closers.append(session.close)
         tick = session.declare_publisher(keys.clock_tick())
         if carrier == "zenoh":
             bus = can.Bus(interface="zenoh", channel="can0", session=session, bursts=bursts)
@@ -327,6 +350,7 @@ def run_once(
             # The recording's controller sent SYNC: this one does not with sync = drive.
             "tx_frames_per_cycle": sum(c[2] for c in window) / len(window) - (sync == "drive"),
             "sync": sync,
+            "zenoh_link": zenoh_link,
         }
         if carrier == "udp_multicast":
             result["own_rx_us_per_frame"] = dropped_frame_cost_us()
@@ -341,6 +365,8 @@ def run_once(
             if proc is not None and proc.poll() is None:
                 proc.kill()
                 proc.wait(10)
+        if sockets is not None:
+            shutil.rmtree(sockets, ignore_errors=True)
 
 
 # -- what udp_multicast costs beyond SocketCAN -------------------------------------------
@@ -498,9 +524,11 @@ def report(carrier: str, runs: list[dict]) -> str:
     rate = [r["cycles_per_s"] for r in runs]
     switches = [r["context_switches_per_cycle"] for r in runs]
     kernel = [r["kernel_us_per_cycle"] for r in runs]
+    over = f" ({LINKS[runs[0]['zenoh_link']]})" if carrier == "zenoh" else ""
+    fed = feeding(runs[0]["bursts"], runs[0]["feed"])
     return (
-        f"controller alone, fed at 1 kHz, CAN on {carrier}, SYNC from the {runs[0]['sync']} "
-        f"(drive frames fed {feeding(runs[0]['bursts'], runs[0]['feed'])}): CPU per cycle median "
+        f"controller alone, fed at 1 kHz, CAN on {carrier}{over}, SYNC from the "
+        f"{runs[0]['sync']} (drive frames fed {fed}): CPU per cycle median "
         f"{statistics.median(per_cycle):.0f} us "
         f"(runs {', '.join(f'{x:.0f}' for x in per_cycle)}; target <= 250 us), "
         f"of it in the kernel {', '.join(f'{x:.0f}' for x in kernel)} us; "
@@ -544,6 +572,15 @@ def main() -> None:
         help="who times SYNC: controller (its schedule, default) or drive (this script, "
         "as the drive that produces SYNC); a comma list alternates run by run",
     )
+    parser.add_argument(
+        "--zenoh-link",
+        type=comma_list("Zenoh links", tuple(LINKS)),
+        default=["router"],
+        metavar="L[,L]",
+        help="zenoh carrier: router (the script and the controller clients of a router, "
+        "over loopback TCP, default) or peer (two peers on a Unix stream socket, as a "
+        "one-host run links its services); a comma list alternates run by run",
+    )
     # One udp_multicast run, in the namespace run_in_namespace made: its JSON on stdout.
     parser.add_argument("--inside", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
@@ -556,9 +593,14 @@ def main() -> None:
         )
         print(json.dumps(run))
         return
-    ways = [(c, y) for c in args.can_carrier for y in args.sync]
-    runs: dict[tuple[str, str], list[dict]] = {w: [] for w in ways}
-    if "zenoh" in runs:
+    ways = [
+        (c, y, z)
+        for c in args.can_carrier
+        for y in args.sync
+        for z in (args.zenoh_link if c == "zenoh" else ["router"])
+    ]
+    runs: dict[tuple[str, str, str], list[dict]] = {w: [] for w in ways}
+    if "zenoh" in args.can_carrier:
         print(
             f"zenoh carrier: drive frames fed {feeding(not args.no_bursts, args.feed)}", flush=True
         )
@@ -571,8 +613,8 @@ def main() -> None:
         if args.repeat < 1:
             return
         for i in range(args.repeat):
-            for carrier, sync in ways:  # alternating, run by run
-                workdir = tmp / f"ctl{i}-{carrier}-{sync}"
+            for carrier, sync, link in ways:  # alternating, run by run
+                workdir = tmp / f"ctl{i}-{carrier}-{sync}-{link}"
                 workdir.mkdir()
                 if carrier == "zenoh":
                     run = run_once(
@@ -582,23 +624,24 @@ def main() -> None:
                         bursts=not args.no_bursts,
                         feed=args.feed,
                         sync=sync,
+                        zenoh_link=link,
                     )
                 else:
                     run = run_in_namespace(mcap, args.duration, workdir, i, sync)
                 print(json.dumps(run), flush=True)
-                runs[carrier, sync].append(run)
-    for (carrier, _), done in runs.items():
+                runs[carrier, sync, link].append(run)
+    for (carrier, _, _), done in runs.items():
         print(report(carrier, done))
     if len(runs) > 1:
         print(
             "side by side, median us per cycle: "
             + " | ".join(
-                f"{c}, SYNC from the {y} "
+                f"{c}{f' ({z})' if c == 'zenoh' else ''}, SYNC from the {y} "
                 f"{statistics.median(r['cpu_us_per_cycle'] for r in done):.0f}"
-                for (c, y), done in runs.items()
+                for (c, y, z), done in runs.items()
             )
         )
-    for (carrier, sync), done in runs.items():
+    for (carrier, sync, _), done in runs.items():
         if carrier != "udp_multicast":
             continue
         codec = codec_costs_us()
