@@ -44,11 +44,13 @@ STATUS_OPERATION_ENABLED = 0x0027
 WARM_CYCLES = 2000
 
 
-def controller(run_dir: Path, session) -> ControllerService:
+def controller(run_dir: Path, session, cycles: int) -> ControllerService:
     """The service on the Zenoh CAN carrier and MAVLink link, over a session that
-    reaches nobody: every publication takes its whole path and goes nowhere."""
+    reaches nobody: every publication takes its whole path and goes nowhere. Its
+    run lasts past ``cycles`` cycles (a SYNC after the run's end opens none)."""
     config = RunConfig()
     config.run.clock = "realtime"
+    config.run.duration_s = (cycles + 1) / 1000.0 + 1.0
     config.run.run_dir = str(run_dir)
     config.can.sync = "drive"
     runtime = Runtime("controller", config, session=session)
@@ -79,7 +81,7 @@ def cycle_frames(service: ControllerService) -> list[tuple[int, bytes]]:
 
 def run(cycles: int) -> float:
     with tempfile.TemporaryDirectory() as tmp, contextlib.closing(alone()) as session:
-        service = controller(Path(tmp), session)
+        service = controller(Path(tmp), session, WARM_CYCLES + cycles)
         try:
             burst, h, zero = cycle_frames(service), service.h, np.zeros(3)
             level = np.array([1.0, 0.0, 0.0, 0.0])
@@ -101,12 +103,16 @@ def run(cycles: int) -> float:
                 cycle(k)
             if service.supervisor.active_since is None or service.deadline_misses:
                 sys.exit("the law did not run every cycle: the figure would not be a cycle's")
-            start = time.thread_time()
+            rows, start = service.series.rows, time.thread_time()
             for k in range(WARM_CYCLES, WARM_CYCLES + cycles):
                 cycle(k)
             elapsed = time.thread_time() - start
-            if service.supervisor.holds or service.deadline_misses:
-                sys.exit("a measured cycle held or missed: the figure would not be a cycle's")
+            closed = service.series.rows - rows
+            if service.supervisor.holds or service.deadline_misses or closed != cycles:
+                sys.exit(
+                    f"{closed} of {cycles} cycles closed by their TPDOs, "
+                    f"{service.supervisor.holds} holds: the figure would not be a cycle's"
+                )
             return elapsed / cycles * 1e6
         finally:
             service.runtime.stop.set()
