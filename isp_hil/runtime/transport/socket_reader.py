@@ -99,8 +99,12 @@ class SocketReader:
         """Read ``fd`` no more (before its socket closes); waits for a read of it
         in progress."""
         with self._lock:
-            if self._sources.pop(fd, None) is not None:
-                self._selector.unregister(fd)
+            self._forget(fd)
+
+    def _forget(self, fd: int) -> None:
+        """Read ``fd`` no more (the lock held)."""
+        if self._sources.pop(fd, None) is not None:
+            self._selector.unregister(fd)
 
     def claim(self) -> None:
         """From now on the calling thread reads the sockets, in :meth:`serve`: the
@@ -170,8 +174,7 @@ class SocketReader:
                 try:
                     os.fstat(fd)
                 except OSError:
-                    del self._sources[fd]
-                    self._selector.unregister(fd)
+                    self._forget(fd)
 
     def _close(self) -> None:
         with self._lock:
@@ -191,8 +194,7 @@ class SocketReader:
             if not self.runtime.stop.is_set():
                 raise
             # The run is over and its buses are closing: read it no more.
-            del self._sources[fd]
-            self._selector.unregister(fd)
+            self._forget(fd)
 
 
 def socket_reader(runtime: Runtime) -> SocketReader:
