@@ -7,10 +7,12 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
   all): a long run minus a short one (--short s), from /proc (cpu/NAME.json of
   the run folder), so start-up cancels out.
 - real time, --rt-duration s at 1 kHz and 500 Hz: deadline misses (CiA 301: a
-  drive without its RPDO at the next SYNC; target <= 5 % at 1 kHz, <= 1 % at
-  500 Hz), SYNC-to-RPDO at the drive p50/p99 (target p99 <= 2 ms at 1 kHz), SYNC
-  jitter p50/p99 (the period error of the SYNC schedule), CPU s per s of all the
-  processes and of the controller (the whole run's, start-up included).
+  drive without its RPDO at the next SYNC, or with it over a period after SYNC
+  was sent; target <= 5 % at 1 kHz, <= 1 % at 500 Hz) and the worst drive's by
+  cause (services.drive.service.MISS_CAUSES), SYNC-to-RPDO at the drive p50/p99
+  (target p99 <= 2 ms at 1 kHz), SYNC jitter p50/p99 (the period error of the
+  SYNC schedule), CPU s per s of all the processes and of the controller (the
+  whole run's, start-up included).
 - start-up: launch to control on (target <= 5 s warm).
 
 --zenoh-mode peer,client puts the two session layouts side by side (one host:
@@ -35,6 +37,8 @@ import sys
 import tempfile
 
 import launch
+
+from services.drive.service import MISS_CAUSES
 
 
 def run_start_all(*args: str) -> dict:
@@ -178,6 +182,16 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
                 ("skipped_cycles", ""),
             ):
                 lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[layout, sync]], unit))
+            for cause in MISS_CAUSES:  # the worst drive's misses (deadline_misses), by cause
+                lines.append(
+                    row(
+                        f"{where}: deadline misses, {cause}",
+                        [
+                            m.get("deadline_misses_by_cause", {}).get(cause)
+                            for m in runs[layout, sync]
+                        ],
+                    )
+                )
             cpu = [
                 {p: c / args.rt_duration for p, c in m["cpu_s"].items()} for m in runs[layout, sync]
             ]

@@ -185,6 +185,7 @@ def cmd_summary(args) -> int:
                 "cycles",
                 "deadline_misses",
                 "deadline_miss_rate",
+                "deadline_misses_by_cause",
                 "cycle_p50_us",
                 "cycle_p99_us",
                 "sync_to_torque_p50_us",

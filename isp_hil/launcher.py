@@ -612,6 +612,7 @@ def run(
             "control_on_at_s",
             "deadline_misses",
             "deadline_miss_rate",
+            "deadline_misses_by_cause",
             "sync_to_torque_p50_us",
             "sync_to_torque_p99_us",
         ):

@@ -80,6 +80,8 @@ def summarize(run_dir: str | Path, torque_limit: float = 12.2) -> dict:
         worst = max(counted, key=lambda d: d["missed_cycles"] / d["cycles"])
         metrics["deadline_misses"] = worst["missed_cycles"]
         metrics["deadline_miss_rate"] = worst["missed_cycles"] / worst["cycles"]
+        if "missed_by_cause" in worst:  # not in the reports of runs before it came
+            metrics["deadline_misses_by_cause"] = worst["missed_by_cause"]
         metrics["tpdo_late_cycles"] = info["controller"]["deadline_misses"]
     for key in ("sync_jitter_p50_us", "sync_jitter_p99_us", "skipped_cycles"):
         if key in info["controller"]:

@@ -212,6 +212,8 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
         "cycle_p99_us",
     ):
         assert metrics[key] is not None and np.isfinite(metrics[key]), key
+    # The worst drive's misses, each under its cause (services/drive/service.py).
+    assert sum(metrics["deadline_misses_by_cause"].values()) == metrics["deadline_misses"]
     plant = np.load(tmp_path / "rt" / "plant_series.npz")
     assert np.all(np.isfinite(plant["q"])) and np.any(plant["tau"] != 0)
     # The INS keeps a schedule of its own at its rate (200 Hz, 2000 periods in the

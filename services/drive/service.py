@@ -56,6 +56,10 @@ from services.sensors.encoder import EncoderModel
 
 #: The node that produces SYNC with ``[can] sync = "drive"``.
 SYNC_PRODUCER_NODE = 1
+#: Why a real-time cycle k was missed: SYNC k+1 came with no RPDO since SYNC k; the
+#: RPDO came over a period after SYNC k was sent (after SYNC k+1 was due, though it
+#: came before it); a period with no SYNC at all (the producer was late by a period).
+MISS_CAUSES = ("no_rpdo_by_next_sync", "rpdo_after_next_sync_due", "sync_not_sent")
 
 
 def consumed_ids(node_id: int) -> tuple[int, ...]:
@@ -99,8 +103,9 @@ class DriveAxis:
         self.planned_faults = bool(plan.faults)
         self.sent_before = 0  # lockstep: frames put on the bus before this cycle's
         self.latencies_us = array("d")  # real time: 8 bytes a cycle, as RealTimeSchedule's
-        self.cycles = 0  # real time: SYNCs received while operational
-        self.missed_cycles = 0  # ... of which came with no RPDO since the SYNC before
+        self.cycles = 0  # real time: SYNC periods while operational
+        self.missed_cycles = 0  # ... of which were missed, by each cause:
+        self.missed_by_cause = dict.fromkeys(MISS_CAUSES, 0)
         self.sync_wall: float | None = None
         self.rpdo_seen = False
 
@@ -121,7 +126,8 @@ class DriveAxis:
         if self.node.nmt_state == drive_profile.NMT_OPERATIONAL and self.sync_wall is not None:
             periods = max(1, round((msg.timestamp - self.sync_wall) / self.h))
             self.cycles += periods
-            self.missed_cycles += periods - 1 + (not self.rpdo_seen)
+            self.miss("sync_not_sent", periods - 1)
+            self.miss("no_rpdo_by_next_sync", int(not self.rpdo_seen))
         self.rpdo_seen = False
         self.sync_wall = msg.timestamp
 
@@ -132,11 +138,19 @@ class DriveAxis:
         self.latencies_us.append(latency * 1e6)
         self.rpdo_seen = True
         if latency > self.h:  # in after SYNC k+1 was due (which may come late)
-            self.missed_cycles += 1
+            self.miss("rpdo_after_next_sync_due")
+
+    def miss(self, cause: str, cycles: int = 1) -> None:
+        self.missed_cycles += cycles
+        self.missed_by_cause[cause] += cycles
 
     def report(self) -> dict:
         lat = np.array(self.latencies_us)
-        cycles = {"cycles": self.cycles, "missed_cycles": self.missed_cycles}
+        cycles = {
+            "cycles": self.cycles,
+            "missed_cycles": self.missed_cycles,
+            "missed_by_cause": self.missed_by_cause,
+        }
         if lat.size == 0:
             latency = {"samples": 0}
         else:
