@@ -55,6 +55,7 @@ from isp_hil.runtime.runconfig import (
     service_names,
 )
 from isp_hil.runtime.scenario import PRESETS, ConfigError
+from isp_hil.runtime.transport import shaft
 from isp_hil.runtime.transport.security import (
     OBSERVER,
     ROUTER_PREFIX,
@@ -266,15 +267,32 @@ def peer_listen(socket_dir: Path | None) -> list[str]:
     return [f"{UNIX_STREAM}{socket_dir}/{SERVICE_PLACEHOLDER}.sock"]
 
 
+#: Where a shaft goes: memory (tmpfs), so no page of it ever waits for a disk.
+SHAFT_DIR = Path("/dev/shm")
+
+
+def make_shaft() -> Path:
+    """A new shaft (isp_hil.runtime.transport.shaft): the file through which the
+    plant and the drives of a real-time run on one host pass the truth and the
+    torques. The caller removes it after the run."""
+    where = SHAFT_DIR if SHAFT_DIR.is_dir() else None
+    fd, name = tempfile.mkstemp(prefix="isp-hil-shaft-", dir=where)
+    os.close(fd)
+    shaft.create(Path(name))
+    return Path(name)
+
+
 def run_config(
     args,
     run_dir: Path,
     connect: list[str],
     certs: Path | None = None,
     listen: list[str] | None = None,
+    shaft: Path | None = None,
 ) -> RunConfig:
     """The run config of one host's services, from start_all's arguments; ``listen``,
-    the peers' endpoints (default ``PEER_LISTEN``)."""
+    the peers' endpoints (default ``PEER_LISTEN``); ``shaft``, the plant's and the
+    drives' shared file (real time on one host)."""
 
     def absolute(path: str | None) -> str:  # the services may run in another folder
         return str(Path(path).resolve()) if path else ""
@@ -293,6 +311,7 @@ def run_config(
             rate_hz=args.rate or 0.0,
             preset=args.preset or "",
             drives=args.drives,
+            shaft=str(shaft) if shaft else "",
         ),
         zenoh=ZenohSettings(
             connect=connect,
@@ -487,6 +506,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
     # The peers' Unix sockets: short paths (the run folder's may be long), gone after.
     socket_dir = Path(tempfile.mkdtemp(prefix="isp-hil-")) if args.zenoh_mode == "peer" else None
+    # One host's peers (unrecorded, unsecured), in real time: truth and torques by the shaft.
+    shaft_path = make_shaft() if socket_dir is not None and args.clock == "realtime" else None
     try:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text(), service_names(args.drives))
@@ -496,7 +517,7 @@ def main(argv=None) -> int:
         if args.secure:
             for host in hosts:  # the same address and port, over TLS
                 host.endpoint = "tls/" + host.endpoint.split("/", 1)[1]
-        return run(launcher, hosts, args, run_dir, peer_listen(socket_dir))
+        return run(launcher, hosts, args, run_dir, peer_listen(socket_dir), shaft_path)
     except (LaunchError, OSError) as exc:
         launcher.say(f"error: {exc}")
         return 1
@@ -510,10 +531,17 @@ def main(argv=None) -> int:
         launcher.stop_all()
         if socket_dir is not None:
             shutil.rmtree(socket_dir, ignore_errors=True)
+        if shaft_path is not None:
+            shaft_path.unlink(missing_ok=True)
 
 
 def run(
-    launcher: Launcher, hosts: list[Host], args, run_dir: Path, listen: list[str] | None = None
+    launcher: Launcher,
+    hosts: list[Host],
+    args,
+    run_dir: Path,
+    listen: list[str] | None = None,
+    shaft: Path | None = None,
 ) -> int:
     launched_at = time.time()
     isp = [sys.executable, "-m", "isp_hil.cli"]
@@ -524,7 +552,7 @@ def run(
     certs = make_run_certs(hosts, run_dir) if args.secure else None
     configs = {host.name: run_dir / f"run-{host.name}.toml" for host in hosts}
     for host in hosts:  # all written before anything starts: a bad one stops the launch
-        run_config(args, run_dir, [host.endpoint], certs, listen).save(configs[host.name])
+        run_config(args, run_dir, [host.endpoint], certs, listen, shaft).save(configs[host.name])
     for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]

@@ -214,6 +214,16 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
         assert metrics[key] is not None and np.isfinite(metrics[key]), key
     # The worst drive's misses, each under its cause (services/drive/service.py).
     assert sum(metrics["deadline_misses_by_cause"].values()) == metrics["deadline_misses"]
+    # One host, real time: the truth and the torques went through the shaft, not Zenoh
+    # (the plant publishes the truth all the same), and the shaft is gone after.
+    shaft = load_run_config(tmp_path / "rt" / "run-local.toml").run.shaft
+    assert shaft and not Path(shaft).exists()
+    sent = {
+        name: json.loads((tmp_path / "rt" / "published" / f"{name}.json").read_text())
+        for name in ("drive1", "drive2", "drive3", "plant")
+    }
+    assert not any("torque" in key for keys_sent in sent.values() for key in keys_sent), sent
+    assert sent["plant"][keys.plant_truth()] > 2000
     plant = np.load(tmp_path / "rt" / "plant_series.npz")
     assert np.all(np.isfinite(plant["q"])) and np.any(plant["tau"] != 0)
     # The INS keeps a schedule of its own at its rate (200 Hz, 2000 periods in the

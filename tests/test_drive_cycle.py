@@ -15,7 +15,7 @@ import pytest
 
 from bus_schemas import drive_profile
 from isp_hil.runtime.runconfig import RunConfig
-from isp_hil.runtime.service import Runtime
+from isp_hil.runtime.service import Runtime, ServiceError
 from services.drive.service import MISS_CAUSES, DriveService
 
 _channels = itertools.count()
@@ -84,3 +84,16 @@ def test_each_missed_cycle_is_counted_once_under_its_cause(axis):
     }
     assert report["missed_cycles"] == sum(report["missed_by_cause"].values()) == 4
     assert set(report["missed_by_cause"]) == set(MISS_CAUSES)
+
+
+def test_a_shaft_that_is_not_there_stops_the_drive_with_a_clear_error(tmp_path):
+    config = RunConfig()
+    config.run.clock = "realtime"
+    config.run.run_dir = str(tmp_path)
+    config.run.shaft = str(tmp_path / "no-shaft")
+    config.can.interface = "virtual"
+    config.can.channel = f"test-drive-cycle-{next(_channels)}"
+    runtime = Runtime("drive1", config, session=None)
+    with pytest.raises(ServiceError, match="cannot map the shaft"):
+        DriveService(runtime, [1])
+    runtime.stop.set()

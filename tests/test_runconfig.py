@@ -17,6 +17,7 @@ from isp_hil.runtime.runconfig import (
     ZenohSettings,
     load_run_config,
 )
+from isp_hil.runtime.scenario import ConfigError
 from isp_hil.runtime.transport.zenoh_session import service_listen
 
 FAULTS = ROOT / "examples" / "faults" / "tpdo-drop-5pct.toml"
@@ -38,6 +39,7 @@ def test_a_config_with_every_setting_changed_loads_back_equal(tmp_path):
             rate_hz=500.0,
             preset="paper",
             drives="rack",
+            shaft=str(tmp_path / "shaft"),
         ),
         zenoh=ZenohSettings(
             connect=["tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"],
@@ -105,3 +107,11 @@ def test_one_hosts_peers_listen_each_on_a_unix_socket_named_after_its_service(tm
     # No folder, or one too long for a socket's address: loopback TCP.
     assert launcher.peer_listen(None) == launcher.PEER_LISTEN
     assert launcher.peer_listen(tmp_path / ("x" * 100)) == launcher.PEER_LISTEN
+
+
+def test_a_shaft_is_for_real_time_only(tmp_path):
+    config = RunConfig(run=RunSettings(shaft=str(tmp_path / "shaft")))  # lockstep
+    with pytest.raises(ConfigError, match="run.shaft needs run.clock realtime"):
+        config.validate()
+    config.run.clock = "realtime"
+    config.validate()

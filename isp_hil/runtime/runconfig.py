@@ -65,6 +65,10 @@ class RunSettings:
     preset: str = ""
     #: One process per drive (separate) or one for the three (rack): DRIVE_LAYOUTS.
     drives: str = "separate"
+    #: Real time, every service on one host: the shared file through which the plant
+    #: and the drives pass the truth and the torques (isp_hil.runtime.transport.shaft),
+    #: not Zenoh. Empty: over Zenoh.
+    shaft: str = ""
 
 
 @dataclass
@@ -141,6 +145,11 @@ class RunConfig:
         if r.drives not in DRIVE_LAYOUTS:
             raise ConfigError(
                 f"run.drives must be one of {', '.join(DRIVE_LAYOUTS)}, got {r.drives!r}"
+            )
+        if r.shaft and r.clock != "realtime":
+            raise ConfigError(
+                "run.shaft needs run.clock realtime: in lockstep the drives' torques "
+                "are the plant's barrier, on Zenoh"
             )
         if self.can.sync not in SYNC_PRODUCERS:
             raise ConfigError(

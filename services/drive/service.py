@@ -17,11 +17,14 @@ plant's truth of step k are in; the drives answer SYNC k in parallel, each with
 its one message of the step (its torque and the frames it sent in the cycle,
 ``DriveTorque``; a rack's drives' in one ``RackTorque``). Frames that come after
 a SYNC wait until that SYNC has been handled. Real time: frames are handled as
-they come; each drive counts the cycles it missed (no RPDO between two SYNCs,
-CiA 301) and the SYNC-to-RPDO latency. With ``[can] sync = "drive"`` (real time)
-the process of node 1 is the bus's SYNC producer (CiA 301 lets any node be one:
-object 0x1005 bit 30): SYNC on its absolute schedule (``RealTimeSchedule``), sent
-in one burst with the TPDOs its drives sample at it. Either way every input is
+they come; with a shaft (``run.shaft``: real time on one host) the encoders read
+the plant's newest truth from it as they sample, at SYNC, and the torques go to
+the plant through it (isp_hil.runtime.transport.shaft), not Zenoh; each drive
+counts the cycles it missed (no RPDO between two SYNCs, CiA 301) and the
+SYNC-to-RPDO latency. With ``[can] sync = "drive"`` (real time) the process of
+node 1 is the bus's SYNC producer (CiA 301 lets any node be one: object 0x1005
+bit 30): SYNC on its absolute schedule (``RealTimeSchedule``), sent in one burst
+with the TPDOs its drives sample at it. Either way every input is
 handled on the thread it arrives on (``Runtime.run_inline``), a Zenoh burst's
 frames as (COB-ID, data) pairs, in order, as their messages would be
 (``DriveNode.handle_data``).
@@ -48,8 +51,9 @@ from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import FaultPlan, load_fault_plan
 from isp_hil.runtime.runconfig import drive_process_name
 from isp_hil.runtime.scenario import Scenario
-from isp_hil.runtime.service import Runtime, service_main
+from isp_hil.runtime.service import Runtime, ServiceError, service_main
 from isp_hil.runtime.transport.can_bus import can_burst, close_can_bus, open_can_bus
+from isp_hil.runtime.transport.shaft import Shaft, ShaftError
 from services.drive.cia402 import CiA402Drive
 from services.drive.node import DriveNode
 from services.sensors.encoder import EncoderModel
@@ -60,6 +64,11 @@ SYNC_PRODUCER_NODE = 1
 #: RPDO came over a period after SYNC k was sent (after SYNC k+1 was due, though it
 #: came before it); a period with no SYNC at all (the producer was late by a period).
 MISS_CAUSES = ("no_rpdo_by_next_sync", "rpdo_after_next_sync_due", "sync_not_sent")
+#: Real time: the drives' monitors (RPDO watchdog, heartbeat) run at least this often
+#: when nothing comes (with a shaft, no truth comes either): with no SYNC, an RPDO
+#: watchdog then expires at most this late. Not shorter: each wake-up of three drive
+#: processes at once costs the other processes' cycles their deadlines.
+WATCH_PERIOD_S = 0.05
 
 
 def consumed_ids(node_id: int) -> tuple[int, ...]:
@@ -208,11 +217,43 @@ class DriveService:
             (a for a in self.axes if producing and a.node_id == SYNC_PRODUCER_NODE), None
         )
         self.schedule: RealTimeSchedule | None = None
+        try:
+            self.shaft = Shaft(cfg.run.shaft) if cfg.run.shaft else None
+        except ShaftError as exc:
+            raise ServiceError(str(exc)) from exc
+        self.finished = False
+
+    def take_truth(self, truth: messages.TruthJoints) -> bool:
+        """The plant's truth to every encoder of the process; True once it is the
+        last step's: the run has finished."""
+        for axis in self.axes:
+            axis.feedback(truth)
+        s = self.runtime
+        s.step, s.t = truth.step, truth.t
+        if truth.step >= self.n_steps:
+            self.finished = True
+            s.wake.set()
+            return True
+        return False
+
+    def read_shaft(self) -> None:
+        """Real time with a shaft: its truth, if new, to the encoders."""
+        try:
+            truth = self.shaft.take_truth()
+        except ShaftError as exc:
+            self.runtime.reject("truth", str(exc), shaft=str(self.shaft.path))
+            return
+        if truth is not None:
+            self.take_truth(truth)
 
     def publish_torques(self, step: int, t: float, frames=None) -> None:
         """The torque of step k of each drive, and the frames each sent in the cycle
         (``frames``, by drive; none in real time): one ``RackTorque`` for a rack, a
         drive's ``DriveTorque`` else."""
+        if self.shaft is not None:  # real time on one host: straight to the plant
+            for axis in self.axes:
+                self.shaft.write_torque(axis.node_id, step, t, axis.node.torque_nm)
+            return
         frames = frames or [0] * len(self.axes)
         if self.rack_key is None:
             axis = self.axes[0]
@@ -326,12 +367,13 @@ class DriveService:
         self.last_torques = None
         self.last_sync_t = -math.inf  # when the last SYNC was handled (t)
         s.ready()
-        self.finished = False
 
         def watchdog() -> None:
             # The monitors must run even when nothing arrives: a drive whose master
             # and plant have gone quiet must still see its RPDO watchdog expire.
             with s.exclusive():
+                if self.shaft is not None:  # the plant's last step ends the run
+                    self.read_shaft()
                 t = time.monotonic() - self.wall0
                 for axis in self.axes:
                     axis.node.advance_to(t)
@@ -339,14 +381,17 @@ class DriveService:
 
         if self.sync_producer is None:
             s.run_inline(
-                self.on_realtime_event, lambda: self.finished, period_s=0.05, on_wake=watchdog
+                self.on_realtime_event,
+                lambda: self.finished,
+                period_s=WATCH_PERIOD_S,
+                on_wake=watchdog,
             )
         else:
             self.produce_sync(watchdog)
 
     def produce_sync(self, watchdog) -> None:
         """SYNC on an absolute schedule while the inputs are handled inline; the
-        watchdog every 50 ms, as ``run_inline`` would."""
+        watchdog every ``WATCH_PERIOD_S``, as ``run_inline`` would."""
         s = self.runtime
         self.schedule = schedule = RealTimeSchedule(self.h)
         s.handle_inline(self.on_realtime_event)
@@ -363,7 +408,7 @@ class DriveService:
                 now = time.monotonic()
                 if now >= next_watch:
                     watchdog()
-                    next_watch = now + 0.05
+                    next_watch = now + WATCH_PERIOD_S
                 cycle, _ = schedule.next_cycle(cycle)
         finally:
             s.end_inline()
@@ -385,6 +430,8 @@ class DriveService:
         """SYNC at t to every drive of the process: each samples, applies, answers."""
         s = self.runtime
         self.last_sync_t = t
+        if self.shaft is not None:  # the encoders sample the plant as it is now
+            self.read_shaft()
         for axis in self.axes:
             axis.on_sync_realtime(msg)
             axis.faulty.advance(s.step, s.t)
@@ -394,12 +441,7 @@ class DriveService:
         s = self.runtime
         t = time.monotonic() - self.wall0
         if kind == "truth":
-            for axis in self.axes:
-                axis.feedback(payload)
-            s.step, s.t = payload.step, payload.t
-            if payload.step >= self.n_steps:
-                self.finished = True
-                s.wake.set()
+            if self.take_truth(payload):
                 return
             # The monitors run on the plant's steps too once SYNCs stop: a drive whose
             # master has gone quiet (no SYNC, no RPDO) must still see its watchdog
@@ -440,7 +482,8 @@ class DriveService:
 
 def run(runtime: Runtime) -> int:
     drives = DriveService(runtime, runtime.args.node_id)
-    runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode_joints)
+    if drives.shaft is None:  # else the truth comes through it
+        runtime.subscribe(keys.plant_truth(), "truth", messages.PlantTruth.decode_joints)
     try:
         drives.run_lockstep() if drives.lockstep else drives.run_realtime()
     finally:

@@ -6,7 +6,9 @@ came on, and publishes the truth of step k+1 (and every 100 steps its clock
 tick). Real time: it integrates on the absolute wall-clock schedule
 (``RealTimeSchedule``) with the latest torque of each drive (zero-order hold),
 zero for a drive whose process has died (its Zenoh liveliness token went), and
-counts the steps it could not start in time.
+counts the steps it could not start in time. With a shaft (``run.shaft``: real
+time on one host) the truth and the torques go through it, not Zenoh
+(isp_hil.runtime.transport.shaft); the truth is published on Zenoh all the same.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from isp_hil.runtime import runconfig
 from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier
 from isp_hil.runtime.series import SeriesWriter
 from isp_hil.runtime.service import Runtime, ServiceError, drive_torques, service_main
+from isp_hil.runtime.transport.shaft import Shaft, ShaftError
 from isp_hil.runtime.transport.vessel_feed import VesselFeedClient
 from services.plant.model import Plant
 from services.plant.truth import TrueErrors, initial_joints
@@ -93,6 +96,10 @@ class PlantRun:
         self.tau = np.zeros(3)  # applied during the last step (reported in the truth)
         self.wall0 = time.perf_counter()  # reset when the run starts
         self.next_progress = 5.0
+        try:
+            self.shaft = Shaft(cfg.run.shaft) if cfg.run.shaft else None
+        except ShaftError as exc:
+            raise ServiceError(str(exc)) from exc
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernels of a step, on a copy: the
@@ -106,6 +113,8 @@ class PlantRun:
         k, t, s = self.k, self.k * self.h, self.plant.state
         rpy_err, s_y = self.truth_errors.evaluate_row(t, s.q, s.dq, self.feed.rows(k, 1)[0])
         self.runtime.step, self.runtime.t = k, t
+        if self.shaft is not None:  # first: the drives read it as they sample
+            self.shaft.write_truth(k, t, s.q, s.dq)
         self.runtime.publish(
             keys.plant_truth(), messages.PlantTruth.pack(k, t, s.q, s.dq, self.tau, rpy_err)
         )
@@ -185,6 +194,18 @@ class PlantRun:
                 return
             _take_torques(s, (kind, key, payload), latest, self.limit_nm)
 
+        def take_shaft_torques() -> None:
+            for node in NODES:
+                try:
+                    torque = self.shaft.take_torque(node)
+                except ShaftError as exc:
+                    s.reject("torque", str(exc), node=node)
+                    continue
+                if torque is not None:
+                    _hold_torque(
+                        s, node, torque.tau_nm, latest, self.limit_nm, f"shaft, drive {node}"
+                    )
+
         s.handle_inline(on_event)
         s.watch_liveliness(keys.alive_all(), "alive")
         schedule = RealTimeSchedule(self.h)
@@ -196,6 +217,8 @@ class PlantRun:
             if schedule.wait(self.k + 1) > self.h:  # a step that starts late is counted
                 late_steps += 1
             with s.exclusive():
+                if self.shaft is not None:
+                    take_shaft_torques()
                 tau = latest.copy()
             self.integrate(tau)
         s.counters["late_steps"] = late_steps
@@ -219,8 +242,9 @@ class PlantRun:
 def run(runtime: Runtime) -> int:
     cfg = runtime.config
     plant = PlantRun(runtime)
-    runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
-    runtime.subscribe(keys.rack_torque_all(), "rack_torque", messages.RackTorque.decode)
+    if plant.shaft is None:  # else the torques come through it
+        runtime.subscribe(keys.drive_torque_all(), "torque", messages.DriveTorque.decode)
+        runtime.subscribe(keys.rack_torque_all(), "rack_torque", messages.RackTorque.decode)
     runtime.watch_liveliness(keys.ready_all(), "ready", history=True)
     plant.warm_up()  # subscribed first: what comes meanwhile waits in the queue
     runtime.ready()
@@ -245,16 +269,23 @@ def _take_torques(runtime: Runtime, event, latest: np.ndarray, limit_nm: float) 
     drive can apply is not one of its: rejected (counted, logged), as is a message
     of no drive."""
     kind, key, msg = event
-    taken = []
-    for node, torque in drive_torques(runtime, kind, key, msg):
-        if abs(torque.tau_nm) > limit_nm:
-            runtime.reject(
-                "torque", f"{torque.tau_nm} N m exceeds the drive's {limit_nm} N m", key=key
-            )
-            continue
-        latest[node - 1] = torque.tau_nm
-        taken.append((node, torque.step, torque.tau_nm))
-    return taken
+    return [
+        (node, torque.step, torque.tau_nm)
+        for node, torque in drive_torques(runtime, kind, key, msg)
+        if _hold_torque(runtime, node, torque.tau_nm, latest, limit_nm, key)
+    ]
+
+
+def _hold_torque(
+    runtime: Runtime, node: int, tau_nm: float, latest: np.ndarray, limit_nm: float, came_by: str
+) -> bool:
+    """Put a drive's torque in ``latest``, if within what a drive can apply; else
+    reject it (counted, logged). Whether it was taken."""
+    if abs(tau_nm) > limit_nm:
+        runtime.reject("torque", f"{tau_nm} N m exceeds the drive's {limit_nm} N m", key=came_by)
+        return False
+    latest[node - 1] = tau_nm
+    return True
 
 
 def main(argv=None) -> int:
