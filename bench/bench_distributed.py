@@ -19,13 +19,16 @@ metrics at 1 kHz and 500 Hz, medians of --repeat runs, in one table.
 peer to peer is start_all's default, client goes through the router); --drives
 separate,rack a process per drive against one for the three; --sync
 controller,cyclic,drive the SYNC producers (the controller's schedule, the bus's
-cyclic task, drive node 1's schedule), alternating run by run; --rates the
-real-time rates; --group none,plant+drives+ins a process each against those
-three in one (start_all --group).
+cyclic task, drive node 1's schedule), alternating run by run; --shaft on,off
+the plant's and the drives' truth and torques through the shaft (start_all's
+default in real time on one host) against over Zenoh (start_all --no-shaft);
+--rates the real-time rates; --group none,plant+drives+ins a process each
+against those three in one (start_all --group).
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
        [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]] [--drives separate[,rack]]
-       [--sync controller[,cyclic][,drive]] [--rates 1000,500] [--group none[,plant+drives+ins]]
+       [--sync controller[,cyclic][,drive]] [--shaft on[,off]] [--rates 1000,500]
+       [--group none[,plant+drives+ins]]
 """
 
 from __future__ import annotations
@@ -80,6 +83,13 @@ def main() -> None:
         help="real time: who times SYNC, controller, cyclic or drive, or a comma list",
     )
     parser.add_argument("--rates", default="1000,500", help="real-time rates, Hz")
+    parser.add_argument(
+        "--shaft",
+        default="on",
+        help="real time: the plant's and the drives' physics through the shaft (on, "
+        "start_all's default on one host) or over Zenoh (off: start_all --no-shaft), "
+        "or on,off",
+    )
     parser.add_argument(
         "--group",
         default="none",
@@ -161,18 +171,26 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
     """The real-time metrics at each rate, layouts and SYNC producers alternating."""
     lines = []
     for rate in [int(r) for r in args.rates.split(",")]:
-        ways = [(layout, sync) for layout in layouts for sync in args.sync.split(",")]
+        ways = [
+            (layout, sync, shaft)
+            for layout in layouts
+            for sync in args.sync.split(",")
+            for shaft in args.shaft.split(",")
+        ]
         runs = {way: [] for way in ways}
         for _ in range(args.repeat):
-            for layout, sync in ways:
-                runs[layout, sync].append(
+            for way in ways:
+                layout, sync, shaft = way
+                runs[way].append(
                     start_all(
                         layout, "--duration", str(args.rt_duration), "--clock", "realtime",
                         "--rate", str(rate), "--sync", sync,
+                        *(["--no-shaft"] if shaft == "off" else []),
                     )
                 )  # fmt: skip
-        for layout, sync in ways:
-            where = f"{name(layout)}, sync {sync}, real time {rate} Hz"
+        for way in ways:
+            layout, sync, shaft = way
+            where = f"{name(layout)}, sync {sync}, shaft {shaft}, real time {rate} Hz"
             for key, unit in (
                 ("deadline_miss_rate", ""),
                 ("sync_to_torque_p50_us", "us"),
@@ -181,20 +199,15 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
                 ("sync_jitter_p99_us", "us"),
                 ("skipped_cycles", ""),
             ):
-                lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[layout, sync]], unit))
+                lines.append(row(f"{where}: {key}", [m.get(key) for m in runs[way]], unit))
             for cause in MISS_CAUSES:  # the worst drive's misses (deadline_misses), by cause
                 lines.append(
                     row(
                         f"{where}: deadline misses, {cause}",
-                        [
-                            m.get("deadline_misses_by_cause", {}).get(cause)
-                            for m in runs[layout, sync]
-                        ],
+                        [m.get("deadline_misses_by_cause", {}).get(cause) for m in runs[way]],
                     )
                 )
-            cpu = [
-                {p: c / args.rt_duration for p, c in m["cpu_s"].items()} for m in runs[layout, sync]
-            ]
+            cpu = [{p: c / args.rt_duration for p, c in m["cpu_s"].items()} for m in runs[way]]
             lines.append(row(f"{where}: CPU s per s, all", [sum(c.values()) for c in cpu]))
             lines.append(row(f"{where}: CPU s per s, controller", [c["controller"] for c in cpu]))
             lines.append(
@@ -202,7 +215,7 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
                     f"{where}: max rpy_err_max_deg, t in [10, {args.rt_duration:g}] s",
                     [
                         max(m["rpy_err_max_deg"]) if m.get("rpy_err_max_deg") else None
-                        for m in runs[layout, sync]
+                        for m in runs[way]
                     ],
                 )
             )

@@ -271,6 +271,13 @@ def peer_listen(socket_dir: Path | None) -> list[str]:
 SHAFT_DIR = Path("/dev/shm")
 
 
+def wants_shaft(args, socket_dir: Path | None) -> bool:
+    """Whether the run passes the truth and the torques through a shaft: in real
+    time, on one host of peers (unrecorded, unsecured: those have a socket folder),
+    unless ``--no-shaft``."""
+    return socket_dir is not None and args.clock == "realtime" and not args.no_shaft
+
+
 def make_shaft() -> Path:
     """A new shaft (isp_hil.runtime.transport.shaft): the file through which the
     plant and the drives of a real-time run on one host pass the truth and the
@@ -382,6 +389,12 @@ def argument_parser() -> argparse.ArgumentParser:
         "--no-router",
         action="store_true",
         help="one host: use the router already listening at --zenoh",
+    )
+    p.add_argument(
+        "--no-shaft",
+        action="store_true",
+        help="real time on one host: the truth and the drives' torques over Zenoh, as "
+        "across hosts, not through the shaft (a shared file)",
     )
     p.add_argument(
         "--zenoh-mode",
@@ -506,8 +519,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
     # The peers' Unix sockets: short paths (the run folder's may be long), gone after.
     socket_dir = Path(tempfile.mkdtemp(prefix="isp-hil-")) if args.zenoh_mode == "peer" else None
-    # One host's peers (unrecorded, unsecured), in real time: truth and torques by the shaft.
-    shaft_path = make_shaft() if socket_dir is not None and args.clock == "realtime" else None
+    shaft_path = make_shaft() if wants_shaft(args, socket_dir) else None
     try:
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text(), service_names(args.drives))

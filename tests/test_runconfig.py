@@ -18,6 +18,7 @@ from isp_hil.runtime.runconfig import (
     load_run_config,
 )
 from isp_hil.runtime.scenario import ConfigError
+from isp_hil.runtime.transport.shaft import Shaft
 from isp_hil.runtime.transport.zenoh_session import service_listen
 
 FAULTS = ROOT / "examples" / "faults" / "tpdo-drop-5pct.toml"
@@ -115,3 +116,18 @@ def test_a_shaft_is_for_real_time_only(tmp_path):
         config.validate()
     config.run.clock = "realtime"
     config.validate()
+
+
+def test_real_time_on_one_host_of_peers_takes_a_shaft_unless_told_not_to(tmp_path):
+    def wants(*argv, socket_dir=tmp_path):
+        return launcher.wants_shaft(launcher.argument_parser().parse_args(argv), socket_dir)
+
+    assert wants("--clock", "realtime")
+    assert not wants("--clock", "realtime", "--no-shaft")
+    assert not wants("--clock", "lockstep")  # the torques are the plant's barrier
+    assert not wants("--clock", "realtime", socket_dir=None)  # hosts, secured, recorded
+    made = launcher.make_shaft()
+    try:
+        assert made.parent == launcher.SHAFT_DIR and Shaft(made).take_truth() is None
+    finally:
+        made.unlink()
