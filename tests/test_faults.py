@@ -208,3 +208,38 @@ def test_the_distributed_controller_holds_through_ins_and_drive_outages(tmp_path
     held = (plant["t"] > 1.6) & (plant["t"] < 2.0)
     q = plant["q"][held]
     assert np.max(np.abs(q - q[0])) < np.deg2rad(1.0)  # held in joint space (0.58 deg measured)
+
+
+def test_a_drive_killed_in_a_run_with_a_shaft_leaves_no_torque_behind(tmp_path):
+    """End to end, real time on one host (unrecorded: the truth and the torques go
+    through the shaft): SIGKILL drive 2 at 4 s, start it again 2 s later. Its torque
+    is off at the plant from its loss on, not its last one written to the shaft,
+    and the restarted drive's torques reach the plant through the shaft again."""
+    from e2e import start_all
+
+    from bus_schemas import drive_profile
+    from isp_hil.runtime.runconfig import load_run_config
+
+    scenario = tmp_path / "rt100.toml"
+    scenario.write_text("[controller]\nrate_hz = 100.0\n")  # as the chaos test, for two cores
+    faults = tmp_path / "kill.toml"
+    faults.write_text(
+        '[[fault]]\nkind = "kill"\nservice = "drive2"\nstart_s = 4.0\nrestart_after_s = 2.0\n'
+    )
+    run_dir = tmp_path / "run"
+    start_all(
+        "--clock", "realtime", "--duration", "14", "--scenario", str(scenario),
+        "--faults", str(faults), "--run-dir", str(run_dir),
+    )  # fmt: skip
+    assert load_run_config(run_dir / "run-local.toml").run.shaft
+    events = [json.loads(line) for line in (run_dir / "fault_events.jsonl").open()]
+    kill, restart = events
+    assert (kill["kind"], restart["kind"]) == ("kill", "restart")
+    plant = np.load(run_dir / "plant_series.npz")
+    t, tau = plant["t"], plant["tau"][:, 1]
+    assert np.any(tau[(t > 1.0) & (t < kill["t"])] != 0)  # controlled before the kill
+    heartbeat_s = drive_profile.PRODUCER_HEARTBEAT_MS / 1000.0
+    gone = tau[(t > kill["t"] + 3 * heartbeat_s) & (t < restart["t"])]
+    assert gone.size and np.all(gone == 0), gone[gone != 0][:5]
+    assert np.any(tau[t > restart["t"] + 3.0] != 0)  # its torque comes through again
+    assert json.loads((run_dir / "counters" / "plant.json").read_text())["drives_lost"] == 1

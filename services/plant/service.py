@@ -186,6 +186,8 @@ class PlantRun:
                 # The drives' tokens also go as the run ends: only a loss during it counts.
                 nodes = drive_processes.get(key.rsplit("/", 1)[-1], ())
                 if not payload and self.k < self.n_steps:
+                    if self.shaft is not None:  # what it wrote before it died, not after
+                        take_shaft_torques()
                     # A drive process that died has no power stage left: its torque is off.
                     for node in nodes:
                         latest[node - 1] = 0.0
