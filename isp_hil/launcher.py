@@ -285,7 +285,11 @@ def make_shaft() -> Path:
     where = SHAFT_DIR if SHAFT_DIR.is_dir() else None
     fd, name = tempfile.mkstemp(prefix="isp-hil-shaft-", dir=where)
     os.close(fd)
-    shaft.create(Path(name))
+    try:
+        shaft.create(Path(name))
+    except OSError:
+        os.unlink(name)
+        raise
     return Path(name)
 
 
@@ -295,11 +299,11 @@ def run_config(
     connect: list[str],
     certs: Path | None = None,
     listen: list[str] | None = None,
-    shaft: Path | None = None,
+    shaft_path: Path | None = None,
 ) -> RunConfig:
     """The run config of one host's services, from start_all's arguments; ``listen``,
-    the peers' endpoints (default ``PEER_LISTEN``); ``shaft``, the plant's and the
-    drives' shared file (real time on one host)."""
+    the peers' endpoints (default ``PEER_LISTEN``); ``shaft_path``, the plant's and
+    the drives' shared file (real time on one host)."""
 
     def absolute(path: str | None) -> str:  # the services may run in another folder
         return str(Path(path).resolve()) if path else ""
@@ -318,7 +322,7 @@ def run_config(
             rate_hz=args.rate or 0.0,
             preset=args.preset or "",
             drives=args.drives,
-            shaft=str(shaft) if shaft else "",
+            shaft=str(shaft_path) if shaft_path else "",
         ),
         zenoh=ZenohSettings(
             connect=connect,
@@ -519,8 +523,10 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _terminate)  # stop the services too, as on Ctrl-C
     # The peers' Unix sockets: short paths (the run folder's may be long), gone after.
     socket_dir = Path(tempfile.mkdtemp(prefix="isp-hil-")) if args.zenoh_mode == "peer" else None
-    shaft_path = make_shaft() if wants_shaft(args, socket_dir) else None
+    shaft_path = None
     try:
+        if wants_shaft(args, socket_dir):
+            shaft_path = make_shaft()
         if args.hosts:
             hosts = parse_hosts(Path(args.hosts).read_text(), service_names(args.drives))
         else:
@@ -553,7 +559,7 @@ def run(
     args,
     run_dir: Path,
     listen: list[str] | None = None,
-    shaft: Path | None = None,
+    shaft_path: Path | None = None,
 ) -> int:
     launched_at = time.time()
     isp = [sys.executable, "-m", "isp_hil.cli"]
@@ -564,7 +570,8 @@ def run(
     certs = make_run_certs(hosts, run_dir) if args.secure else None
     configs = {host.name: run_dir / f"run-{host.name}.toml" for host in hosts}
     for host in hosts:  # all written before anything starts: a bad one stops the launch
-        run_config(args, run_dir, [host.endpoint], certs, listen, shaft).save(configs[host.name])
+        config = run_config(args, run_dir, [host.endpoint], certs, listen, shaft_path)
+        config.save(configs[host.name])
     for host in [] if args.no_router else hosts:
         others = [h.endpoint for h in hosts if h is not host]
         cmd = isp + ["router", "--listen", host.endpoint]
