@@ -101,14 +101,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bus_schemas import can_frame, keys, messages  # noqa: E402
-from isp_hil.launcher import free_port, wait_for_port  # noqa: E402
+from isp_hil.launcher import free_port, peer_listen, wait_for_port  # noqa: E402
 from isp_hil.runtime.recording import read_samples  # noqa: E402
 from isp_hil.runtime.service import process_cpu_s  # noqa: E402
 from isp_hil.runtime.transport.can_bus import can_burst  # noqa: E402
 from isp_hil.runtime.transport.mavlink_link import open_link  # noqa: E402
 
 # open_session disables multicast scouting and sets every endpoint explicitly.
-from isp_hil.runtime.transport.zenoh_session import open_session  # noqa: E402
+from isp_hil.runtime.transport.zenoh_session import open_session, service_listen  # noqa: E402
 
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
 CARRIERS = ("zenoh", "udp_multicast")
@@ -205,10 +205,10 @@ def run_once(
             session = open_session("client", [endpoint], wait=5.0)
         else:  # two peers on Unix stream sockets, as a one-host run's services link
             sockets = Path(tempfile.mkdtemp(prefix="isp-hil-"))
-            endpoint = f"unixsock-stream/{sockets}/feeder.sock"
+            listen = peer_listen(sockets)  # the controller's, as start_all gives it
+            endpoint = service_listen(listen, "feeder")[0]
             session = open_session("peer", connect=[], listen=[endpoint])
-            listen = f"unixsock-stream/{sockets}/{{service}}.sock"
-            zenoh = f'connect = ["{endpoint}"]\nmode = "peer"\nlisten = ["{listen}"]\n'
+            zenoh = f'connect = ["{endpoint}"]\nmode = "peer"\nlisten = {json.dumps(listen)}\n'
         closers.append(session.close)
         config = workdir / "controller.toml"
         text = (

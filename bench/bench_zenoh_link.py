@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from isp_hil.launcher import free_port
-from isp_hil.runtime.transport.zenoh_session import on_zenoh_thread, open_session
+from isp_hil.runtime.transport.zenoh_session import UNIX_STREAM, on_zenoh_thread, open_session
 
 PING, PONG = "bench/link/ping", "bench/link/pong"
 WARMUP = 200
@@ -109,7 +109,7 @@ def main() -> None:
                 endpoint = (
                     f"tcp/127.0.0.1:{free_port()}"
                     if link == "tcp"
-                    else f"unixsock-stream/{Path(tmp) / f'link{i}.sock'}"
+                    else f"{UNIX_STREAM}{Path(tmp) / f'link{i}.sock'}"
                 )
                 run = ping(endpoint, args.pings)
                 print(f"{link}: " + ", ".join(f"{k} {v:.0f} us" for k, v in run.items()))

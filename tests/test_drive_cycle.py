@@ -22,14 +22,20 @@ _channels = itertools.count()
 H = 1e-3  # the SYNC period, s
 
 
-@pytest.fixture
-def axis(tmp_path):
+def drive_runtime(tmp_path, shaft: str = "") -> Runtime:
+    """A real-time drive1's runtime on a virtual bus of its own, with no session."""
     config = RunConfig()
     config.run.clock = "realtime"
     config.run.run_dir = str(tmp_path)
+    config.run.shaft = shaft
     config.can.interface = "virtual"
     config.can.channel = f"test-drive-cycle-{next(_channels)}"
-    runtime = Runtime("drive1", config, session=None)
+    return Runtime("drive1", config, session=None)
+
+
+@pytest.fixture
+def axis(tmp_path):
+    runtime = drive_runtime(tmp_path)
     runtime.publish = lambda key, payload: None  # no session to publish on
     drives = DriveService(runtime, [1])
     axis = drives.axes[0]
@@ -87,13 +93,7 @@ def test_each_missed_cycle_is_counted_once_under_its_cause(axis):
 
 
 def test_a_shaft_that_is_not_there_stops_the_drive_with_a_clear_error(tmp_path):
-    config = RunConfig()
-    config.run.clock = "realtime"
-    config.run.run_dir = str(tmp_path)
-    config.run.shaft = str(tmp_path / "no-shaft")
-    config.can.interface = "virtual"
-    config.can.channel = f"test-drive-cycle-{next(_channels)}"
-    runtime = Runtime("drive1", config, session=None)
+    runtime = drive_runtime(tmp_path, shaft=str(tmp_path / "no-shaft"))
     with pytest.raises(ServiceError, match="cannot map the shaft"):
         DriveService(runtime, [1])
     runtime.stop.set()

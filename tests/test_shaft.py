@@ -98,10 +98,6 @@ def test_a_file_that_is_not_a_shaft_is_refused_with_a_clear_error(tmp_path):
     other.write_bytes(b"X" * layout.SIZE)
     with pytest.raises(ShaftError, match="not a shaft"):
         Shaft(other)
+    create(tmp_path / "ok")
     with pytest.raises(ShaftError, match="no drive 4"):
-        Shaft(_made(tmp_path / "ok")).write_torque(4, 0, 0.0, 0.0)
-
-
-def _made(p):
-    create(p)
-    return p
+        Shaft(tmp_path / "ok").write_torque(4, 0, 0.0, 0.0)
