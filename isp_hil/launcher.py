@@ -278,6 +278,23 @@ def wants_shaft(args, socket_dir: Path | None) -> bool:
     return socket_dir is not None and args.clock == "realtime" and not args.no_shaft
 
 
+#: The CAN carrier of a real-time run on one host of peers, when none is asked for.
+ONE_HOST_CAN = "udp_loopback"
+
+
+def choose_can_bus(args, socket_dir: Path | None, run_dir: Path) -> None:
+    """Settle ``args.can_interface`` and ``args.can_channel``: with no interface asked
+    for, ``udp_loopback`` in real time on one host of peers (each Zenoh delivery of a
+    frame costs the cycle more than a datagram does: README, Known limits), Zenoh
+    otherwise; a ``udp_loopback`` channel given as a name is a folder of the run's
+    (the peers' socket folder, gone after the run; else the run folder)."""
+    if args.can_interface is None:
+        one_host_realtime = socket_dir is not None and args.clock == "realtime"
+        args.can_interface = ONE_HOST_CAN if one_host_realtime else "zenoh"
+    if args.can_interface == "udp_loopback" and not os.path.isabs(args.can_channel):
+        args.can_channel = str((socket_dir or run_dir) / f"can-{args.can_channel}")
+
+
 def make_shaft() -> Path:
     """A new shaft (isp_hil.runtime.transport.shaft): the file through which the
     plant and the drives of a real-time run on one host pass the truth and the
@@ -409,8 +426,9 @@ def argument_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--can-interface",
-        default="zenoh",
-        help="python-can interface of the drives and the controller (zenoh, socketcan)",
+        help="python-can interface of the drives and the controller: zenoh, socketcan, "
+        "udp_loopback (datagrams between the processes of one host); default "
+        "udp_loopback in real time on one host of peers, else zenoh",
     )
     p.add_argument("--can-channel", default="can0", help="CAN channel (can0, vcan0, ...)")
     p.add_argument(
@@ -525,6 +543,9 @@ def main(argv=None) -> int:
     socket_dir = Path(tempfile.mkdtemp(prefix="isp-hil-")) if args.zenoh_mode == "peer" else None
     shaft_path = None
     try:
+        choose_can_bus(args, socket_dir, run_dir)
+        if args.hosts and args.can_interface == "udp_loopback":
+            raise LaunchError("--can-interface udp_loopback is for one host, not --hosts")
         if wants_shaft(args, socket_dir):
             shaft_path = make_shaft()
         if args.hosts:

@@ -216,13 +216,20 @@ def test_realtime_loop_closes_and_reports_latency(tmp_path):
     assert sum(metrics["deadline_misses_by_cause"].values()) == metrics["deadline_misses"]
     # One host, real time: the truth and the torques went through the shaft, not Zenoh
     # (the plant publishes the truth all the same), and the shaft is gone after.
-    shaft = load_run_config(tmp_path / "rt" / "run-local.toml").run.shaft
-    assert shaft and not Path(shaft).exists()
+    config = load_run_config(tmp_path / "rt" / "run-local.toml")
+    assert config.run.shaft and not Path(config.run.shaft).exists()
+    # ... and the CAN frames went as loopback datagrams, not on Zenoh; their channel's
+    # member folder is gone after the run.
+    assert config.can.interface == "udp_loopback" and not Path(config.can.channel).exists()
+    controller = json.loads((tmp_path / "rt" / "controller_report.json").read_text())
+    assert controller["can"]["handled"] > 2000, controller["can"]
     sent = {
         name: json.loads((tmp_path / "rt" / "published" / f"{name}.json").read_text())
         for name in ("drive1", "drive2", "drive3", "plant")
     }
-    assert not any("torque" in key for keys_sent in sent.values() for key in keys_sent), sent
+    assert not any(
+        "torque" in key or key.startswith(keys.can_frames("")) for v in sent.values() for key in v
+    ), sent
     assert sent["plant"][keys.plant_truth()] > 2000
     plant = np.load(tmp_path / "rt" / "plant_series.npz")
     assert np.all(np.isfinite(plant["q"])) and np.any(plant["tau"] != 0)

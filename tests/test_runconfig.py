@@ -69,6 +69,7 @@ def test_the_launchers_config_says_what_its_arguments_say(tmp_path):
         + ["--preset", "paper", "--drives", "rack", "--faults", str(FAULTS), "--sync", "cyclic"]
     )
     args.zenoh_mode, args.rpdo_timeout_ms = "peer", 50  # what main makes of the defaults
+    launcher.choose_can_bus(args, None, tmp_path)
     path = tmp_path / "run-local.toml"
     launcher.run_config(args, tmp_path, ["tcp/127.0.0.1:7450"]).save(path)
     config = load_run_config(path)
@@ -96,6 +97,7 @@ def test_the_launchers_config_says_what_its_arguments_say(tmp_path):
 def test_the_launcher_refuses_a_config_its_services_would_refuse(tmp_path):
     args = launcher.argument_parser().parse_args(["--rate", "0.5"])
     args.zenoh_mode, args.rpdo_timeout_ms = "peer", 0
+    launcher.choose_can_bus(args, None, tmp_path)
     with pytest.raises(launcher.LaunchError, match="rate_hz"):
         launcher.run_config(args, tmp_path, ["tcp/127.0.0.1:7450"])
 
@@ -108,6 +110,31 @@ def test_one_hosts_peers_listen_each_on_a_unix_socket_named_after_its_service(tm
     # No folder, or one too long for a socket's address: loopback TCP.
     assert launcher.peer_listen(None) == launcher.PEER_LISTEN
     assert launcher.peer_listen(tmp_path / ("x" * 100)) == launcher.PEER_LISTEN
+
+
+def test_real_time_on_one_host_of_peers_puts_can_on_loopback_datagrams(tmp_path):
+    def chosen(*argv, socket_dir=tmp_path / "sockets"):
+        args = launcher.argument_parser().parse_args(argv)
+        launcher.choose_can_bus(args, socket_dir, tmp_path / "run")
+        return args.can_interface, args.can_channel
+
+    sockets, run = tmp_path / "sockets", tmp_path / "run"
+    assert chosen("--clock", "realtime") == ("udp_loopback", str(sockets / "can-can0"))
+    assert chosen("--clock", "lockstep") == ("zenoh", "can0")
+    assert chosen("--clock", "realtime", socket_dir=None) == ("zenoh", "can0")  # hosts, ...
+    assert chosen("--clock", "realtime", "--can-interface", "zenoh") == ("zenoh", "can0")
+    assert chosen("--can-interface", "socketcan", "--can-channel", "vcan0") == (
+        "socketcan",
+        "vcan0",
+    )
+    assert chosen("--can-interface", "udp_loopback", socket_dir=None) == (
+        "udp_loopback",
+        str(run / "can-can0"),
+    )
+    assert chosen("--can-interface", "udp_loopback", "--can-channel", "/x/y") == (
+        "udp_loopback",
+        "/x/y",
+    )
 
 
 def test_a_shaft_is_for_real_time_only(tmp_path):

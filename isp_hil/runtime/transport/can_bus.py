@@ -11,7 +11,7 @@ import can
 
 from bus_schemas import keys
 from isp_hil.runtime.service import Runtime, ServiceError
-from isp_hil.runtime.transport.socket_reader import bus_fileno, read_can_bus, unread
+from isp_hil.runtime.transport.socket_reader import bus_fileno, read_can_bus, read_frames, unread
 
 
 def open_can_bus(
@@ -60,7 +60,9 @@ def open_can_bus(
         bus = can.Bus(interface=c.interface, channel=c.channel, can_filters=filters, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
-    if c.interface != "zenoh":
+    if c.interface == "udp_loopback":
+        read_frames(runtime, bus)
+    elif c.interface != "zenoh":
         fd = bus_fileno(c.interface, bus)
         if fd is None or not read_can_bus(runtime, bus, fd):
             start_can_reader(runtime, bus)
@@ -77,15 +79,20 @@ def can_burst(bus) -> contextlib.AbstractContextManager:
 
 
 def close_can_bus(runtime: Runtime, bus: can.BusABC) -> None:
-    """Shut the bus down, keeping what it counted: the frames it sent (for the
-    recorder's nothing-lost check) and the payloads on its keys that were no frame."""
+    """Shut the bus down, keeping what it counted: the frames it sent on Zenoh (for
+    the recorder's nothing-lost check), the payloads on its keys that were no frame,
+    and the sends a receiver's full buffer lost (``udp_loopback``)."""
     sent = getattr(bus, "sent_frames", None)
-    if sent is not None:
+    if sent is not None and runtime.config.can.interface == "zenoh":  # on Zenoh's keys
         runtime.published[keys.can_frames(runtime.config.can.channel)] = sent
     rejected = getattr(bus, "rejected_frames", 0)
     if rejected:
         runtime.count("rejected_can_payloads", rejected)
-    fd = bus_fileno(runtime.config.can.interface, bus)
+    dropped = getattr(bus, "dropped_sends", 0)
+    if dropped:
+        runtime.count("can_sends_lost", dropped)
+    interface = runtime.config.can.interface
+    fd = bus.fileno() if interface == "udp_loopback" else bus_fileno(interface, bus)
     if fd is not None:
         unread(runtime, fd)  # no read of it while it closes
     bus.shutdown()

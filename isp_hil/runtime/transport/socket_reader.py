@@ -269,6 +269,26 @@ def read_can_bus(runtime: Runtime, bus: can.BusABC, fd: int) -> bool:
     return socket_reader(runtime).add(fd, drain)
 
 
+def read_frames(runtime: Runtime, bus) -> bool:
+    """Post the frames of a bus that reads whole datagrams of them (``read_ready``)
+    from the runtime's socket reader; False if it has ended."""
+    read = bus.read_ready
+    matches = bus._matches_filters
+
+    def drain(events: list) -> None:
+        try:
+            msgs = read()
+        except can.CanError as exc:
+            if runtime.stop.is_set():
+                raise OSError(str(exc)) from exc
+            runtime.count("can_errors")
+            runtime.warn("CAN receive error", error=str(exc))
+            return
+        events.extend(("can", "", m) for m in msgs if matches(m))
+
+    return socket_reader(runtime).add(bus.fileno(), drain)
+
+
 def read_udp_link(runtime: Runtime, link: UdpLink) -> bool:
     """Post the datagrams of a UDP MAVLink link from the runtime's socket reader, one
     event each; False if it has ended."""
