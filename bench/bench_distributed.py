@@ -22,13 +22,15 @@ controller,cyclic,drive the SYNC producers (the controller's schedule, the bus's
 cyclic task, drive node 1's schedule), alternating run by run; --shaft on,off
 the plant's and the drives' truth and torques through the shaft (start_all's
 default in real time on one host) against over Zenoh (start_all --no-shaft);
---rates the real-time rates; --group none,plant+drives+ins a process each
-against those three in one (start_all --group).
+--can-interface udp_loopback,zenoh the CAN carriers in real time (start_all's default
+on one host, loopback datagrams, against Zenoh); --rates the real-time rates;
+--group none,plant+drives+ins a process each against those three in one
+(start_all --group).
 
 Usage: python bench/bench_distributed.py [--duration 20] [--short 2] [--rt-duration 30]
        [--repeat 3] [--skip-realtime] [--zenoh-mode peer[,client]] [--drives separate[,rack]]
        [--sync controller[,cyclic][,drive]] [--shaft on[,off]] [--rates 1000,500]
-       [--group none[,plant+drives+ins]]
+       [--can-interface udp_loopback[,zenoh]] [--group none[,plant+drives+ins]]
 """
 
 from __future__ import annotations
@@ -89,6 +91,12 @@ def main() -> None:
         help="real time: the plant's and the drives' physics through the shaft (on, "
         "start_all's default on one host) or over Zenoh (off: start_all --no-shaft), "
         "or on,off",
+    )
+    parser.add_argument(
+        "--can-interface",
+        default="",
+        help="real time: the CAN carrier (start_all --can-interface), or a comma list: "
+        "udp_loopback,zenoh (default: start_all's choice)",
     )
     parser.add_argument(
         "--group",
@@ -172,25 +180,29 @@ def realtime_rows(args, layouts: list[tuple[str, str, str]]) -> list[str]:
     lines = []
     for rate in [int(r) for r in args.rates.split(",")]:
         ways = [
-            (layout, sync, shaft)
+            (layout, sync, shaft, carrier)
             for layout in layouts
             for sync in args.sync.split(",")
             for shaft in args.shaft.split(",")
+            for carrier in args.can_interface.split(",")
         ]
         runs = {way: [] for way in ways}
         for _ in range(args.repeat):
             for way in ways:
-                layout, sync, shaft = way
+                layout, sync, shaft, carrier = way
                 runs[way].append(
                     start_all(
                         layout, "--duration", str(args.rt_duration), "--clock", "realtime",
                         "--rate", str(rate), "--sync", sync,
                         *(["--no-shaft"] if shaft == "off" else []),
+                        *(["--can-interface", carrier] if carrier else []),
                     )
                 )  # fmt: skip
         for way in ways:
-            layout, sync, shaft = way
+            layout, sync, shaft, carrier = way
             where = f"{name(layout)}, sync {sync}, shaft {shaft}, real time {rate} Hz"
+            if carrier:
+                where += f", CAN {carrier}"
             for key, unit in (
                 ("deadline_miss_rate", ""),
                 ("sync_to_torque_p50_us", "us"),

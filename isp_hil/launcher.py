@@ -635,7 +635,8 @@ def run(
         f"{args.controller}, seed {args.seed}"
         + (", secured: mutual TLS and access control" if certs else "")
     )
-    say(f"outside tools join with: source {write_join_file(run_dir, hosts[0].endpoint, certs)}")
+    join = write_join_file(run_dir, hosts[0].endpoint, certs, args.can_interface, args.can_channel)
+    say(f"outside tools join with: source {join}")
     procs = dict(launcher.procs)
     for name in {"plant", "controller"} & set(args.group):  # watched by name
         procs[name] = procs[group_name(args.group)]
@@ -769,13 +770,18 @@ def make_run_certs(hosts: list[Host], run_dir: Path) -> Path:
     return certs
 
 
-def write_join_file(run_dir: Path, endpoint: str, certs: Path | None) -> Path:
-    """RUN_DIR/zenoh.env: what an outside tool (python -m can.logger -i zenoh -c can0,
-    can.viewer, a canopen master) sources to join the run: the router, and in a
-    secured run the certificates, as the read-only observer."""
+def write_join_file(
+    run_dir: Path, endpoint: str, certs: Path | None, can_interface: str, can_channel: str
+) -> Path:
+    """RUN_DIR/zenoh.env: what an outside tool (python -m can.logger, can.viewer, a
+    canopen master) sources to join the run: the router, in a secured run the
+    certificates, as the read-only observer, and the CAN bus in python-can's own
+    variables (``CAN_INTERFACE``, ``CAN_CHANNEL``), which its tools and
+    ``can.Bus()`` read when given no interface."""
     lines = [f"export {ENV_CONNECT}={endpoint}"]
     if certs is not None:
         lines += [f"export {ENV_CERTS}={certs}", f"export {ENV_IDENTITY}={OBSERVER}"]
+    lines += [f"export CAN_INTERFACE={can_interface}", f"export CAN_CHANNEL={can_channel}"]
     path = run_dir / "zenoh.env"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -1,6 +1,7 @@
 """Outside tools join a running emulator, in both clocks: python-can's logger and
-viewer on the `zenoh` interface, and a canopen-library master reading the drives'
-object dictionaries, each finding the run through RUN_DIR/zenoh.env."""
+viewer, and a canopen-library master reading the drives' object dictionaries, each
+finding the run and its CAN bus through RUN_DIR/zenoh.env (the `zenoh` interface
+in lockstep, `udp_loopback` in real time on one host)."""
 
 from __future__ import annotations
 
@@ -60,12 +61,16 @@ def running(request, tmp_path_factory):
 def test_a_run_says_how_to_join_it(running):
     run_dir, env = running
     assert env["ISP_HIL_ZENOH"].startswith("tcp/127.0.0.1:")
+    if "realtime" in run_dir.name:  # python-can's own variables, which its tools read
+        assert env["CAN_INTERFACE"] == "udp_loopback" and os.path.isdir(env["CAN_CHANNEL"])
+    else:
+        assert (env["CAN_INTERFACE"], env["CAN_CHANNEL"]) == ("zenoh", "can0")
 
 
 def test_can_logger_records_the_bus(running, tmp_path):
     _, env = running
     log = tmp_path / "bus.asc"
-    cmd = [sys.executable, "-m", "can.logger", "-i", "zenoh", "-c", "can0", "-f", str(log)]
+    cmd = [sys.executable, "-m", "can.logger", "-f", str(log)]  # the bus: CAN_INTERFACE, ...
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(6.0)
@@ -87,7 +92,8 @@ def test_can_viewer_shows_the_bus(running):
     _, env = running
     master, slave = os.openpty()
     env = env | {"TERM": "xterm", "LINES": "40", "COLUMNS": "120"}
-    cmd = [sys.executable, "-m", "can.viewer", "-i", "zenoh", "-c", "can0"]
+    # The viewer wants its channel on the command line: the join file's.
+    cmd = [sys.executable, "-m", "can.viewer", "-i", env["CAN_INTERFACE"], "-c", env["CAN_CHANNEL"]]
     proc = subprocess.Popen(cmd, env=env, stdin=slave, stdout=slave, stderr=slave)
     os.close(slave)
     screen = b""
@@ -113,10 +119,11 @@ def test_can_viewer_shows_the_bus(running):
 
 def test_a_canopen_master_reads_every_drive(running, monkeypatch):
     _, env = running
-    # The zenoh interface reads its endpoint from the environment, as a tool would.
-    monkeypatch.setenv("ISP_HIL_ZENOH", env["ISP_HIL_ZENOH"])
+    # The bus and the zenoh interface's endpoint from the environment, as a tool's.
+    for name in ("ISP_HIL_ZENOH", "CAN_INTERFACE", "CAN_CHANNEL"):
+        monkeypatch.setenv(name, env[name])
     network = canopen.Network()
-    network.connect(interface="zenoh", channel="can0")
+    network.connect()
     try:
         for n in drive_profile.DRIVE_NODE_IDS:
             node = canopen.RemoteNode(n, str(drive_profile.EDS_PATH))

@@ -61,7 +61,7 @@ def open_can_bus(
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise ServiceError(f"cannot open CAN bus {c.interface}:{c.channel}: {exc}") from exc
     if c.interface == "udp_loopback":
-        read_frames(runtime, bus)
+        read_frames(runtime, bus, data_events, stamped_ids)
     elif c.interface != "zenoh":
         fd = bus_fileno(c.interface, bus)
         if fd is None or not read_can_bus(runtime, bus, fd):

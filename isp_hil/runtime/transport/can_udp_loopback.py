@@ -33,7 +33,6 @@ counts the frames sent, once each whatever the number of receivers.
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import logging
 import os
@@ -282,37 +281,44 @@ class UdpLoopbackBus(can.BusABC):
     def fileno(self) -> int:
         return self._sock.fileno()
 
-    def read_ready(self) -> list[can.Message]:
-        """Every frame that waits in the socket, in order, without blocking."""
-        msgs: list[can.Message] = []
+    def read_datagrams(self) -> list[bytes]:
+        """Every datagram that waits in the socket, in order, without blocking: each a
+        burst (:meth:`messages_of` decodes one)."""
+        datagrams: list[bytes] = []
         recv = self._sock.recv
         while True:
             try:
-                datagram = recv(65535)
+                datagrams.append(recv(65535))
             except BlockingIOError:
-                return msgs
+                return datagrams
+            except InterruptedError:
+                continue
             except OSError as exc:
-                if exc.errno == errno.EINTR:
-                    continue
                 raise can.CanOperationError(f"udp_loopback {self._dir}: {exc}") from exc
-            self._take(datagram, msgs)
 
-    def _take(self, datagram: bytes, msgs: list[can.Message]) -> None:
+    def read_ready(self) -> list[can.Message]:
+        """Every frame that waits in the socket, in order, without blocking."""
+        msgs: list[can.Message] = []
+        for datagram in self.read_datagrams():
+            msgs += self.messages_of(datagram)
+        return msgs
+
+    def messages_of(self, datagram: bytes) -> list[can.Message]:
+        """The frames of a datagram, counted; none, counted and logged, if it is not a
+        valid burst."""
         try:
             frames = can_frame.split_burst(datagram)
         except can_frame.CanFrameError as exc:
-            self._reject(str(exc), datagram)
-            return
+            self.reject(str(exc), datagram)
+            return []
+        msgs = []
         for frame in frames:
-            try:
-                msg, sender = can_frame.decode_with_sender(frame, channel=self._dir)
-            except can_frame.CanFrameError as exc:
-                self._reject(str(exc), frame)
-                continue
+            msg, sender = can_frame.decode_with_sender(frame, channel=self._dir)
             if sender == self._sender:
                 msg.is_rx = False
             msgs.append(msg)
-        self.received_frames += len(frames)
+        self.received_frames += len(msgs)
+        return msgs
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()
@@ -327,7 +333,8 @@ class UdpLoopbackBus(can.BusABC):
             select.select([self._sock], [], [], wait)
         return self._pending.popleft(), True
 
-    def _reject(self, reason: str, payload: bytes) -> None:
+    def reject(self, reason: str, payload: bytes) -> None:
+        """Count and log (rate-limited) a datagram that is not a valid burst."""
         self.rejected_frames += 1
         self._bad_log.warning(
             log,

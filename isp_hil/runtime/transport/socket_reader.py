@@ -40,10 +40,12 @@ import selectors
 import threading
 import time
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import TYPE_CHECKING
 
 import can
+
+from bus_schemas.can_frame import split_burst_data
 
 if TYPE_CHECKING:
     from isp_hil.runtime.service import Runtime
@@ -269,22 +271,38 @@ def read_can_bus(runtime: Runtime, bus: can.BusABC, fd: int) -> bool:
     return socket_reader(runtime).add(fd, drain)
 
 
-def read_frames(runtime: Runtime, bus) -> bool:
-    """Post the frames of a bus that reads whole datagrams of them (``read_ready``)
-    from the runtime's socket reader; False if it has ended."""
-    read = bus.read_ready
-    matches = bus._matches_filters
+def read_frames(
+    runtime: Runtime, bus, data_events: bool = False, stamped_ids: Collection[int] = ()
+) -> bool:
+    """Post the frames of a bus that reads whole datagrams of them (``udp_loopback``:
+    ``read_datagrams``) from the runtime's socket reader; False if it has ended.
+
+    As on Zenoh (``isp_hil.runtime.transport.can_bus.open_can_bus``), with
+    ``data_events`` a datagram of classic data frames with 11-bit identifiers is one
+    ``("can_data", "", [(identifier, data), ...])`` event, with no ``can.Message``
+    made, unless it holds a frame with one of ``stamped_ids``; any other datagram
+    comes as its frames' ``("can", "", message)`` events. The senders applied this
+    bus's filters already."""
+    read, messages_of = bus.read_datagrams, bus.messages_of
+    stamped = frozenset(stamped_ids)
 
     def drain(events: list) -> None:
         try:
-            msgs = read()
+            datagrams = read()
         except can.CanError as exc:
             if runtime.stop.is_set():
-                raise OSError(str(exc)) from exc
+                raise OSError(str(exc)) from exc  # closing: the reader drops the bus
             runtime.count("can_errors")
             runtime.warn("CAN receive error", error=str(exc))
             return
-        events.extend(("can", "", m) for m in msgs if matches(m))
+        for datagram in datagrams:
+            if data_events:
+                frames = split_burst_data(datagram)
+                if frames is not None and stamped.isdisjoint([i for i, _, _ in frames]):
+                    bus.received_frames += len(frames)
+                    events.append(("can_data", "", [(i, data) for i, _, data in frames]))
+                    continue
+            events.extend(("can", "", m) for m in messages_of(datagram))
 
     return socket_reader(runtime).add(bus.fileno(), drain)
 
