@@ -21,6 +21,10 @@ The CAN carrier (``--can-carrier``, a comma list runs each in turn, run by run):
   sends one sample per frame, to compare; ``--feed rack`` sends a cycle's frames
   of all three drives as one burst, as one process for the three drives
   (``--drives rack``) sends them.
+- ``udp_loopback``: the project's loopback datagram bus (python-can interface
+  ``udp_loopback``), a one-host real-time run's CAN carrier; the MAVLink link and
+  the ticks stay on Zenoh (``--zenoh-link``), as in such a run. The feeder sends
+  each burst as one datagram.
 - ``udp_multicast``: python-can's kernel socket bus (one UDP datagram per frame),
   the stand-in for SocketCAN ``can0``, which this kernel lacks. The controller's
   run config says only ``[can] interface = "udp_multicast", channel =
@@ -72,7 +76,7 @@ as equal, and the reader thread's wake-ups for its own frames are left in, so
 the estimate errs high.
 
 Usage: python bench/bench_controller.py [--duration 10] [--repeat 3]
-    [--recording FILE] [--can-carrier zenoh|udp_multicast|zenoh,udp_multicast]
+    [--recording FILE] [--can-carrier zenoh|udp_loopback|udp_multicast or a comma list]
     [--no-bursts | --feed drives|rack] [--sync controller|drive|controller,drive]
 """
 
@@ -111,7 +115,7 @@ from isp_hil.runtime.transport.mavlink_link import open_link  # noqa: E402
 from isp_hil.runtime.transport.zenoh_session import open_session, service_listen  # noqa: E402
 
 CONTROLLER_IDS = {0x000, 0x080, 0x201, 0x202, 0x203, 0x601, 0x602, 0x603, 0x77F}
-CARRIERS = ("zenoh", "udp_multicast")
+CARRIERS = ("zenoh", "udp_multicast", "udp_loopback")
 SYNCS = ("controller", "drive")  # who times SYNC: [can] sync
 #: How the zenoh carrier's two sessions meet (--zenoh-link).
 LINKS = {
@@ -188,7 +192,7 @@ def run_once(
     zenoh_link: str = "router",
 ) -> dict:
     cycles = recorded_cycles(mcap)
-    bursts = bursts and carrier == "zenoh"
+    bursts = bursts and carrier != "udp_multicast"
     # One burst each: a drive's frames of a cycle, or (a rack) all of them.
     groups = [by_node(frames) if feed == "drives" else [frames] for frames, _, _ in cycles]
     isp = [sys.executable, "-m", "isp_hil.cli"]
@@ -221,10 +225,16 @@ def run_once(
                 f'interface = "udp_multicast"\nchannel = "{UDP_GROUP}"\n'
                 f'[mavlink]\nurl = "udpin:127.0.0.1:{INS_PORT}"\n'
             )
+        elif carrier == "udp_loopback":
+            text += f'interface = "udp_loopback"\nchannel = "{workdir / "can0"}"\n'
         config.write_text(text)
         tick = session.declare_publisher(keys.clock_tick())
         if carrier == "zenoh":
             bus = can.Bus(interface="zenoh", channel="can0", session=session, bursts=bursts)
+            mav_put = session.declare_publisher(keys.mavlink_bytes("ins")).put
+        elif carrier == "udp_loopback":  # the INS on Zenoh, as in a one-host run
+            channel = workdir / "can0"
+            bus = can.Bus(interface="udp_loopback", channel=str(channel), can_filters=SYNC_FILTER)
             mav_put = session.declare_publisher(keys.mavlink_bytes("ins")).put
         else:
             bus = can.Bus(interface="udp_multicast", channel=UDP_GROUP, can_filters=SYNC_FILTER)
@@ -597,7 +607,7 @@ def main() -> None:
         (c, y, z)
         for c in args.can_carrier
         for y in args.sync
-        for z in (args.zenoh_link if c == "zenoh" else ["router"])
+        for z in (args.zenoh_link if c != "udp_multicast" else ["router"])
     ]
     runs: dict[tuple[str, str, str], list[dict]] = {w: [] for w in ways}
     if "zenoh" in args.can_carrier:
@@ -616,11 +626,12 @@ def main() -> None:
             for carrier, sync, link in ways:  # alternating, run by run
                 workdir = tmp / f"ctl{i}-{carrier}-{sync}-{link}"
                 workdir.mkdir()
-                if carrier == "zenoh":
+                if carrier != "udp_multicast":
                     run = run_once(
                         mcap,
                         args.duration,
                         workdir,
+                        carrier,
                         bursts=not args.no_bursts,
                         feed=args.feed,
                         sync=sync,
@@ -636,7 +647,7 @@ def main() -> None:
         print(
             "side by side, median us per cycle: "
             + " | ".join(
-                f"{c}{f' ({z})' if c == 'zenoh' else ''}, SYNC from the {y} "
+                f"{c}{f' ({z})' if c != 'udp_multicast' else ''}, SYNC from the {y} "
                 f"{statistics.median(r['cpu_us_per_cycle'] for r in done):.0f}"
                 for (c, y, z), done in runs.items()
             )

@@ -11,11 +11,14 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import can
 import pytest
+from e2e import spawn_start_all, stop_start_all, wait_running
 
 from bus_schemas import can_frame
+from isp_hil.runtime.runconfig import load_run_config
 from isp_hil.runtime.transport.can_udp_loopback import MEMBER_SUFFIX, UdpLoopbackBus
 
 
@@ -211,3 +214,37 @@ def test_two_processes_exchange_frames(buses, channel):
         if child.poll() is None:
             child.kill()
             child.wait()
+
+
+@pytest.mark.slow
+def test_garbage_on_a_real_time_runs_bus_is_counted_and_the_loop_keeps_closing(tmp_path):
+    """A run's CAN channel on one host takes datagrams from anyone on the host: every
+    member's port gets garbage while the loop runs; each is counted, and the loop
+    goes on."""
+    run_dir = tmp_path / "rt"
+    args = ("--clock", "realtime", "--rate", "250", "--duration", "8", "--run-dir", str(run_dir))
+    proc = spawn_start_all("--json", *args)
+    try:
+        wait_running(run_dir, proc)
+        channel = Path(load_run_config(run_dir / "run-local.toml").can.channel)
+        ports = [int(p.name.removesuffix(MEMBER_SUFFIX)) for p in channel.glob(f"*{MEMBER_SUFFIX}")]
+        assert len(ports) >= 4, ports  # the drives and the controller
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for i in range(200):
+                for port in ports:
+                    s.sendto(os.urandom(i % 40), ("127.0.0.1", port))
+                time.sleep(0.005)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        stop_start_all(proc)
+    assert proc.returncode == 0, err[-3000:]
+    metrics = json.loads(out.strip().splitlines()[-1])
+    assert metrics["control_on_at_s"] is not None and metrics["cycles"] > 1000
+    counted = {
+        name: json.loads((run_dir / "counters" / f"{name}.json").read_text()).get(
+            "rejected_can_payloads", 0
+        )
+        for name in ("drive1", "drive2", "drive3", "controller")
+    }
+    assert all(n > 0 for n in counted.values()), counted
+    assert sum(counted.values()) <= 200 * len(ports)
