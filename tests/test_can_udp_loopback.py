@@ -149,6 +149,17 @@ def test_a_garbage_datagram_is_counted_and_logged_and_the_next_frame_still_comes
     assert "rejected datagram" in caplog.text
 
 
+def test_a_full_receive_buffer_loses_datagrams_and_says_how_many(buses, channel):
+    """As a full CAN controller FIFO loses frames: the kernel's count, not a guess."""
+    a, b = buses(channel), buses(channel)
+    assert b.dropped_receives == 0
+    for _ in range(6000):  # more than its buffer holds, none read meanwhile
+        a.send_frame(0x181, bytes(8))
+    time.sleep(0.2)
+    read = len(b.read_ready())
+    assert b.dropped_receives > 0 and read + b.dropped_receives == 6000
+
+
 def test_members_come_and_go(buses, channel, tmp_path):
     a = buses(channel)
     a.send_frame(0x181, b"\x01")  # nobody to hear it

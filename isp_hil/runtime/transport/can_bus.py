@@ -81,16 +81,21 @@ def can_burst(bus) -> contextlib.AbstractContextManager:
 def close_can_bus(runtime: Runtime, bus: can.BusABC) -> None:
     """Shut the bus down, keeping what it counted: the frames it sent on Zenoh (for
     the recorder's nothing-lost check), the payloads on its keys that were no frame,
-    and the sends a receiver's full buffer lost (``udp_loopback``)."""
+    and the datagrams a full socket buffer lost (``udp_loopback``)."""
     sent = getattr(bus, "sent_frames", None)
     if sent is not None and runtime.config.can.interface == "zenoh":  # on Zenoh's keys
         runtime.published[keys.can_frames(runtime.config.can.channel)] = sent
     rejected = getattr(bus, "rejected_frames", 0)
     if rejected:
         runtime.count("rejected_can_payloads", rejected)
-    dropped = getattr(bus, "dropped_sends", 0)
-    if dropped:
-        runtime.count("can_sends_lost", dropped)
+    for attr, counter in (
+        ("dropped_sends", "can_sends_lost"),
+        ("dropped_receives", "can_datagrams_dropped"),
+    ):
+        lost = getattr(bus, attr, 0)
+        if lost:
+            runtime.count(counter, lost)
+            runtime.warn("CAN frames lost on a full socket buffer", **{counter: lost})
     interface = runtime.config.can.interface
     fd = bus.fileno() if interface == "udp_loopback" else bus_fileno(interface, bus)
     if fd is not None:

@@ -1,7 +1,8 @@
 """A CAN channel between the processes of one host over loopback UDP, as the
 python-can interface ``udp_loopback``: for the drives and the controller of a
-real-time run on one host, where each Zenoh delivery costs more than the cycle
-can spare (README, Known limits).
+real-time run on one host, where a datagram reaches the other process sooner
+than a Zenoh sample does, and the cycle waits for three in a row: SYNC, the
+TPDOs, the RPDOs (README, Known limits).
 
 ::
 
@@ -26,8 +27,11 @@ queued, 10 by default) a UDP socket queues what its receive buffer holds.
 
 Like SocketCAN, a bus does not receive its own frames unless
 ``receive_own_messages=True``. A datagram that is not a valid burst is counted in
-``rejected_frames`` and logged (rate-limited), never raised. ``sent_frames``
-counts the frames sent, once each whatever the number of receivers.
+``rejected_frames`` and logged (rate-limited), never raised. A datagram that came
+to a full receive buffer is lost, as a frame is to a full CAN controller's FIFO:
+the kernel counts it (``dropped_receives``), and a send the sender's kernel
+refused is counted in ``dropped_sends`` and logged. ``sent_frames`` counts the
+frames sent, once each whatever the number of receivers.
 """
 
 from __future__ import annotations
@@ -331,7 +335,24 @@ class UdpLoopbackBus(can.BusABC):
             if wait is not None and wait <= 0:
                 return None, False
             select.select([self._sock], [], [], wait)
-        return self._pending.popleft(), True
+        return self._pending.popleft(), False  # the filters again: a sender's list may lag
+
+    @property
+    def dropped_receives(self) -> int:
+        """Datagrams the kernel dropped for this bus, its receive buffer full (the
+        ``drops`` column of its socket in /proc/net/udp); 0 where that is not known."""
+        local = (
+            f"{socket.htonl(0x7F000001):08X}:{self.port:04X}"  # 127.0.0.1, as the kernel prints it
+        )
+        try:
+            with open("/proc/net/udp") as f:
+                for line in f:
+                    fields = line.split()
+                    if len(fields) > 12 and fields[1] == local:
+                        return int(fields[12])
+        except (OSError, ValueError):
+            pass
+        return 0
 
     def reject(self, reason: str, payload: bytes) -> None:
         """Count and log (rate-limited) a datagram that is not a valid burst."""
