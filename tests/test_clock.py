@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from bus_schemas import can_frame, keys, messages
-from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps, next_tick_of
 from isp_hil.runtime.recording import CycleOrder
 from isp_hil.runtime.scenario import Scenario
 from services.sensors.ins import InsModel
@@ -221,3 +221,16 @@ def test_a_schedule_behind_by_whole_periods_skips_back_to_the_grid():
     assert schedule.next_cycle(6) == (7, 0)  # ahead of the clock: the next one
     assert schedule.next_cycle(4) == (5, 0)  # in time for cycle 5
     assert schedule.next_cycle(1) == (6, 3)  # 2, 3 and 4 are past: skipped
+
+
+def test_a_schedule_in_step_with_another_clock_starts_at_its_next_whole_period():
+    """The controller's SYNC in step with the plant's steps: the plant's clock reads
+    3.2037 s when this one reads 100.0 s, so its next step (3.204 s) is 0.3 ms away."""
+    start = next_tick_of(3.2037 - 100.0, 0.001, now=100.0)
+    assert start == pytest.approx(100.0003, abs=1e-9)
+    assert next_tick_of(-100.0, 0.001, now=100.0) == pytest.approx(100.0)  # on a tick now
+    for offset in np.random.default_rng(1).uniform(-1e4, 1e4, 100):
+        start = next_tick_of(offset, 0.002, now=50.0)
+        assert 50.0 <= start < 50.002
+        ticks = (start + offset) / 0.002
+        assert abs(ticks - round(ticks)) < 1e-6

@@ -36,6 +36,7 @@ the plant between the controller and the drives).
 
 from __future__ import annotations
 
+import math
 import time
 from array import array
 from collections.abc import Callable, Iterable
@@ -99,6 +100,15 @@ class StepBarrier:
             return []
         got = self._arrived.get(self.k, {})
         return [p for p in self._parties(self.k) if p not in got]
+
+
+def next_tick_of(offset_s: float, period_s: float, now: float | None = None) -> float:
+    """The first ``time.monotonic()`` from ``now`` at which another clock, ``offset_s``
+    ahead of it (its time = monotonic + offset), reads a whole number of periods:
+    the start for a schedule in step with that clock's."""
+    now = time.monotonic() if now is None else now
+    other = now + offset_s
+    return now + (math.ceil(other / period_s) * period_s - other)
 
 
 class RealTimeSchedule:

@@ -37,7 +37,7 @@ from bus_schemas import drive_profile, keys, messages
 from bus_schemas.mavlink_ins import InsDecoder
 from isp_hil.core import quaternion as quat
 from isp_hil.core.ins_sample import InsSample
-from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps
+from isp_hil.runtime.clock import RealTimeSchedule, StepBarrier, ins_due_steps, next_tick_of
 from isp_hil.runtime.fault_bus import FaultyBus
 from isp_hil.runtime.fault_injector import FaultInjector, fault_event_payload
 from isp_hil.runtime.faults import load_fault_plan
@@ -109,6 +109,10 @@ def start_mavlink_reader(runtime: Runtime, link) -> threading.Thread | None:
     thread = threading.Thread(target=read, name="mavlink-reader", daemon=True)
     thread.start()
     return thread
+
+
+#: Real time: where SYNC falls in the plant's step, as a fraction of the period.
+SYNC_PHASE = 0.2
 
 
 class ControllerService:
@@ -382,7 +386,11 @@ class ControllerService:
             if self.bus_sync:
                 self.cycle_on_bus_sync()
             else:
-                self.schedule = RealTimeSchedule(self.h)
+                # SYNC in step with the plant's steps, a fifth of a period after each
+                # as the plant's clock ticks here: the drives sample a fresh truth, and
+                # the plant's next step comes after the cycle's frames, not among them.
+                start = next_tick_of(self.offset, self.h) + SYNC_PHASE * self.h
+                self.schedule = RealTimeSchedule(self.h, start)
                 deadline_s = s.config.run.cycle_deadline_ms / 1000.0
                 # Kernel sockets (SocketCAN, a UDP INS) are read on this thread,
                 # between the cycles it times: one thread runs Python per cycle.
