@@ -54,6 +54,7 @@ from can import CanProtocol
 
 from bus_schemas import can_frame
 from isp_hil.runtime.ratelimit import RateLimit
+from isp_hil.runtime.transport.held_burst import HeldBurst
 
 log = logging.getLogger(__name__)
 
@@ -100,29 +101,6 @@ class _Member:
     def __init__(self, address: tuple[str, int], receives: Receives | None) -> None:
         self.address = address
         self.receives = receives
-
-
-class _Burst:
-    __slots__ = ("_bus",)
-
-    def __init__(self, bus: UdpLoopbackBus) -> None:
-        self._bus = bus
-
-    def __enter__(self) -> None:
-        local = self._bus._local
-        depth = getattr(local, "depth", 0)
-        if not depth:
-            local.held = []
-        local.depth = depth + 1
-
-    def __exit__(self, *exc: object) -> None:
-        local = self._bus._local
-        local.depth -= 1
-        if local.depth:
-            return
-        held, local.held = local.held, None
-        if held:
-            self._bus._send_held(held)
 
 
 class UdpLoopbackBus(can.BusABC):
@@ -248,7 +226,7 @@ class UdpLoopbackBus(can.BusABC):
     def burst(self) -> contextlib.AbstractContextManager[None]:
         """A context in which the frames this thread sends are held, and sent at its end
         in send order, one datagram to each receiver (a burst inside a burst joins it)."""
-        return _Burst(self)
+        return HeldBurst(self)
 
     def _hold_or_send(self, frames: list[tuple[int, bool, bytes]]) -> None:
         held = getattr(self._local, "held", None)

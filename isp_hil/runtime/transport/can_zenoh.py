@@ -107,6 +107,7 @@ from can import BusState, CanProtocol
 
 from bus_schemas import can_frame, keys
 from isp_hil.runtime.ratelimit import RateLimit
+from isp_hil.runtime.transport.held_burst import HeldBurst
 from isp_hil.runtime.transport.zenoh_session import (
     EndpointsLike,
     ZenohConfigError,
@@ -175,31 +176,6 @@ def _exact_ids(filters: can.typechecking.CanFilters) -> frozenset[int]:
         full = can_frame.MAX_EXTENDED_ID if f["extended"] else can_frame.MAX_STANDARD_ID
         out.add(f["can_id"] & full | (_EXTENDED_BIT if f["extended"] else 0))
     return frozenset(out)
-
-
-class _Burst:
-    """``ZenohCanBus.burst()``: its state is the bus's, per thread (``bus._local``)."""
-
-    __slots__ = ("_bus",)
-
-    def __init__(self, bus: ZenohCanBus) -> None:
-        self._bus = bus
-
-    def __enter__(self) -> None:
-        local = self._bus._local
-        depth = getattr(local, "depth", 0)
-        if not depth:
-            local.held = []
-        local.depth = depth + 1
-
-    def __exit__(self, *exc: object) -> None:
-        local = self._bus._local
-        local.depth -= 1
-        if local.depth:
-            return  # nested: the outer burst sends
-        held, local.held = local.held, None
-        if held:
-            self._bus._send_held(held)
 
 
 class ZenohCanBus(can.BusABC):
@@ -401,7 +377,7 @@ class ZenohCanBus(can.BusABC):
         ``bursts=False`` this is a context that does nothing: each frame goes out at
         once.
         """
-        return _Burst(self) if self._bursts else _NO_BURST
+        return HeldBurst(self) if self._bursts else _NO_BURST
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         self._check_open()

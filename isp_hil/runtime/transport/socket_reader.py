@@ -258,10 +258,7 @@ def read_can_bus(runtime: Runtime, bus: can.BusABC, fd: int) -> bool:
             try:
                 msg, filtered = recv(timeout=0)
             except can.CanError as exc:
-                if runtime.stop.is_set():
-                    raise OSError(str(exc)) from exc  # closing: the reader drops the bus
-                runtime.count("can_errors")
-                runtime.warn("CAN receive error", error=str(exc))
+                _receive_error(runtime, exc)
                 return
             if msg is None:
                 return
@@ -290,10 +287,7 @@ def read_frames(
         try:
             datagrams = read()
         except can.CanError as exc:
-            if runtime.stop.is_set():
-                raise OSError(str(exc)) from exc  # closing: the reader drops the bus
-            runtime.count("can_errors")
-            runtime.warn("CAN receive error", error=str(exc))
+            _receive_error(runtime, exc)
             return
         for datagram in datagrams:
             if data_events:
@@ -305,6 +299,15 @@ def read_frames(
             events.extend(("can", "", m) for m in messages_of(datagram))
 
     return socket_reader(runtime).add(bus.fileno(), drain)
+
+
+def _receive_error(runtime: Runtime, exc: can.CanError) -> None:
+    """A bus that failed to read: counted and logged, or, once the run is closing its
+    buses, an OSError, on which the reader drops the bus."""
+    if runtime.stop.is_set():
+        raise OSError(str(exc)) from exc
+    runtime.count("can_errors")
+    runtime.warn("CAN receive error", error=str(exc))
 
 
 def read_udp_link(runtime: Runtime, link: UdpLink) -> bool:
