@@ -284,8 +284,8 @@ ONE_HOST_CAN = "udp_loopback"
 
 def choose_can_bus(args, socket_dir: Path | None, run_dir: Path) -> None:
     """Settle ``args.can_interface`` and ``args.can_channel``: with no interface asked
-    for, ``udp_loopback`` in real time on one host of peers (each Zenoh delivery of a
-    frame costs the cycle more than a datagram does: README, Known limits), Zenoh
+    for, ``udp_loopback`` in real time on one host of peers (a datagram reaches the
+    other process sooner than a Zenoh sample: README, Known limits), Zenoh
     otherwise; a ``udp_loopback`` channel given as a name is a folder of the run's
     (the peers' socket folder, gone after the run; else the run folder)."""
     if args.can_interface is None:
@@ -544,8 +544,12 @@ def main(argv=None) -> int:
     shaft_path = None
     try:
         choose_can_bus(args, socket_dir, run_dir)
-        if args.hosts and args.can_interface == "udp_loopback":
-            raise LaunchError("--can-interface udp_loopback is for one host, not --hosts")
+        if args.can_interface == "udp_loopback" and (args.hosts or args.secure):
+            raise LaunchError(
+                "--can-interface udp_loopback is for one host, unsecured: across hosts "
+                "its datagrams do not reach, and a secured run's frames must pass the "
+                "routers' access control"
+            )
         if wants_shaft(args, socket_dir):
             shaft_path = make_shaft()
         if args.hosts:

@@ -158,3 +158,12 @@ def test_real_time_on_one_host_of_peers_takes_a_shaft_unless_told_not_to(tmp_pat
         assert made.parent == launcher.SHAFT_DIR and Shaft(made).take_truth() is None
     finally:
         made.unlink()
+
+
+def test_loopback_datagrams_are_refused_across_hosts_and_in_secured_runs(tmp_path):
+    for i, more in enumerate((["--secure"], ["--hosts", str(tmp_path / "hosts.txt")])):
+        run_dir = tmp_path / f"run{i}"
+        code = launcher.main(["--can-interface", "udp_loopback", "--run-dir", str(run_dir), *more])
+        assert code == 1
+        said = (run_dir / "start_all.log").read_text()
+        assert "udp_loopback is for one host, unsecured" in said
