@@ -271,11 +271,16 @@ def peer_listen(socket_dir: Path | None) -> list[str]:
 SHAFT_DIR = Path("/dev/shm")
 
 
+def one_host_realtime(args, socket_dir: Path | None) -> bool:
+    """Real time on one host of peers (unrecorded, unsecured: those have a socket
+    folder): where the shaft and the loopback CAN bus go."""
+    return socket_dir is not None and args.clock == "realtime"
+
+
 def wants_shaft(args, socket_dir: Path | None) -> bool:
     """Whether the run passes the truth and the torques through a shaft: in real
-    time, on one host of peers (unrecorded, unsecured: those have a socket folder),
-    unless ``--no-shaft``."""
-    return socket_dir is not None and args.clock == "realtime" and not args.no_shaft
+    time on one host of peers, unless ``--no-shaft``."""
+    return one_host_realtime(args, socket_dir) and not args.no_shaft
 
 
 #: The CAN carrier of a real-time run on one host of peers, when none is asked for.
@@ -289,8 +294,7 @@ def choose_can_bus(args, socket_dir: Path | None, run_dir: Path) -> None:
     otherwise; a ``udp_loopback`` channel given as a name is a folder of the run's
     (the peers' socket folder, gone after the run; else the run folder)."""
     if args.can_interface is None:
-        one_host_realtime = socket_dir is not None and args.clock == "realtime"
-        args.can_interface = ONE_HOST_CAN if one_host_realtime else "zenoh"
+        args.can_interface = ONE_HOST_CAN if one_host_realtime(args, socket_dir) else "zenoh"
     if args.can_interface == "udp_loopback" and not os.path.isabs(args.can_channel):
         args.can_channel = str((socket_dir or run_dir) / f"can-{args.can_channel}")
 

@@ -156,7 +156,7 @@ class UdpLoopbackBus(can.BusABC):
         """The filters go in the member file, for the senders to apply (python-can's
         ``set_filters`` lands here too); ``recv`` checks them again."""
         self._filters = filters or None
-        self._receives = _receives(self._filters)  # checked here: a bad filter raises now
+        _receives(self._filters)  # a bad filter raises here, not at a sender
         record = {"pid": os.getpid(), "filters": self._filters}
         tmp = f"{self._member_path}.tmp"
         with open(tmp, "w") as f:
@@ -284,6 +284,19 @@ class UdpLoopbackBus(can.BusABC):
         for datagram in self.read_datagrams():
             msgs += self.messages_of(datagram)
         return msgs
+
+    def data_of(
+        self, datagram: bytes, stamped_ids: frozenset[int]
+    ) -> list[tuple[int, bytes]] | None:
+        """The ``(identifier, data)`` pairs of a datagram of classic data frames with
+        11-bit identifiers, counted, with no ``can.Message`` made; None for any other
+        datagram, or one holding a frame of ``stamped_ids`` (its receiver reads their
+        timestamps): :meth:`messages_of` takes those."""
+        frames = can_frame.split_burst_data(datagram)
+        if frames is None or not stamped_ids.isdisjoint([i for i, _, _ in frames]):
+            return None
+        self.received_frames += len(frames)
+        return [(i, data) for i, _, data in frames]
 
     def messages_of(self, datagram: bytes) -> list[can.Message]:
         """The frames of a datagram, counted; none, counted and logged, if it is not a

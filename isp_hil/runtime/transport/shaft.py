@@ -132,6 +132,3 @@ class Shaft:
             return None
         slot.taken = got[0]
         return got[1]
-
-    def close(self) -> None:
-        self._map.close()

@@ -45,8 +45,6 @@ from typing import TYPE_CHECKING
 
 import can
 
-from bus_schemas.can_frame import split_burst_data
-
 if TYPE_CHECKING:
     from isp_hil.runtime.service import Runtime
     from isp_hil.runtime.transport.mavlink_link import UdpLink
@@ -280,7 +278,7 @@ def read_frames(
     made, unless it holds a frame with one of ``stamped_ids``; any other datagram
     comes as its frames' ``("can", "", message)`` events. The senders applied this
     bus's filters already."""
-    read, messages_of = bus.read_datagrams, bus.messages_of
+    read, data_of, messages_of = bus.read_datagrams, bus.data_of, bus.messages_of
     stamped = frozenset(stamped_ids)
 
     def drain(events: list) -> None:
@@ -290,13 +288,11 @@ def read_frames(
             _receive_error(runtime, exc)
             return
         for datagram in datagrams:
-            if data_events:
-                frames = split_burst_data(datagram)
-                if frames is not None and stamped.isdisjoint([i for i, _, _ in frames]):
-                    bus.received_frames += len(frames)
-                    events.append(("can_data", "", [(i, data) for i, _, data in frames]))
-                    continue
-            events.extend(("can", "", m) for m in messages_of(datagram))
+            pairs = data_of(datagram, stamped) if data_events else None
+            if pairs is not None:
+                events.append(("can_data", "", pairs))
+            else:
+                events.extend(("can", "", m) for m in messages_of(datagram))
 
     return socket_reader(runtime).add(bus.fileno(), drain)
 
